@@ -1,0 +1,1 @@
+//! Wire types, codec, topics and pub/sub backends (issue "Agents as processes").
