@@ -1,0 +1,198 @@
+//! The floor: walls as segments, the walkable bounds, and a uniform grid over the walls so that a
+//! short segment (a particle's step, a line-of-sight test within a cluster) only looks at the walls
+//! near it instead of all of them.
+
+use crate::geometry::{P2, segments_intersect};
+use thiserror::Error;
+
+#[derive(Debug, Error, PartialEq)]
+pub enum MapError {
+    #[error("the walkable bounds are empty or not finite: {0:?}")]
+    BadBounds([f64; 4]),
+    #[error("wall {index} has a non-finite or zero-length segment")]
+    BadWall { index: usize },
+    #[error("grid cell size must be positive and finite, got {0}")]
+    BadCell(f64),
+}
+
+#[derive(Debug, Clone)]
+pub struct FloorMap {
+    walls_m: Vec<[P2; 2]>,
+    /// `[x_min, y_min, x_max, y_max]`: the area a pedestrian can be in.
+    bounds_m: [f64; 4],
+    cell_m: f64,
+    cols: usize,
+    rows: usize,
+    /// For each grid cell, the walls whose bounding box overlaps it.
+    cells: Vec<Vec<u32>>,
+}
+
+impl FloorMap {
+    pub fn new(walls_m: Vec<[P2; 2]>, bounds_m: [f64; 4], cell_m: f64) -> Result<Self, MapError> {
+        let [x0, y0, x1, y1] = bounds_m;
+        if !bounds_m.iter().all(|v| v.is_finite()) || x1 <= x0 || y1 <= y0 {
+            return Err(MapError::BadBounds(bounds_m));
+        }
+        if !(cell_m.is_finite() && cell_m > 0.0) {
+            return Err(MapError::BadCell(cell_m));
+        }
+        for (index, w) in walls_m.iter().enumerate() {
+            let finite = w.iter().flatten().all(|v| v.is_finite());
+            if !finite || w[0] == w[1] {
+                return Err(MapError::BadWall { index });
+            }
+        }
+        let cols = (((x1 - x0) / cell_m).ceil() as usize).max(1);
+        let rows = (((y1 - y0) / cell_m).ceil() as usize).max(1);
+        let mut map = FloorMap {
+            walls_m,
+            bounds_m,
+            cell_m,
+            cols,
+            rows,
+            cells: vec![Vec::new(); cols * rows],
+        };
+        for (i, w) in map.walls_m.iter().enumerate() {
+            let (c0, r0, c1, r1) = map.cell_range(w[0], w[1]);
+            for r in r0..=r1 {
+                for c in c0..=c1 {
+                    map.cells[r * cols + c].push(i as u32);
+                }
+            }
+        }
+        Ok(map)
+    }
+
+    pub fn walls_m(&self) -> &[[P2; 2]] {
+        &self.walls_m
+    }
+
+    pub fn bounds_m(&self) -> [f64; 4] {
+        self.bounds_m
+    }
+
+    pub fn contains(&self, p: P2) -> bool {
+        let [x0, y0, x1, y1] = self.bounds_m;
+        p[0] >= x0 && p[0] <= x1 && p[1] >= y0 && p[1] <= y1
+    }
+
+    /// Grid cells covered by the bounding box of `a`–`b`, clamped to the grid (walls outside the
+    /// bounds land in the border cells, so nothing is missed).
+    fn cell_range(&self, a: P2, b: P2) -> (usize, usize, usize, usize) {
+        let clamp = |v: f64, origin: f64, n: usize| -> usize {
+            let i = ((v - origin) / self.cell_m).floor();
+            if i.is_nan() || i < 0.0 {
+                0
+            } else {
+                (i as usize).min(n - 1)
+            }
+        };
+        let (x0, y0) = (self.bounds_m[0], self.bounds_m[1]);
+        (
+            clamp(a[0].min(b[0]), x0, self.cols),
+            clamp(a[1].min(b[1]), y0, self.rows),
+            clamp(a[0].max(b[0]), x0, self.cols),
+            clamp(a[1].max(b[1]), y0, self.rows),
+        )
+    }
+
+    /// Whether the segment `a`–`b` touches any wall.
+    pub fn crosses_wall(&self, a: P2, b: P2) -> bool {
+        let (c0, r0, c1, r1) = self.cell_range(a, b);
+        // Long segments cover many cells and would test the same wall repeatedly; a scan is cheaper.
+        if (c1 - c0 + 1) * (r1 - r0 + 1) > 16 {
+            return self
+                .walls_m
+                .iter()
+                .any(|w| segments_intersect(a, b, w[0], w[1]));
+        }
+        for r in r0..=r1 {
+            for c in c0..=c1 {
+                for &i in &self.cells[r * self.cols + c] {
+                    let w = &self.walls_m[i as usize];
+                    if segments_intersect(a, b, w[0], w[1]) {
+                        return true;
+                    }
+                }
+            }
+        }
+        false
+    }
+
+    pub fn line_of_sight(&self, a: P2, b: P2) -> bool {
+        !self.crosses_wall(a, b)
+    }
+
+    /// How many walls the segment `a`–`b` crosses (for the simulated radio world).
+    pub fn walls_crossed(&self, a: P2, b: P2) -> usize {
+        self.walls_m
+            .iter()
+            .filter(|w| segments_intersect(a, b, w[0], w[1]))
+            .count()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn room() -> FloorMap {
+        // A 10 x 10 box with an inner wall at x = 5 from y = 0 to y = 8 (door gap at the top).
+        let walls = vec![
+            [[0.0, 0.0], [10.0, 0.0]],
+            [[10.0, 0.0], [10.0, 10.0]],
+            [[10.0, 10.0], [0.0, 10.0]],
+            [[0.0, 10.0], [0.0, 0.0]],
+            [[5.0, 0.0], [5.0, 8.0]],
+        ];
+        FloorMap::new(walls, [0.0, 0.0, 10.0, 10.0], 1.5).expect("valid map")
+    }
+
+    #[test]
+    fn grid_agrees_with_a_full_scan() {
+        let map = room();
+        let mut n = 0;
+        for i in 0..40 {
+            for j in 0..40 {
+                let a = [0.1 + i as f64 * 0.245, 0.1 + j as f64 * 0.245];
+                let b = [a[0] + 0.7 * (i as f64).cos(), a[1] + 0.7 * (j as f64).sin()];
+                assert_eq!(
+                    map.crosses_wall(a, b),
+                    map.walls_crossed(a, b) > 0,
+                    "{a:?} {b:?}"
+                );
+                n += usize::from(map.crosses_wall(a, b));
+            }
+        }
+        assert!(n > 20, "the sample must include crossings, got {n}");
+    }
+
+    #[test]
+    fn door_gap_is_open_and_wall_is_closed() {
+        let map = room();
+        assert!(map.crosses_wall([4.5, 4.0], [5.5, 4.0]));
+        assert!(!map.crosses_wall([4.5, 9.0], [5.5, 9.0]));
+        assert!(
+            map.crosses_wall([4.5, 8.0], [5.5, 8.0]),
+            "the wall's end point is part of the wall"
+        );
+        assert_eq!(map.walls_crossed([1.0, 4.0], [12.0, 4.0]), 2);
+    }
+
+    #[test]
+    fn invalid_maps_are_errors() {
+        assert_eq!(
+            FloorMap::new(vec![], [0.0, 0.0, 0.0, 1.0], 1.0).unwrap_err(),
+            MapError::BadBounds([0.0, 0.0, 0.0, 1.0])
+        );
+        let nan = vec![[[0.0, f64::NAN], [1.0, 1.0]]];
+        assert_eq!(
+            FloorMap::new(nan, [0.0, 0.0, 1.0, 1.0], 1.0).unwrap_err(),
+            MapError::BadWall { index: 0 }
+        );
+        assert_eq!(
+            FloorMap::new(vec![], [0.0, 0.0, 1.0, 1.0], 0.0).unwrap_err(),
+            MapError::BadCell(0.0)
+        );
+    }
+}

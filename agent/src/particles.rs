@@ -1,0 +1,152 @@
+//! A weighted particle set in log-weights, and systematic resampling.
+
+use crate::geometry::P2;
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+
+#[derive(Debug, Clone)]
+pub struct ParticleSet {
+    pub pos_m: Vec<P2>,
+    /// Log-weights, normalized so the largest is 0 after [`ParticleSet::normalize`]; `-inf` is dead.
+    pub log_w: Vec<f64>,
+}
+
+impl ParticleSet {
+    pub fn uniform<R: Rng>(n: usize, bounds_m: [f64; 4], rng: &mut R) -> Self {
+        let [x0, y0, x1, y1] = bounds_m;
+        let pos_m = (0..n)
+            .map(|_| {
+                [
+                    x0 + (x1 - x0) * rng.random::<f64>(),
+                    y0 + (y1 - y0) * rng.random::<f64>(),
+                ]
+            })
+            .collect();
+        ParticleSet {
+            pos_m,
+            log_w: vec![0.0; n],
+        }
+    }
+
+    /// Gaussian around `centre_m`, clamped into the bounds.
+    pub fn around<R: Rng>(
+        n: usize,
+        centre_m: P2,
+        sigma_m: f64,
+        bounds_m: [f64; 4],
+        rng: &mut R,
+    ) -> Self {
+        let [x0, y0, x1, y1] = bounds_m;
+        let pos_m = (0..n)
+            .map(|_| {
+                let dx: f64 = StandardNormal.sample(rng);
+                let dy: f64 = StandardNormal.sample(rng);
+                [
+                    (centre_m[0] + sigma_m * dx).clamp(x0, x1),
+                    (centre_m[1] + sigma_m * dy).clamp(y0, y1),
+                ]
+            })
+            .collect();
+        ParticleSet {
+            pos_m,
+            log_w: vec![0.0; n],
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.pos_m.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.pos_m.is_empty()
+    }
+
+    /// Shifts log-weights so the largest is 0. Returns `false` when no particle has a finite
+    /// weight (all dead, or NaN crept in): the caller must re-seed.
+    pub fn normalize(&mut self) -> bool {
+        let max = self
+            .log_w
+            .iter()
+            .copied()
+            .filter(|w| !w.is_nan())
+            .fold(f64::NEG_INFINITY, f64::max);
+        if !max.is_finite() {
+            return false;
+        }
+        for w in &mut self.log_w {
+            *w = if w.is_nan() {
+                f64::NEG_INFINITY
+            } else {
+                *w - max
+            };
+        }
+        true
+    }
+
+    /// Normalized linear weights (sum 1). Call after a successful [`ParticleSet::normalize`].
+    pub fn weights(&self) -> Vec<f64> {
+        let mut w: Vec<f64> = self.log_w.iter().map(|l| l.exp()).collect();
+        let s: f64 = w.iter().sum();
+        for v in &mut w {
+            *v /= s;
+        }
+        w
+    }
+
+    pub fn ess(weights: &[f64]) -> f64 {
+        1.0 / weights.iter().map(|w| w * w).sum::<f64>()
+    }
+
+    /// Systematic resampling: one uniform draw, N evenly spaced pointers; low variance and O(N).
+    pub fn resample_systematic<R: Rng>(&mut self, weights: &[f64], rng: &mut R) {
+        let n = self.len();
+        let step = 1.0 / n as f64;
+        let mut u = rng.random::<f64>() * step;
+        let mut cum = weights[0];
+        let mut j = 0;
+        let mut pos = Vec::with_capacity(n);
+        for _ in 0..n {
+            while u > cum && j + 1 < n {
+                j += 1;
+                cum += weights[j];
+            }
+            pos.push(self.pos_m[j]);
+            u += step;
+        }
+        self.pos_m = pos;
+        self.log_w.iter_mut().for_each(|w| *w = 0.0);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn systematic_resampling_keeps_proportions() {
+        let mut set = ParticleSet {
+            pos_m: vec![[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]],
+            log_w: vec![0.0; 4],
+        };
+        set.log_w = vec![0.5f64.ln(), 0.25f64.ln(), f64::NEG_INFINITY, 0.25f64.ln()];
+        assert!(set.normalize());
+        let w = set.weights();
+        assert!((ParticleSet::ess(&w) - 1.0 / (0.25 + 0.0625 * 2.0)).abs() < 1e-12);
+        let mut rng = crate::rng::stream(1, "test", 0);
+        set.resample_systematic(&w, &mut rng);
+        let xs: Vec<f64> = set.pos_m.iter().map(|p| p[0]).collect();
+        assert_eq!(xs, vec![0.0, 0.0, 1.0, 3.0]);
+    }
+
+    #[test]
+    fn all_dead_or_nan_is_reported() {
+        let mut set = ParticleSet {
+            pos_m: vec![[0.0, 0.0]; 3],
+            log_w: vec![f64::NEG_INFINITY, f64::NAN, f64::NEG_INFINITY],
+        };
+        assert!(!set.normalize());
+        set.log_w[1] = -3.0;
+        assert!(set.normalize());
+        assert_eq!(set.log_w, vec![f64::NEG_INFINITY, 0.0, f64::NEG_INFINITY]);
+    }
+}
