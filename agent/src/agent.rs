@@ -2,9 +2,7 @@
 //! recovery and the clustered estimate, behind one pure `step` function.
 
 use crate::clustering::{Cluster, cluster};
-use crate::compass::{
-    EllipseCorrection, covers_circle, fit_ellipse, heading_rad, level_components,
-};
+use crate::compass::{EllipseCorrection, covers_circle, fit_ellipse, heading_rad, level_components};
 use crate::floor_map::FloorMap;
 use crate::geometry::{P2, dist_m};
 use crate::ids::{TagId, UserId};
@@ -69,6 +67,7 @@ impl std::str::FromStr for Variant {
 
 /// The filter's tuning, shared by all variants (a variant only switches parts on or off).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct FilterConfig {
     pub particles: usize,
     pub weinberg_k: f64,
@@ -136,6 +135,96 @@ pub enum ConfigError {
         expected: &'static str,
         value: f64,
     },
+}
+
+/// Checks the tuning a user can set; the key names the field as written in a scenario file.
+pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
+    let positive = |v: f64| v.is_finite() && v > 0.0;
+    let non_negative = |v: f64| v.is_finite() && v >= 0.0;
+    let d = &f.step_detector;
+    let checks: [(&'static str, f64, bool, &'static str); 15] = [
+        ("particles", f.particles as f64, f.particles > 0, "at least 1"),
+        ("max_clusters", f.max_clusters as f64, f.max_clusters > 0, "at least 1"),
+        ("weinberg_k", f.weinberg_k, positive(f.weinberg_k), "positive"),
+        (
+            "step_length_sigma_m",
+            f.step_length_sigma_m,
+            non_negative(f.step_length_sigma_m),
+            "≥ 0",
+        ),
+        (
+            "heading_sigma_rad",
+            f.heading_sigma_rad,
+            non_negative(f.heading_sigma_rad),
+            "≥ 0",
+        ),
+        (
+            "step_jitter_sigma_m",
+            f.step_jitter_sigma_m,
+            non_negative(f.step_jitter_sigma_m),
+            "≥ 0",
+        ),
+        (
+            "random_walk_sigma_m_per_sqrt_s",
+            f.random_walk_sigma_m_per_sqrt_s,
+            non_negative(f.random_walk_sigma_m_per_sqrt_s),
+            "≥ 0",
+        ),
+        (
+            "cluster_radius_m",
+            f.cluster_radius_m,
+            positive(f.cluster_radius_m),
+            "positive",
+        ),
+        (
+            "resample_ess_fraction",
+            f.resample_ess_fraction,
+            (0.0..=1.0).contains(&f.resample_ess_fraction),
+            "in [0, 1]",
+        ),
+        (
+            "recovery_sigma_m",
+            f.recovery_sigma_m,
+            positive(f.recovery_sigma_m),
+            "positive",
+        ),
+        (
+            "rss_outlier_prob",
+            f.rss_outlier_prob,
+            f.rss_outlier_prob > 0.0 && f.rss_outlier_prob < 1.0,
+            "in (0, 1)",
+        ),
+        (
+            "compass_refit_interval_s",
+            f.compass_refit_interval_s,
+            positive(f.compass_refit_interval_s),
+            "positive",
+        ),
+        (
+            "compass_min_samples",
+            f.compass_min_samples as f64,
+            f.compass_min_samples >= 6,
+            "at least 6",
+        ),
+        (
+            "step_detector.peak_threshold_mps2",
+            d.peak_threshold_mps2,
+            positive(d.peak_threshold_mps2),
+            "positive",
+        ),
+        (
+            "step_detector.min_step_interval_s",
+            d.min_step_interval_s,
+            non_negative(d.min_step_interval_s),
+            "≥ 0",
+        ),
+    ];
+    for (key, value, ok, expected) in checks {
+        if !ok {
+            return Err(ConfigError::Bad { key, expected, value });
+        }
+    }
+    Ok(())
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -242,66 +331,16 @@ enum Event<'a> {
 
 impl Agent {
     pub fn new(cfg: AgentConfig) -> Result<Self, ConfigError> {
-        let f = &cfg.filter;
-        let checks: [(&'static str, f64, bool, &'static str); 8] = [
-            (
-                "particles",
-                f.particles as f64,
-                f.particles > 0,
-                "at least 1",
-            ),
-            (
-                "max_clusters",
-                f.max_clusters as f64,
-                f.max_clusters > 0,
-                "at least 1",
-            ),
-            ("weinberg_k", f.weinberg_k, f.weinberg_k > 0.0, "positive"),
-            (
-                "cluster_radius_m",
-                f.cluster_radius_m,
-                f.cluster_radius_m > 0.0,
-                "positive",
-            ),
-            (
-                "resample_ess_fraction",
-                f.resample_ess_fraction,
-                (0.0..=1.0).contains(&f.resample_ess_fraction),
-                "in [0, 1]",
-            ),
-            (
-                "rss_outlier_prob",
-                f.rss_outlier_prob,
-                f.rss_outlier_prob > 0.0 && f.rss_outlier_prob < 1.0,
-                "in (0, 1)",
-            ),
-            (
-                "path_loss.sigma_db",
-                cfg.path_loss.sigma_db,
-                cfg.path_loss.sigma_db > 0.0,
-                "positive",
-            ),
-            (
-                "recovery_sigma_m",
-                f.recovery_sigma_m,
-                f.recovery_sigma_m > 0.0,
-                "positive",
-            ),
-        ];
-        for (key, value, ok, expected) in checks {
-            if !ok || !value.is_finite() {
-                return Err(ConfigError::Bad {
-                    key,
-                    expected,
-                    value,
-                });
-            }
+        validate_filter(&cfg.filter)?;
+        let sigma = cfg.path_loss.sigma_db;
+        if !(sigma.is_finite() && sigma > 0.0) {
+            return Err(ConfigError::Bad {
+                key: "path_loss.sigma_db",
+                expected: "positive",
+                value: sigma,
+            });
         }
-        let rng = stream(
-            cfg.seed,
-            "filter",
-            u64::from(cfg.user.0) << 8 | cfg.variant as u64,
-        );
+        let rng = stream(cfg.seed, "filter", u64::from(cfg.user.0) << 8 | cfg.variant as u64);
         Ok(Agent {
             steps: StepDetector::new(cfg.filter.step_detector),
             cfg,
@@ -345,11 +384,7 @@ impl Agent {
             // Uniform over the walkable area: with sparse anchors the first RSS fix is a ring or
             // worse, and a wrong confident start would take longer to undo than a flat one.
             let bounds = self.cfg.map.bounds_m();
-            self.particles = Some(ParticleSet::uniform(
-                self.cfg.filter.particles,
-                bounds,
-                &mut self.rng,
-            ));
+            self.particles = Some(ParticleSet::uniform(self.cfg.filter.particles, bounds, &mut self.rng));
         }
         let mut events: Vec<(u64, u8, Event<'_>)> =
             Vec::with_capacity(input.accel.len() + input.mag.len() + input.rfid.len());
@@ -406,8 +441,7 @@ impl Agent {
             _ => level,
         };
         let heading = heading_rad(level, self.cfg.magnetic_north_map_rad);
-        let length =
-            weinberg_step_length_m(self.cfg.filter.weinberg_k, step.a_max_mps2, step.a_min_mps2);
+        let length = weinberg_step_length_m(self.cfg.filter.weinberg_k, step.a_max_mps2, step.a_min_mps2);
         self.move_particles(length, heading, step.stamp_ns, out);
     }
 
@@ -423,10 +457,7 @@ impl Agent {
         // A light average (about 0.2 s at 50 Hz) against sensor noise.
         self.level_mag_ut = Some(match self.level_mag_ut {
             None => level,
-            Some(p) => [
-                p[0] + 0.1 * (level[0] - p[0]),
-                p[1] + 0.1 * (level[1] - p[1]),
-            ],
+            Some(p) => [p[0] + 0.1 * (level[0] - p[0]), p[1] + 0.1 * (level[1] - p[1])],
         });
         if self
             .last_compass_sample_ns
@@ -439,9 +470,7 @@ impl Agent {
             self.compass_samples.push_back(level);
         }
         let refit_ns = (self.cfg.filter.compass_refit_interval_s * 1e9) as u64;
-        let due = self
-            .last_compass_fit_ns
-            .is_none_or(|t| s.stamp_ns >= t + refit_ns);
+        let due = self.last_compass_fit_ns.is_none_or(|t| s.stamp_ns >= t + refit_ns);
         if due && self.compass_samples.len() >= self.cfg.filter.compass_min_samples {
             self.last_compass_fit_ns = Some(s.stamp_ns);
             let pts: Vec<[f64; 2]> = self.compass_samples.iter().copied().collect();
@@ -480,13 +509,7 @@ impl Agent {
         self.ensure_alive(r.stamp_ns, out);
     }
 
-    fn move_particles(
-        &mut self,
-        length_m: f64,
-        heading_rad: f64,
-        stamp_ns: u64,
-        out: &mut AgentOutput,
-    ) {
+    fn move_particles(&mut self, length_m: f64, heading_rad: f64, stamp_ns: u64, out: &mut AgentOutput) {
         let f = &self.cfg.filter;
         let map = self.cfg.variant.uses_map().then_some(&*self.cfg.map);
         let bounds = self.cfg.map.bounds_m();
@@ -505,10 +528,7 @@ impl Agent {
             if map.is_some_and(|m| m.crosses_wall(*p, next) || !m.contains(next)) {
                 *w = f64::NEG_INFINITY;
             }
-            *p = [
-                next[0].clamp(bounds[0], bounds[2]),
-                next[1].clamp(bounds[1], bounds[3]),
-            ];
+            *p = [next[0].clamp(bounds[0], bounds[2]), next[1].clamp(bounds[1], bounds[3])];
         }
         self.ensure_alive(stamp_ns, out);
     }
@@ -549,13 +569,7 @@ impl Agent {
         let kind = match self.last_estimate_m {
             Some(centre) if !recent_local => {
                 self.last_local_reseed_ns = Some(stamp_ns);
-                *set = ParticleSet::around(
-                    n,
-                    centre,
-                    self.cfg.filter.recovery_sigma_m,
-                    bounds,
-                    &mut self.rng,
-                );
+                *set = ParticleSet::around(n, centre, self.cfg.filter.recovery_sigma_m, bounds, &mut self.rng);
                 RecoveryKind::ReseedLocal
             }
             _ => {
@@ -573,13 +587,7 @@ impl Agent {
             return;
         };
         let weights = set.weights();
-        out.clusters = cluster(
-            &set.pos_m,
-            &weights,
-            f.cluster_radius_m,
-            f.max_clusters,
-            map,
-        );
+        out.clusters = cluster(&set.pos_m, &weights, f.cluster_radius_m, f.max_clusters, map);
         if let Some(best) = out.clusters.first() {
             out.estimate_m = best.mean_m;
             self.last_estimate_m = Some(best.mean_m);

@@ -42,8 +42,7 @@ pub fn cluster(
         }
         let Some(&seed) = order.get(next) else { break };
         let c = positions[seed];
-        let (mut w, mut sx, mut sy, mut sxx, mut sxy, mut syy, mut n) =
-            (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0u32);
+        let (mut w, mut sx, mut sy, mut sxx, mut sxy, mut syy, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0u32);
         for &i in &order[next..] {
             if taken[i] {
                 continue;
@@ -114,12 +113,7 @@ mod tests {
 
     #[test]
     fn line_of_sight_splits_clusters_across_a_wall() {
-        let map = FloorMap::new(
-            vec![[[5.0, -5.0], [5.0, 5.0]]],
-            [-10.0, -10.0, 20.0, 20.0],
-            2.0,
-        )
-        .expect("map");
+        let map = FloorMap::new(vec![[[5.0, -5.0], [5.0, 5.0]]], [-10.0, -10.0, 20.0, 20.0], 2.0).expect("map");
         let positions = vec![[4.0, 0.0], [6.0, 0.0], [4.5, 0.5]];
         let weights = vec![0.5, 0.3, 0.2];
         assert_eq!(cluster(&positions, &weights, 3.0, 8, None).len(), 1);
@@ -135,9 +129,6 @@ mod tests {
         weights[3] = 0.0;
         let c = cluster(&positions, &weights, 3.0, 4, None);
         assert_eq!(c.len(), 4);
-        assert!(
-            c.iter()
-                .all(|c| c.particles == 1 && c.mean_m != [30.0, 0.0])
-        );
+        assert!(c.iter().all(|c| c.particles == 1 && c.mean_m != [30.0, 0.0]));
     }
 }

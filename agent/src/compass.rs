@@ -64,16 +64,8 @@ impl EllipseCorrection {
         let (s, c) = self.axis_angle_rad.sin_cos();
         let r = Matrix2::new(c, -s, s, c);
         let major = self.semi_axes_ut[0].max(self.semi_axes_ut[1]);
-        let d = Matrix2::new(
-            major / self.semi_axes_ut[0],
-            0.0,
-            0.0,
-            major / self.semi_axes_ut[1],
-        );
-        let v = r
-            * d
-            * r.transpose()
-            * Vector2::new(m[0] - self.centre_ut[0], m[1] - self.centre_ut[1]);
+        let d = Matrix2::new(major / self.semi_axes_ut[0], 0.0, 0.0, major / self.semi_axes_ut[1]);
+        let v = r * d * r.transpose() * Vector2::new(m[0] - self.centre_ut[0], m[1] - self.centre_ut[1]);
         [v[0], v[1]]
     }
 }
@@ -211,10 +203,7 @@ mod tests {
 
     #[test]
     fn degenerate_inputs_are_errors() {
-        assert_eq!(
-            fit_ellipse(&[[0.0, 0.0]; 3]),
-            Err(EllipseError::TooFewPoints(3))
-        );
+        assert_eq!(fit_ellipse(&[[0.0, 0.0]; 3]), Err(EllipseError::TooFewPoints(3)));
         let line: Vec<[f64; 2]> = (0..20).map(|i| [i as f64, 2.0 * i as f64]).collect();
         assert!(fit_ellipse(&line).is_err());
         assert!(!covers_circle(&line, 6));
@@ -224,13 +213,7 @@ mod tests {
     fn tilt_compensation_removes_pitch() {
         // Phone pitched by 35° about its x axis: gravity and field seen in the phone frame.
         let t = 35f64.to_radians();
-        let rot = |v: [f64; 3]| {
-            [
-                v[0],
-                v[1] * t.cos() + v[2] * t.sin(),
-                -v[1] * t.sin() + v[2] * t.cos(),
-            ]
-        };
+        let rot = |v: [f64; 3]| [v[0], v[1] * t.cos() + v[2] * t.sin(), -v[1] * t.sin() + v[2] * t.cos()];
         let g = rot([0.0, 0.0, 9.8]);
         let m = rot([3.0, 20.0, -40.0]);
         let level = level_components(g, m).expect("not vertical");

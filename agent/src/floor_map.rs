@@ -101,10 +101,7 @@ impl FloorMap {
         let (c0, r0, c1, r1) = self.cell_range(a, b);
         // Long segments cover many cells and would test the same wall repeatedly; a scan is cheaper.
         if (c1 - c0 + 1) * (r1 - r0 + 1) > 16 {
-            return self
-                .walls_m
-                .iter()
-                .any(|w| segments_intersect(a, b, w[0], w[1]));
+            return self.walls_m.iter().any(|w| segments_intersect(a, b, w[0], w[1]));
         }
         for r in r0..=r1 {
             for c in c0..=c1 {
@@ -156,11 +153,7 @@ mod tests {
             for j in 0..40 {
                 let a = [0.1 + i as f64 * 0.245, 0.1 + j as f64 * 0.245];
                 let b = [a[0] + 0.7 * (i as f64).cos(), a[1] + 0.7 * (j as f64).sin()];
-                assert_eq!(
-                    map.crosses_wall(a, b),
-                    map.walls_crossed(a, b) > 0,
-                    "{a:?} {b:?}"
-                );
+                assert_eq!(map.crosses_wall(a, b), map.walls_crossed(a, b) > 0, "{a:?} {b:?}");
                 n += usize::from(map.crosses_wall(a, b));
             }
         }

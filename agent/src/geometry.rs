@@ -17,10 +17,7 @@ fn cross(o: P2, a: P2, b: P2) -> f64 {
 }
 
 fn on_segment(p: P2, a: P2, b: P2) -> bool {
-    p[0] >= a[0].min(b[0])
-        && p[0] <= a[0].max(b[0])
-        && p[1] >= a[1].min(b[1])
-        && p[1] <= a[1].max(b[1])
+    p[0] >= a[0].min(b[0]) && p[0] <= a[0].max(b[0]) && p[1] >= a[1].min(b[1]) && p[1] <= a[1].max(b[1])
 }
 
 /// Whether closed segments `p1p2` and `q1q2` share a point.
@@ -33,9 +30,7 @@ pub fn segments_intersect(p1: P2, p2: P2, q1: P2, q2: P2) -> bool {
     let d2 = cross(q1, q2, p2);
     let d3 = cross(p1, p2, q1);
     let d4 = cross(p1, p2, q2);
-    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0))
-        && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0))
-    {
+    if ((d1 > 0.0 && d2 < 0.0) || (d1 < 0.0 && d2 > 0.0)) && ((d3 > 0.0 && d4 < 0.0) || (d3 < 0.0 && d4 > 0.0)) {
         return true;
     }
     (d1 == 0.0 && on_segment(p1, q1, q2))
@@ -50,72 +45,32 @@ mod tests {
 
     #[test]
     fn proper_crossing() {
-        assert!(segments_intersect(
-            [0.0, 0.0],
-            [2.0, 2.0],
-            [0.0, 2.0],
-            [2.0, 0.0]
-        ));
+        assert!(segments_intersect([0.0, 0.0], [2.0, 2.0], [0.0, 2.0], [2.0, 0.0]));
     }
 
     #[test]
     fn disjoint_and_parallel() {
-        assert!(!segments_intersect(
-            [0.0, 0.0],
-            [1.0, 0.0],
-            [0.0, 1.0],
-            [1.0, 1.0]
-        ));
-        assert!(!segments_intersect(
-            [0.0, 0.0],
-            [1.0, 1.0],
-            [3.0, 0.0],
-            [2.0, 1.0]
-        ));
+        assert!(!segments_intersect([0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 1.0]));
+        assert!(!segments_intersect([0.0, 0.0], [1.0, 1.0], [3.0, 0.0], [2.0, 1.0]));
     }
 
     #[test]
     fn endpoint_touching_counts() {
         // The step ends exactly on the wall.
-        assert!(segments_intersect(
-            [0.0, 0.0],
-            [1.0, 0.0],
-            [1.0, -1.0],
-            [1.0, 1.0]
-        ));
+        assert!(segments_intersect([0.0, 0.0], [1.0, 0.0], [1.0, -1.0], [1.0, 1.0]));
         // The wall's end touches the middle of the step.
-        assert!(segments_intersect(
-            [0.0, 0.0],
-            [2.0, 0.0],
-            [1.0, 0.0],
-            [1.0, 1.0]
-        ));
+        assert!(segments_intersect([0.0, 0.0], [2.0, 0.0], [1.0, 0.0], [1.0, 1.0]));
     }
 
     #[test]
     fn collinear_overlap_counts_and_collinear_gap_does_not() {
-        assert!(segments_intersect(
-            [0.0, 0.0],
-            [2.0, 0.0],
-            [1.0, 0.0],
-            [3.0, 0.0]
-        ));
-        assert!(!segments_intersect(
-            [0.0, 0.0],
-            [1.0, 0.0],
-            [1.5, 0.0],
-            [3.0, 0.0]
-        ));
+        assert!(segments_intersect([0.0, 0.0], [2.0, 0.0], [1.0, 0.0], [3.0, 0.0]));
+        assert!(!segments_intersect([0.0, 0.0], [1.0, 0.0], [1.5, 0.0], [3.0, 0.0]));
     }
 
     #[test]
     fn passing_beside_a_wall_end_does_not_count() {
         // A step through a door gap, 1 cm past the end of the wall.
-        assert!(!segments_intersect(
-            [0.5, -1.0],
-            [0.5, 1.0],
-            [0.51, 0.0],
-            [5.0, 0.0]
-        ));
+        assert!(!segments_intersect([0.5, -1.0], [0.5, 1.0], [0.51, 0.0], [5.0, 0.0]));
     }
 }

@@ -29,13 +29,7 @@ impl ParticleSet {
     }
 
     /// Gaussian around `centre_m`, clamped into the bounds.
-    pub fn around<R: Rng>(
-        n: usize,
-        centre_m: P2,
-        sigma_m: f64,
-        bounds_m: [f64; 4],
-        rng: &mut R,
-    ) -> Self {
+    pub fn around<R: Rng>(n: usize, centre_m: P2, sigma_m: f64, bounds_m: [f64; 4], rng: &mut R) -> Self {
         let [x0, y0, x1, y1] = bounds_m;
         let pos_m = (0..n)
             .map(|_| {
@@ -74,11 +68,7 @@ impl ParticleSet {
             return false;
         }
         for w in &mut self.log_w {
-            *w = if w.is_nan() {
-                f64::NEG_INFINITY
-            } else {
-                *w - max
-            };
+            *w = if w.is_nan() { f64::NEG_INFINITY } else { *w - max };
         }
         true
     }

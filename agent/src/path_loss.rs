@@ -102,10 +102,7 @@ mod tests {
             .collect();
         let fit = fit_path_loss(&pairs).expect("fit");
         assert!((fit.model.p0_dbm - truth.p0_dbm).abs() < 0.6, "{fit:?}");
-        assert!(
-            (fit.model.exponent - truth.exponent).abs() < 0.05,
-            "{fit:?}"
-        );
+        assert!((fit.model.exponent - truth.exponent).abs() < 0.05, "{fit:?}");
         assert!((fit.model.sigma_db - truth.sigma_db).abs() < 0.2, "{fit:?}");
         assert_eq!(fit.pairs, 4000);
     }

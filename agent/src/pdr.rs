@@ -10,6 +10,7 @@ pub fn weinberg_step_length_m(k: f64, a_max_mps2: f64, a_min_mps2: f64) -> f64 {
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(default, deny_unknown_fields)]
 pub struct StepDetectorConfig {
     /// The smoothed `|a| − g` must rise above this for a peak to count.
     pub peak_threshold_mps2: f64,
@@ -142,8 +143,7 @@ mod tests {
             let amp = rng.random_range(2.0..4.0);
             let start = t;
             while t < start + period {
-                let v =
-                    GRAVITY_MPS2 + amp * (2.0 * std::f64::consts::PI * (t - start) / period).sin();
+                let v = GRAVITY_MPS2 + amp * (2.0 * std::f64::consts::PI * (t - start) / period).sin();
                 let f = [
                     noise.sample(&mut rng),
                     v * tilt.sin() + noise.sample(&mut rng),
@@ -160,14 +160,8 @@ mod tests {
     fn step_count_within_two_percent() {
         for seed in 0..5 {
             let mut det = StepDetector::new(StepDetectorConfig::default());
-            let n = walk(400, seed)
-                .into_iter()
-                .filter_map(|(t, a)| det.push(t, a))
-                .count();
-            assert!(
-                (392..=408).contains(&n),
-                "seed {seed}: {n} steps detected, 400 walked"
-            );
+            let n = walk(400, seed).into_iter().filter_map(|(t, a)| det.push(t, a)).count();
+            assert!((392..=408).contains(&n), "seed {seed}: {n} steps detected, 400 walked");
         }
     }
 

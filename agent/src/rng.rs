@@ -34,21 +34,9 @@ mod tests {
     #[test]
     fn streams_differ_by_purpose_and_index_and_repeat_by_seed() {
         let draw = |s: &mut Stream| s.random::<u64>();
-        assert_eq!(
-            draw(&mut stream(1, "accel", 0)),
-            draw(&mut stream(1, "accel", 0))
-        );
-        assert_ne!(
-            draw(&mut stream(1, "accel", 0)),
-            draw(&mut stream(1, "mag", 0))
-        );
-        assert_ne!(
-            draw(&mut stream(1, "accel", 0)),
-            draw(&mut stream(1, "accel", 1))
-        );
-        assert_ne!(
-            draw(&mut stream(1, "accel", 0)),
-            draw(&mut stream(2, "accel", 0))
-        );
+        assert_eq!(draw(&mut stream(1, "accel", 0)), draw(&mut stream(1, "accel", 0)));
+        assert_ne!(draw(&mut stream(1, "accel", 0)), draw(&mut stream(1, "mag", 0)));
+        assert_ne!(draw(&mut stream(1, "accel", 0)), draw(&mut stream(1, "accel", 1)));
+        assert_ne!(draw(&mut stream(1, "accel", 0)), draw(&mut stream(2, "accel", 0)));
     }
 }

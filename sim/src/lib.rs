@@ -1,1 +1,8 @@
+//! coloc-sim: scenarios, the simulated world and phone sensors, runners, metrics and plots.
+
+pub mod metrics;
+pub mod output;
 pub mod plots;
+pub mod runner;
+pub mod scenario;
+pub mod world;

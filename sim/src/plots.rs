@@ -69,14 +69,9 @@ type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64
 /// Writes an empirical CDF (x: 2-D error [m], y: fraction of estimates) with one line per
 /// series, a legend and a title. Non-finite errors are skipped; a series left empty draws
 /// no line but keeps its legend entry.
-pub fn write_error_cdf_svg(
-    path: &Path,
-    title: &str,
-    series: &[ErrorSeries<'_>],
-) -> Result<(), PlotError> {
+pub fn write_error_cdf_svg(path: &Path, title: &str, series: &[ErrorSeries<'_>]) -> Result<(), PlotError> {
     let sorted: Vec<Vec<f64>> = series.iter().map(|s| sorted_finite(s.errors_m)).collect();
-    let (lo, hi) =
-        (sorted.iter().flatten()).fold((0.0_f64, 0.0_f64), |(lo, hi), &e| (lo.min(e), hi.max(e)));
+    let (lo, hi) = (sorted.iter().flatten()).fold((0.0_f64, 0.0_f64), |(lo, hi), &e| (lo.min(e), hi.max(e)));
     // At least 1 m wide, so a degenerate or empty set still gets a usable axis.
     let x_end = lo + (1.05 * (hi - lo)).max(1.0);
     render(path, (800, 600), |root| {
@@ -105,9 +100,9 @@ pub fn write_map_svg(path: &Path, plot: &MapPlot<'_>) -> Result<(), PlotError> {
     render(path, size, |root| {
         let mut chart = titled_chart(root, plot.title, x, y, ["x [m]", "y [m]"])?;
         let walls = plot.walls_m.iter().filter(|w| w.iter().all(is_finite));
-        chart.draw_series(walls.map(|&[[x0, y0], [x1, y1]]| {
-            PathElement::new([(x0, y0), (x1, y1)], BLACK.stroke_width(3))
-        }))?;
+        chart.draw_series(
+            walls.map(|&[[x0, y0], [x1, y1]]| PathElement::new([(x0, y0), (x1, y1)], BLACK.stroke_width(3))),
+        )?;
         for (i, t) in plot.true_tracks.iter().enumerate() {
             let style = Palette99::pick(i).stroke_width(2);
             chart
@@ -135,11 +130,7 @@ pub fn write_map_svg(path: &Path, plot: &MapPlot<'_>) -> Result<(), PlotError> {
 
 /// Renders into memory first: plotters' file backend writes on drop and loses I/O errors,
 /// and this keeps drawing and writing failures apart.
-fn render(
-    path: &Path,
-    size: (u32, u32),
-    draw: impl FnOnce(&Root<'_>) -> DrawResult,
-) -> Result<(), PlotError> {
+fn render(path: &Path, size: (u32, u32), draw: impl FnOnce(&Root<'_>) -> DrawResult) -> Result<(), PlotError> {
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, size).into_drawing_area();
@@ -220,11 +211,7 @@ fn is_finite(p: &[f64; 2]) -> bool {
 }
 
 fn finite_xy(points: &[[f64; 2]]) -> Vec<(f64, f64)> {
-    points
-        .iter()
-        .filter(|p| is_finite(p))
-        .map(|&[x, y]| (x, y))
-        .collect()
+    points.iter().filter(|p| is_finite(p)).map(|&[x, y]| (x, y)).collect()
 }
 
 #[derive(Debug)]
@@ -238,15 +225,12 @@ struct MapLayout {
 /// Picks one pixels-per-metre scale for both axes, rounds the plotting area to whole pixels,
 /// then sets the metre ranges from those pixels so the rounding cannot skew the scale.
 fn map_layout<'p>(points: impl IntoIterator<Item = &'p [f64; 2]>) -> MapLayout {
-    let (min, max) = points.into_iter().filter(|p| is_finite(p)).fold(
-        ([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]),
-        |(lo, hi), p| {
-            (
-                [lo[0].min(p[0]), lo[1].min(p[1])],
-                [hi[0].max(p[0]), hi[1].max(p[1])],
-            )
-        },
-    );
+    let (min, max) = points
+        .into_iter()
+        .filter(|p| is_finite(p))
+        .fold(([f64::INFINITY; 2], [f64::NEG_INFINITY; 2]), |(lo, hi), p| {
+            ([lo[0].min(p[0]), lo[1].min(p[1])], [hi[0].max(p[0]), hi[1].max(p[1])])
+        });
     let (min, max) = if min[0] <= max[0] {
         (min, max)
     } else {
@@ -290,15 +274,9 @@ mod tests {
 
     fn read_svg(path: &Path, texts: &[&str]) -> String {
         let svg = std::fs::read_to_string(path).unwrap();
-        assert!(
-            svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"),
-            "{svg}"
-        );
+        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"), "{svg}");
         for text in texts {
-            assert!(
-                svg.contains(&format!("\n{text}\n</text>")),
-                "no <text> {text:?}"
-            );
+            assert!(svg.contains(&format!("\n{text}\n</text>")), "no <text> {text:?}");
         }
         std::fs::remove_file(path).unwrap();
         svg
@@ -320,18 +298,7 @@ mod tests {
             }],
         };
         write_map_svg(&path, &plot).unwrap();
-        read_svg(
-            &path,
-            &[
-                "Floor 2",
-                "A1",
-                "A2",
-                "alice",
-                "alice est.",
-                "x [m]",
-                "y [m]",
-            ],
-        )
+        read_svg(&path, &["Floor 2", "A1", "A2", "alice", "alice est.", "x [m]", "y [m]"])
     }
 
     #[test]
@@ -378,10 +345,7 @@ mod tests {
     #[test]
     fn cdf_steps_reach_one() {
         let steps = cdf_steps(&sorted_finite(&[2.0, f64::NAN, 1.0]), 3.0);
-        assert_eq!(
-            steps,
-            [(1.0, 0.0), (1.0, 0.5), (2.0, 0.5), (2.0, 1.0), (3.0, 1.0)]
-        );
+        assert_eq!(steps, [(1.0, 0.0), (1.0, 0.5), (2.0, 0.5), (2.0, 1.0), (3.0, 1.0)]);
         assert!(cdf_steps(&[], 1.0).is_empty());
     }
 
@@ -394,12 +358,7 @@ mod tests {
             let sx = f64::from(plot_w - 1) / (layout.x.end - layout.x.start);
             let sy = f64::from(plot_h - 1) / (layout.y.end - layout.y.start);
             assert!((sx / sy - 1.0).abs() < 1e-9, "{w}x{h}: {sx} vs {sy}");
-            assert!(
-                layout.x.start < 0.0
-                    && layout.x.end > w
-                    && layout.y.start < 0.0
-                    && layout.y.end > h
-            );
+            assert!(layout.x.start < 0.0 && layout.x.end > w && layout.y.start < 0.0 && layout.y.end > h);
         }
     }
 

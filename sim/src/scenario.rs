@@ -1,0 +1,553 @@
+//! Scenario files: strict TOML, checked on load; every error names the file, the line and the key.
+
+use coloc_agent::agent::{ConfigError, FilterConfig};
+use coloc_agent::floor_map::FloorMap;
+use coloc_agent::geometry::{P2, segments_intersect};
+use serde::Deserialize;
+use std::path::Path;
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Scenario {
+    pub name: String,
+    #[serde(default)]
+    pub description: String,
+    pub run: RunSection,
+    pub floor: FloorSection,
+    pub radio: RadioSection,
+    pub earth_field: EarthFieldSection,
+    pub sensors: SensorsSection,
+    pub calibration: CalibrationSection,
+    #[serde(default)]
+    pub filter: FilterConfig,
+    pub anchors: Vec<AnchorSection>,
+    pub users: Vec<UserSection>,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunSection {
+    pub duration_s: f64,
+    /// The agents' update period; errors are scored once per tick.
+    pub tick_s: f64,
+    pub seed: u64,
+    /// Seeds `seed, seed + 1, …` when the command line does not say.
+    pub runs: u32,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FloorSection {
+    /// `[x_min, y_min, x_max, y_max]` of the walkable area.
+    pub bounds_m: [f64; 4],
+    #[serde(default)]
+    pub walls_m: Vec<[P2; 2]>,
+    /// Each polyline is a chain of walls through its points.
+    #[serde(default)]
+    pub polylines_m: Vec<Vec<P2>>,
+    /// Where magnetic north points in the map frame, counter-clockwise from +x.
+    pub magnetic_north_rad: f64,
+}
+
+/// The true radio world, richer than the filter's log-distance model.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RadioSection {
+    /// Loss at 1 m; RSS = tx − loss_1m − 10·n·log10(d) − walls − body + shadowing.
+    pub loss_at_1m_db: f64,
+    pub exponent: f64,
+    /// Shadowing common to both antennas of a reader, per beacon.
+    pub shadowing_sigma_db: f64,
+    /// Fast fading, independent per antenna.
+    pub antenna_sigma_db: f64,
+    pub wall_attenuation_db: f64,
+    /// Extra loss when the user's body is between the tag and the reader held in front.
+    pub body_attenuation_db: f64,
+    pub sensitivity_dbm: f64,
+    pub beacon_period_s: f64,
+    /// Transmit level of the tags users wear.
+    pub user_tag_tx_dbm: f64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EarthFieldSection {
+    pub horizontal_ut: f64,
+    /// Positive up (negative in the northern hemisphere).
+    pub vertical_ut: f64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorsSection {
+    pub accel_hz: f64,
+    pub mag_hz: f64,
+    pub accel_noise_mps2: f64,
+    pub mag_noise_ut: f64,
+    /// σ of the phone's yaw sway around the walking direction.
+    pub phone_sway_rad: f64,
+}
+
+/// The calibration walk: the users' routes walked with their own seed, ground truth known.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrationSection {
+    pub seed: u64,
+    pub duration_s: f64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnchorSection {
+    pub tag: u32,
+    pub position_m: P2,
+    pub tx_dbm: f64,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UserSection {
+    pub id: u32,
+    /// The tag this user wears.
+    pub tag: u32,
+    pub route_m: Vec<P2>,
+    /// Walk the route again from its first point when it ends (the closing leg is checked too);
+    /// otherwise the user stops at the last waypoint.
+    #[serde(default = "yes")]
+    pub loop_route: bool,
+    pub speed_mps: f64,
+    pub step_hz: f64,
+    /// This walker's true Weinberg constant: sets how hard each step bounces.
+    pub gait_weinberg_k: f64,
+    pub phone_tilt_rad: f64,
+    pub hard_iron_ut: [f64; 3],
+    /// Row-major; symmetric, as soft iron physically is.
+    pub soft_iron: [[f64; 3]; 3],
+    #[serde(default)]
+    pub start_s: f64,
+    /// Turning on the spot for this long before walking (a compass calibration gesture).
+    #[serde(default)]
+    pub initial_turn_s: f64,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// One clear line: `file:line: key `k`: what was expected`.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+#[error("{file}{}: {}{message}", line.map(|l| format!(":{l}")).unwrap_or_default(), key.as_ref().map(|k| format!("key `{k}`: ")).unwrap_or_default())]
+pub struct ScenarioError {
+    pub file: String,
+    pub line: Option<usize>,
+    pub key: Option<String>,
+    pub message: String,
+}
+
+/// A path into the document, e.g. `users[2].route_m`.
+#[derive(Debug, Clone, Copy)]
+enum Seg<'a> {
+    Key(&'a str),
+    Index(usize),
+}
+
+fn path_string(path: &[Seg<'_>]) -> String {
+    let mut s = String::new();
+    for seg in path {
+        match seg {
+            Seg::Key(k) if s.is_empty() => s.push_str(k),
+            Seg::Key(k) => {
+                s.push('.');
+                s.push_str(k);
+            }
+            Seg::Index(i) => s.push_str(&format!("[{i}]")),
+        }
+    }
+    s
+}
+
+fn line_of_offset(text: &str, offset: usize) -> usize {
+    text.as_bytes()[..offset.min(text.len())]
+        .iter()
+        .filter(|&&b| b == b'\n')
+        .count()
+        + 1
+}
+
+/// The line where the value at `path` starts (or its deepest existing parent).
+fn line_of_path(text: &str, path: &[Seg<'_>]) -> Option<usize> {
+    use toml::de::{DeTable, DeValue};
+    let root = DeTable::parse(text).ok()?;
+    let mut table = root.get_ref();
+    let mut value: Option<&toml::Spanned<DeValue<'_>>> = None;
+    let mut span = None;
+    for seg in path {
+        let next = match (seg, value.map(|v| v.get_ref())) {
+            (Seg::Key(k), None) => table
+                .iter()
+                .find(|(key, _)| key.get_ref().as_ref() == *k)
+                .map(|(_, v)| v),
+            (Seg::Key(k), Some(DeValue::Table(t))) => {
+                t.iter().find(|(key, _)| key.get_ref().as_ref() == *k).map(|(_, v)| v)
+            }
+            (Seg::Index(i), Some(DeValue::Array(a))) => a.iter().nth(*i),
+            _ => None,
+        };
+        let Some(next) = next else { break };
+        span = Some(next.span());
+        if let DeValue::Table(t) = next.get_ref() {
+            table = t;
+        }
+        value = Some(next);
+    }
+    span.map(|s| line_of_offset(text, s.start))
+}
+
+struct Checker<'a> {
+    file: &'a str,
+    text: &'a str,
+}
+
+impl Checker<'_> {
+    fn err(&self, path: &[Seg<'_>], message: impl Into<String>) -> ScenarioError {
+        ScenarioError {
+            file: self.file.to_string(),
+            line: line_of_path(self.text, path),
+            key: Some(path_string(path)),
+            message: message.into(),
+        }
+    }
+
+    fn positive(&self, path: &[Seg<'_>], v: f64) -> Result<(), ScenarioError> {
+        if v.is_finite() && v > 0.0 {
+            Ok(())
+        } else {
+            Err(self.err(path, format!("expected a positive finite number, got {v}")))
+        }
+    }
+
+    fn non_negative(&self, path: &[Seg<'_>], v: f64) -> Result<(), ScenarioError> {
+        if v.is_finite() && v >= 0.0 {
+            Ok(())
+        } else {
+            Err(self.err(path, format!("expected a finite number ≥ 0, got {v}")))
+        }
+    }
+
+    fn finite(&self, path: &[Seg<'_>], v: &[f64]) -> Result<(), ScenarioError> {
+        if v.iter().all(|x| x.is_finite()) {
+            Ok(())
+        } else {
+            Err(self.err(path, format!("expected finite numbers, got {v:?}")))
+        }
+    }
+}
+
+impl Scenario {
+    /// Reads and checks a scenario file.
+    pub fn load(path: &Path) -> Result<Scenario, ScenarioError> {
+        let file = path.display().to_string();
+        let text = std::fs::read_to_string(path).map_err(|e| ScenarioError {
+            file: file.clone(),
+            line: None,
+            key: None,
+            message: format!("cannot read the scenario: {e}"),
+        })?;
+        Scenario::parse(&file, &text)
+    }
+
+    pub fn parse(file: &str, text: &str) -> Result<Scenario, ScenarioError> {
+        let scenario: Scenario = toml::from_str(text).map_err(|e| {
+            let line = e.span().map(|s| line_of_offset(text, s.start));
+            // Rendered without the input, the error names the key path on its last line.
+            let mut bare = e.clone();
+            bare.set_input(None);
+            let rendered = bare.to_string();
+            let key = rendered
+                .lines()
+                .rev()
+                .find_map(|l| l.strip_prefix("in `").and_then(|k| k.strip_suffix('`')))
+                .map(str::to_string);
+            ScenarioError {
+                file: file.to_string(),
+                line,
+                key,
+                message: e.message().trim().replace('\n', " "),
+            }
+        })?;
+        scenario.check(&Checker { file, text })?;
+        Ok(scenario)
+    }
+
+    /// All walls: the segments plus the polylines' legs.
+    pub fn walls_m(&self) -> Vec<[P2; 2]> {
+        let mut walls = self.floor.walls_m.clone();
+        for line in &self.floor.polylines_m {
+            walls.extend(line.windows(2).map(|w| [w[0], w[1]]));
+        }
+        walls
+    }
+
+    pub fn floor_map(&self) -> Result<FloorMap, coloc_agent::floor_map::MapError> {
+        FloorMap::new(self.walls_m(), self.floor.bounds_m, 2.0)
+    }
+
+    fn check(&self, c: &Checker<'_>) -> Result<(), ScenarioError> {
+        use Seg::{Index, Key};
+        let run = |k| [Key("run"), Key(k)];
+        c.positive(&run("duration_s"), self.run.duration_s)?;
+        c.positive(&run("tick_s"), self.run.tick_s)?;
+        if self.run.tick_s > self.run.duration_s {
+            return Err(c.err(&run("tick_s"), "expected a tick no longer than run.duration_s"));
+        }
+        if self.run.runs == 0 {
+            return Err(c.err(&run("runs"), "expected at least 1 run"));
+        }
+        c.positive(&[Key("calibration"), Key("duration_s")], self.calibration.duration_s)?;
+        let radio = |k| [Key("radio"), Key(k)];
+        for (k, v) in [
+            ("loss_at_1m_db", self.radio.loss_at_1m_db),
+            ("sensitivity_dbm", self.radio.sensitivity_dbm),
+            ("user_tag_tx_dbm", self.radio.user_tag_tx_dbm),
+        ] {
+            c.finite(&radio(k), &[v])?;
+        }
+        c.positive(&radio("exponent"), self.radio.exponent)?;
+        c.positive(&radio("beacon_period_s"), self.radio.beacon_period_s)?;
+        for (k, v) in [
+            ("shadowing_sigma_db", self.radio.shadowing_sigma_db),
+            ("antenna_sigma_db", self.radio.antenna_sigma_db),
+            ("wall_attenuation_db", self.radio.wall_attenuation_db),
+            ("body_attenuation_db", self.radio.body_attenuation_db),
+        ] {
+            c.non_negative(&radio(k), v)?;
+        }
+        c.positive(
+            &[Key("earth_field"), Key("horizontal_ut")],
+            self.earth_field.horizontal_ut,
+        )?;
+        c.finite(
+            &[Key("earth_field"), Key("vertical_ut")],
+            &[self.earth_field.vertical_ut],
+        )?;
+        let sensors = |k| [Key("sensors"), Key(k)];
+        c.positive(&sensors("accel_hz"), self.sensors.accel_hz)?;
+        c.positive(&sensors("mag_hz"), self.sensors.mag_hz)?;
+        c.non_negative(&sensors("accel_noise_mps2"), self.sensors.accel_noise_mps2)?;
+        c.non_negative(&sensors("mag_noise_ut"), self.sensors.mag_noise_ut)?;
+        c.non_negative(&sensors("phone_sway_rad"), self.sensors.phone_sway_rad)?;
+
+        c.finite(
+            &[Key("floor"), Key("magnetic_north_rad")],
+            &[self.floor.magnetic_north_rad],
+        )?;
+        let map = self.floor_map().map_err(|e| {
+            use coloc_agent::floor_map::MapError;
+            match e {
+                MapError::BadWall { index } if index < self.floor.walls_m.len() => {
+                    c.err(&[Key("floor"), Key("walls_m"), Index(index)], e.to_string())
+                }
+                MapError::BadWall { .. } => c.err(
+                    &[Key("floor"), Key("polylines_m")],
+                    "a polyline has a non-finite or zero-length leg",
+                ),
+                _ => c.err(&[Key("floor"), Key("bounds_m")], e.to_string()),
+            }
+        })?;
+        for (i, line) in self.floor.polylines_m.iter().enumerate() {
+            if line.len() < 2 {
+                return Err(c.err(
+                    &[Key("floor"), Key("polylines_m"), Index(i)],
+                    "expected a polyline of at least 2 points",
+                ));
+            }
+        }
+
+        let mut tags = std::collections::BTreeSet::new();
+        for (i, a) in self.anchors.iter().enumerate() {
+            let at = |k| [Key("anchors"), Index(i), Key(k)];
+            if !tags.insert(a.tag) {
+                return Err(c.err(&at("tag"), format!("tag {} is used twice", a.tag)));
+            }
+            c.finite(&at("position_m"), &a.position_m)?;
+            if !map.contains(a.position_m) {
+                return Err(c.err(
+                    &at("position_m"),
+                    format!("expected a point inside floor.bounds_m, got {:?}", a.position_m),
+                ));
+            }
+            c.finite(&at("tx_dbm"), &[a.tx_dbm])?;
+        }
+        if self.users.is_empty() {
+            return Err(c.err(&[Key("users")], "expected at least one [[users]] entry"));
+        }
+        let mut ids = std::collections::BTreeSet::new();
+        for (i, u) in self.users.iter().enumerate() {
+            let at = |k| [Key("users"), Index(i), Key(k)];
+            if !ids.insert(u.id) {
+                return Err(c.err(&at("id"), format!("user id {} is used twice", u.id)));
+            }
+            if !tags.insert(u.tag) {
+                return Err(c.err(
+                    &at("tag"),
+                    format!("tag {} is already used by an anchor or another user", u.tag),
+                ));
+            }
+            c.positive(&at("speed_mps"), u.speed_mps)?;
+            c.positive(&at("step_hz"), u.step_hz)?;
+            c.positive(&at("gait_weinberg_k"), u.gait_weinberg_k)?;
+            c.non_negative(&at("start_s"), u.start_s)?;
+            c.non_negative(&at("initial_turn_s"), u.initial_turn_s)?;
+            if u.start_s + u.initial_turn_s >= self.run.duration_s {
+                return Err(c.err(
+                    &at("start_s"),
+                    "expected the user to start walking before run.duration_s",
+                ));
+            }
+            if !(u.phone_tilt_rad.is_finite() && u.phone_tilt_rad.abs() < 1.3) {
+                return Err(c.err(
+                    &at("phone_tilt_rad"),
+                    format!(
+                        "expected |tilt| < 1.3 rad (a phone held up to 75° from flat), got {}",
+                        u.phone_tilt_rad
+                    ),
+                ));
+            }
+            c.finite(&at("hard_iron_ut"), &u.hard_iron_ut)?;
+            let s = u.soft_iron;
+            c.finite(&at("soft_iron"), &s.concat())?;
+            let symmetric = (0..3).all(|r| (0..3).all(|k| (s[r][k] - s[k][r]).abs() < 1e-9));
+            let det = nalgebra::Matrix3::from_fn(|r, k| s[r][k]).determinant();
+            if !symmetric || det.abs() < 1e-3 {
+                return Err(c.err(&at("soft_iron"), "expected a symmetric, invertible 3×3 matrix"));
+            }
+            if u.route_m.len() < 2 {
+                return Err(c.err(&at("route_m"), "expected a route of at least 2 waypoints"));
+            }
+            for (k, p) in u.route_m.iter().enumerate() {
+                let here = [Key("users"), Index(i), Key("route_m"), Index(k)];
+                c.finite(&here, p)?;
+                if !map.contains(*p) {
+                    return Err(c.err(&here, format!("expected a waypoint inside floor.bounds_m, got {p:?}")));
+                }
+            }
+            let legs = u.route_m.len() - usize::from(!u.loop_route);
+            for k in 0..legs {
+                let (a, b) = (u.route_m[k], u.route_m[(k + 1) % u.route_m.len()]);
+                if a == b {
+                    return Err(c.err(
+                        &[Key("users"), Index(i), Key("route_m"), Index(k)],
+                        "expected consecutive waypoints to differ",
+                    ));
+                }
+                if let Some(w) = map.walls_m().iter().position(|w| segments_intersect(a, b, w[0], w[1])) {
+                    return Err(c.err(
+                        &[Key("users"), Index(i), Key("route_m"), Index(k)],
+                        format!(
+                            "the leg {a:?} → {b:?} goes through wall {w} {:?}; routes must use the doors",
+                            map.walls_m()[w]
+                        ),
+                    ));
+                }
+            }
+        }
+        coloc_agent::agent::validate_filter(&self.filter).map_err(|ConfigError::Bad { key, expected, value }| {
+            let key = key.strip_prefix("step_detector.").map_or_else(
+                || vec![Key("filter"), Key(key)],
+                |k| vec![Key("filter"), Key("step_detector"), Key(k)],
+            );
+            c.err(&key, format!("expected {expected}, got {value}"))
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MINIMAL: &str = r#"name = "t"
+[run]
+duration_s = 60.0
+tick_s = 0.5
+seed = 1
+runs = 1
+[floor]
+bounds_m = [0.0, 0.0, 20.0, 10.0]
+walls_m = [[[10.0, 0.0], [10.0, 8.0]]]
+magnetic_north_rad = 1.5708
+[radio]
+loss_at_1m_db = 40.0
+exponent = 2.0
+shadowing_sigma_db = 4.0
+antenna_sigma_db = 1.0
+wall_attenuation_db = 3.0
+body_attenuation_db = 5.0
+sensitivity_dbm = -95.0
+beacon_period_s = 1.0
+user_tag_tx_dbm = 0.0
+[earth_field]
+horizontal_ut = 22.0
+vertical_ut = -40.0
+[sensors]
+accel_hz = 50.0
+mag_hz = 50.0
+accel_noise_mps2 = 0.3
+mag_noise_ut = 0.5
+phone_sway_rad = 0.05
+[calibration]
+seed = 99
+duration_s = 30.0
+[[anchors]]
+tag = 1
+position_m = [1.0, 1.0]
+tx_dbm = 0.0
+[[users]]
+id = 1
+tag = 101
+route_m = [[2.0, 9.0], [18.0, 9.0]]
+loop_route = true
+speed_mps = 1.2
+step_hz = 1.8
+gait_weinberg_k = 0.45
+phone_tilt_rad = 0.5
+hard_iron_ut = [5.0, -3.0, 1.0]
+soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
+"#;
+
+    fn parse_err(text: &str) -> ScenarioError {
+        Scenario::parse("x.toml", text).expect_err("must fail")
+    }
+
+    #[test]
+    fn minimal_scenario_loads() {
+        let s = Scenario::parse("x.toml", MINIMAL).expect("valid");
+        assert_eq!(s.users.len(), 1);
+        assert_eq!(s.filter, FilterConfig::default());
+    }
+
+    #[test]
+    fn unknown_key_names_line_and_key() {
+        let e = parse_err(&MINIMAL.replace("speed_mps = 1.2", "speed_mps = 1.2\nspeed = 3.0"));
+        assert_eq!(e.line, Some(52), "{e}");
+        assert!(e.message.contains("unknown field `speed`"), "{e}");
+    }
+
+    #[test]
+    fn wrong_type_names_the_key() {
+        let e = parse_err(&MINIMAL.replace("tick_s = 0.5", "tick_s = \"fast\""));
+        assert_eq!(e.line, Some(4), "{e}");
+        assert_eq!(e.key.as_deref(), Some("run.tick_s"), "{e}");
+    }
+
+    #[test]
+    fn semantic_errors_point_at_the_value() {
+        let e = parse_err(&MINIMAL.replace("speed_mps = 1.2", "speed_mps = -1.2"));
+        assert_eq!(
+            e.to_string(),
+            "x.toml:45: key `users[0].speed_mps`: expected a positive finite number, got -1.2"
+        );
+        let e = parse_err(&MINIMAL.replace("[[2.0, 9.0], [18.0, 9.0]]", "[[2.0, 5.0], [18.0, 5.0]]"));
+        assert_eq!(e.line, Some(42), "{e}");
+        assert!(e.message.contains("goes through wall 0"), "{e}");
+    }
+}

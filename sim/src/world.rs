@@ -1,0 +1,326 @@
+//! The simulated world: ground-truth walks and the raw signals of each user's phone and reader.
+//!
+//! The world is deliberately richer than the filter's model: walls and bodies attenuate, the two
+//! antennas fade independently on top of a shared shadowing, weak beacons are lost below the
+//! reader's sensitivity, tags differ in transmit level, and the phone sways and lags in turns.
+
+use crate::scenario::{Scenario, UserSection};
+use coloc_agent::agent::{AccelSample, MagSample, RfidReading};
+use coloc_agent::floor_map::FloorMap;
+use coloc_agent::geometry::{P2, dist_m};
+use coloc_agent::pdr::GRAVITY_MPS2;
+use coloc_agent::rng::{Stream, stream};
+use coloc_agent::{TagId, UserId};
+use rand::Rng;
+use rand_distr::{Distribution, StandardNormal};
+use std::f64::consts::TAU;
+
+pub fn stamp_ns(t_s: f64) -> u64 {
+    (t_s.max(0.0) * 1e9).round() as u64
+}
+
+fn normal(rng: &mut Stream) -> f64 {
+    StandardNormal.sample(rng)
+}
+
+/// Where a user is along the route: steps and their arc lengths, from which any instant follows.
+#[derive(Debug, Clone)]
+pub struct Walk {
+    route_m: Vec<P2>,
+    loop_route: bool,
+    /// Cumulative arc length at each waypoint (and back at the first, when looping).
+    leg_start_m: Vec<f64>,
+    pub start_s: f64,
+    pub walk_start_s: f64,
+    /// Step k spans `step_t_s[k]..step_t_s[k + 1]` and covers `step_s_m[k]..step_s_m[k + 1]`.
+    pub step_t_s: Vec<f64>,
+    pub step_s_m: Vec<f64>,
+}
+
+impl Walk {
+    fn new(u: &UserSection, end_s: f64, rng: &mut Stream) -> Walk {
+        let mut pts = u.route_m.clone();
+        if u.loop_route {
+            pts.push(u.route_m[0]);
+        }
+        let mut leg_start_m = vec![0.0];
+        for w in pts.windows(2) {
+            leg_start_m.push(leg_start_m[leg_start_m.len() - 1] + dist_m(w[0], w[1]));
+        }
+        let total = leg_start_m[leg_start_m.len() - 1];
+        let walk_start_s = u.start_s + u.initial_turn_s;
+        let (mut t, mut s) = (walk_start_s, 0.0);
+        let (mut step_t_s, mut step_s_m) = (vec![t], vec![s]);
+        let nominal_m = u.speed_mps / u.step_hz;
+        while t < end_s && (u.loop_route || s < total) {
+            t += (1.0 + 0.04 * normal(rng)).clamp(0.8, 1.2) / u.step_hz;
+            let len = nominal_m * (1.0 + 0.06 * normal(rng)).clamp(0.7, 1.3);
+            s = if u.loop_route { s + len } else { (s + len).min(total) };
+            step_t_s.push(t);
+            step_s_m.push(s);
+        }
+        Walk {
+            route_m: pts,
+            loop_route: u.loop_route,
+            leg_start_m,
+            start_s: u.start_s,
+            walk_start_s,
+            step_t_s,
+            step_s_m,
+        }
+    }
+
+    pub fn steps(&self) -> usize {
+        self.step_t_s.len() - 1
+    }
+
+    /// The step under way at `t_s`, if walking.
+    fn step_at(&self, t_s: f64) -> Option<usize> {
+        if t_s < self.walk_start_s {
+            return None;
+        }
+        let k = self.step_t_s.partition_point(|&x| x <= t_s);
+        (k < self.step_t_s.len()).then(|| k - 1)
+    }
+
+    fn arc_m(&self, t_s: f64) -> f64 {
+        match self.step_at(t_s) {
+            None if t_s < self.walk_start_s => 0.0,
+            None => self.step_s_m[self.step_s_m.len() - 1],
+            Some(k) => {
+                let f = (t_s - self.step_t_s[k]) / (self.step_t_s[k + 1] - self.step_t_s[k]);
+                self.step_s_m[k] + f * (self.step_s_m[k + 1] - self.step_s_m[k])
+            }
+        }
+    }
+
+    /// Position and walking direction at arc length `s`.
+    fn on_route(&self, s: f64) -> (P2, f64) {
+        let total = self.leg_start_m[self.leg_start_m.len() - 1];
+        let s = if self.loop_route {
+            s.rem_euclid(total)
+        } else {
+            s.clamp(0.0, total)
+        };
+        let leg = (self.leg_start_m.partition_point(|&x| x <= s).max(1) - 1).min(self.route_m.len() - 2);
+        let (a, b) = (self.route_m[leg], self.route_m[leg + 1]);
+        let f = ((s - self.leg_start_m[leg]) / dist_m(a, b)).clamp(0.0, 1.0);
+        (
+            [a[0] + f * (b[0] - a[0]), a[1] + f * (b[1] - a[1])],
+            (b[1] - a[1]).atan2(b[0] - a[0]),
+        )
+    }
+
+    pub fn position_m(&self, t_s: f64) -> P2 {
+        self.on_route(self.arc_m(t_s)).0
+    }
+
+    pub fn direction_rad(&self, t_s: f64) -> f64 {
+        self.on_route(self.arc_m(t_s)).1
+    }
+
+    pub fn present(&self, t_s: f64) -> bool {
+        t_s >= self.start_s
+    }
+}
+
+/// Everything one user's phone and reader produced, in time order.
+#[derive(Debug, Clone)]
+pub struct UserRecording {
+    pub user: UserId,
+    pub tag: TagId,
+    pub walk: Walk,
+    pub accel: Vec<AccelSample>,
+    pub mag: Vec<MagSample>,
+    pub rfid: Vec<RfidReading>,
+}
+
+#[derive(Debug, Clone)]
+pub struct World {
+    pub users: Vec<UserRecording>,
+}
+
+/// The phone's yaw: the walking direction through a 0.4 s lag (people turn the phone smoothly),
+/// plus an AR(1) sway; during the initial turn it sweeps a full circle.
+fn phone_yaw(u: &UserSection, walk: &Walk, sway_rad: f64, times_s: &[f64], rng: &mut Stream) -> Vec<f64> {
+    let mut yaw = walk.direction_rad(walk.walk_start_s);
+    let mut sway = 0.0;
+    let mut last = times_s.first().copied().unwrap_or(0.0);
+    times_s
+        .iter()
+        .map(|&t| {
+            let dt = (t - last).max(0.0);
+            last = t;
+            let rho = (-dt / 1.5).exp();
+            sway = rho * sway + (1.0 - rho * rho).sqrt() * sway_rad * normal(rng);
+            if t < walk.walk_start_s {
+                let f = (t - u.start_s) / u.initial_turn_s.max(1e-9);
+                return yaw - TAU * (1.0 - f.clamp(0.0, 1.0)) + sway;
+            }
+            let target = walk.direction_rad(t);
+            let diff = (target - yaw + std::f64::consts::PI).rem_euclid(TAU) - std::f64::consts::PI;
+            yaw += diff * (1.0 - (-dt / 0.4).exp());
+            yaw + sway
+        })
+        .collect()
+}
+
+/// `v_phone = Rx(tilt)ᵀ · v_level`, with the level frame (right, forward, up) of the phone.
+fn to_phone(tilt: f64, v: [f64; 3]) -> [f64; 3] {
+    let (s, c) = tilt.sin_cos();
+    [v[0], c * v[1] + s * v[2], -s * v[1] + c * v[2]]
+}
+
+fn sample_times(start_s: f64, end_s: f64, hz: f64) -> Vec<f64> {
+    let n = ((end_s - start_s) * hz).floor().max(0.0) as usize;
+    (1..=n).map(|i| start_s + i as f64 / hz).collect()
+}
+
+fn phone_signals(sc: &Scenario, i: usize, walk: &Walk, seed: u64, end_s: f64) -> (Vec<AccelSample>, Vec<MagSample>) {
+    let u = &sc.users[i];
+    let idx = u64::from(u.id);
+    let sn = &sc.sensors;
+    let accel_t = sample_times(u.start_s, end_s, sn.accel_hz);
+    let mag_t = sample_times(u.start_s, end_s, sn.mag_hz);
+    let mut rng_noise = stream(seed, "accel-noise", idx);
+    let accel = accel_t
+        .iter()
+        .map(|&t| {
+            // One bounce per step: a sinusoid whose swing (2A) satisfies Weinberg for this step's
+            // true length, so a_max − a_min carries the step length as the model assumes.
+            let (vert, fwd) = match walk.step_at(t) {
+                Some(k) => {
+                    let (t0, t1) = (walk.step_t_s[k], walk.step_t_s[k + 1]);
+                    let len = walk.step_s_m[k + 1] - walk.step_s_m[k];
+                    let amp = 0.5 * (len / u.gait_weinberg_k).powi(4);
+                    let ph = TAU * (t - t0) / (t1 - t0);
+                    (amp * ph.sin(), 0.3 * amp * ph.cos())
+                }
+                None => (0.0, 0.0),
+            };
+            let f = to_phone(u.phone_tilt_rad, [0.0, fwd, GRAVITY_MPS2 + vert]);
+            let accel_mps2 = std::array::from_fn(|k| f[k] + sn.accel_noise_mps2 * normal(&mut rng_noise));
+            AccelSample {
+                stamp_ns: stamp_ns(t),
+                accel_mps2,
+            }
+        })
+        .collect();
+    let yaw = phone_yaw(u, walk, sn.phone_sway_rad, &mag_t, &mut stream(seed, "sway", idx));
+    let mut rng_noise = stream(seed, "mag-noise", idx);
+    let (bh, bv, north) = (
+        sc.earth_field.horizontal_ut,
+        sc.earth_field.vertical_ut,
+        sc.floor.magnetic_north_rad,
+    );
+    let soft = nalgebra::Matrix3::from_fn(|r, c| u.soft_iron[r][c]);
+    let mag = mag_t
+        .iter()
+        .zip(&yaw)
+        .map(|(&t, &psi)| {
+            let level = [-bh * (north - psi).sin(), bh * (north - psi).cos(), bv];
+            let m = soft * nalgebra::Vector3::from(to_phone(u.phone_tilt_rad, level));
+            let mag_ut = std::array::from_fn(|k| m[k] + u.hard_iron_ut[k] + sn.mag_noise_ut * normal(&mut rng_noise));
+            MagSample {
+                stamp_ns: stamp_ns(t),
+                mag_ut,
+            }
+        })
+        .collect();
+    (accel, mag)
+}
+
+/// Whether `from`'s body blocks the path towards `to` for someone facing `facing_rad`.
+fn behind(from: P2, facing_rad: f64, to: P2) -> bool {
+    let d = [to[0] - from[0], to[1] - from[1]];
+    d[0] * facing_rad.cos() + d[1] * facing_rad.sin() < 0.0
+}
+
+/// Simulates the scenario's users for `[0, end_s)` with `seed`.
+pub fn simulate(sc: &Scenario, map: &FloorMap, seed: u64, end_s: f64) -> World {
+    let walks: Vec<Walk> = sc
+        .users
+        .iter()
+        .map(|u| Walk::new(u, end_s, &mut stream(seed, "walk", u64::from(u.id))))
+        .collect();
+    let mut users: Vec<UserRecording> = sc
+        .users
+        .iter()
+        .enumerate()
+        .map(|(i, u)| {
+            let (accel, mag) = phone_signals(sc, i, &walks[i], seed, end_s);
+            UserRecording {
+                user: UserId(u.id),
+                tag: TagId(u.tag),
+                walk: walks[i].clone(),
+                accel,
+                mag,
+                rfid: Vec::new(),
+            }
+        })
+        .collect();
+    // Every tag (anchors first, then worn tags) beacons with its own phase and period jitter.
+    let r = &sc.radio;
+    let tags: Vec<(TagId, f64, Option<usize>)> = sc
+        .anchors
+        .iter()
+        .map(|a| (TagId(a.tag), a.tx_dbm, None))
+        .chain(
+            sc.users
+                .iter()
+                .enumerate()
+                .map(|(i, u)| (TagId(u.tag), r.user_tag_tx_dbm, Some(i))),
+        )
+        .collect();
+    for (tag, tx_dbm, wearer) in tags {
+        let mut beacon_rng = stream(seed, "beacon", u64::from(tag.0));
+        let mut t = beacon_rng.random::<f64>() * r.beacon_period_s;
+        let mut beacon: u64 = 0;
+        while t < end_s {
+            beacon += 1;
+            let tag_pos = match wearer {
+                None => sc.anchors.iter().find(|a| a.tag == tag.0).map(|a| a.position_m),
+                Some(w) => walks[w].present(t).then(|| walks[w].position_m(t)),
+            };
+            if let Some(tag_pos) = tag_pos {
+                for (i, rec) in users.iter_mut().enumerate() {
+                    if wearer == Some(i) || !walks[i].present(t) {
+                        continue;
+                    }
+                    // One stream per link and beacon: links stay independent of each other.
+                    let link = u64::from(tag.0) << 40 | u64::from(rec.user.0) << 24 | beacon;
+                    let mut rng = stream(seed, "radio", link);
+                    let p = walks[i].position_m(t);
+                    let facing = walks[i].direction_rad(t);
+                    let mut loss = r.loss_at_1m_db + 10.0 * r.exponent * dist_m(p, tag_pos).max(0.5).log10();
+                    loss += r.wall_attenuation_db * map.walls_crossed(p, tag_pos) as f64;
+                    if behind(p, facing, tag_pos) {
+                        loss += r.body_attenuation_db;
+                    }
+                    if let Some(w) = wearer
+                        && behind(tag_pos, walks[w].direction_rad(t), p)
+                    {
+                        loss += r.body_attenuation_db;
+                    }
+                    let shared = r.shadowing_sigma_db * normal(&mut rng);
+                    let rss_dbm: [Option<f64>; 2] = std::array::from_fn(|_| {
+                        let v = (tx_dbm - loss + shared + r.antenna_sigma_db * normal(&mut rng)).round();
+                        (v >= r.sensitivity_dbm).then_some(v)
+                    });
+                    if rss_dbm.iter().any(Option::is_some) {
+                        rec.rfid.push(RfidReading {
+                            stamp_ns: stamp_ns(t),
+                            tag,
+                            rss_dbm,
+                        });
+                    }
+                }
+            }
+            t += r.beacon_period_s * (1.0 + 0.02 * normal(&mut beacon_rng)).clamp(0.9, 1.1);
+        }
+    }
+    for rec in &mut users {
+        rec.rfid.sort_by_key(|r| (r.stamp_ns, r.tag));
+    }
+    World { users }
+}
