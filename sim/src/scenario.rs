@@ -75,6 +75,10 @@ pub struct EarthFieldSection {
     pub horizontal_ut: f64,
     /// Positive up (negative in the northern hemisphere).
     pub vertical_ut: f64,
+    /// σ of the building's horizontal field disturbance (steel, wiring), per component.
+    pub anomaly_ut: f64,
+    /// Correlation length of that disturbance.
+    pub anomaly_length_m: f64,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -119,7 +123,12 @@ pub struct UserSection {
     pub step_hz: f64,
     /// This walker's true Weinberg constant: sets how hard each step bounces.
     pub gait_weinberg_k: f64,
+    /// Relative σ of each step's bounce around the Weinberg value (the model is not exact).
+    pub gait_bounce_sigma: f64,
     pub phone_tilt_rad: f64,
+    /// How far the phone points away from the walking direction (how it is held).
+    #[serde(default)]
+    pub phone_yaw_offset_rad: f64,
     pub hard_iron_ut: [f64; 3],
     /// Row-major; symmetric, as soft iron physically is.
     pub soft_iron: [[f64; 3]; 3],
@@ -396,6 +405,8 @@ impl Scenario {
             c.positive(&at("speed_mps"), u.speed_mps)?;
             c.positive(&at("step_hz"), u.step_hz)?;
             c.positive(&at("gait_weinberg_k"), u.gait_weinberg_k)?;
+            c.non_negative(&at("gait_bounce_sigma"), u.gait_bounce_sigma)?;
+            c.finite(&at("phone_yaw_offset_rad"), &[u.phone_yaw_offset_rad])?;
             c.non_negative(&at("start_s"), u.start_s)?;
             c.non_negative(&at("initial_turn_s"), u.initial_turn_s)?;
             if u.start_s + u.initial_turn_s >= self.run.duration_s {
@@ -488,6 +499,8 @@ user_tag_tx_dbm = 0.0
 [earth_field]
 horizontal_ut = 22.0
 vertical_ut = -40.0
+anomaly_ut = 2.0
+anomaly_length_m = 3.0
 [sensors]
 accel_hz = 50.0
 mag_hz = 50.0
@@ -509,6 +522,7 @@ loop_route = true
 speed_mps = 1.2
 step_hz = 1.8
 gait_weinberg_k = 0.45
+gait_bounce_sigma = 0.1
 phone_tilt_rad = 0.5
 hard_iron_ut = [5.0, -3.0, 1.0]
 soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
@@ -528,7 +542,7 @@ soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
     #[test]
     fn unknown_key_names_line_and_key() {
         let e = parse_err(&MINIMAL.replace("speed_mps = 1.2", "speed_mps = 1.2\nspeed = 3.0"));
-        assert_eq!(e.line, Some(52), "{e}");
+        assert_eq!(e.line, Some(55), "{e}");
         assert!(e.message.contains("unknown field `speed`"), "{e}");
     }
 
@@ -544,10 +558,10 @@ soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
         let e = parse_err(&MINIMAL.replace("speed_mps = 1.2", "speed_mps = -1.2"));
         assert_eq!(
             e.to_string(),
-            "x.toml:45: key `users[0].speed_mps`: expected a positive finite number, got -1.2"
+            "x.toml:47: key `users[0].speed_mps`: expected a positive finite number, got -1.2"
         );
         let e = parse_err(&MINIMAL.replace("[[2.0, 9.0], [18.0, 9.0]]", "[[2.0, 5.0], [18.0, 5.0]]"));
-        assert_eq!(e.line, Some(42), "{e}");
+        assert_eq!(e.line, Some(44), "{e}");
         assert!(e.message.contains("goes through wall 0"), "{e}");
     }
 }

@@ -35,6 +35,8 @@ pub struct Walk {
     /// Step k spans `step_t_s[k]..step_t_s[k + 1]` and covers `step_s_m[k]..step_s_m[k + 1]`.
     pub step_t_s: Vec<f64>,
     pub step_s_m: Vec<f64>,
+    /// Per-step factor on the bounce: how far this step strays from Weinberg's model.
+    bounce: Vec<f64>,
 }
 
 impl Walk {
@@ -52,7 +54,9 @@ impl Walk {
         let (mut t, mut s) = (walk_start_s, 0.0);
         let (mut step_t_s, mut step_s_m) = (vec![t], vec![s]);
         let nominal_m = u.speed_mps / u.step_hz;
+        let mut bounce = Vec::new();
         while t < end_s && (u.loop_route || s < total) {
+            bounce.push((1.0 + u.gait_bounce_sigma * normal(rng)).max(0.2));
             t += (1.0 + 0.04 * normal(rng)).clamp(0.8, 1.2) / u.step_hz;
             let len = nominal_m * (1.0 + 0.06 * normal(rng)).clamp(0.7, 1.3);
             s = if u.loop_route { s + len } else { (s + len).min(total) };
@@ -67,6 +71,7 @@ impl Walk {
             walk_start_s,
             step_t_s,
             step_s_m,
+            bounce,
         }
     }
 
@@ -155,12 +160,12 @@ fn phone_yaw(u: &UserSection, walk: &Walk, sway_rad: f64, times_s: &[f64], rng: 
             sway = rho * sway + (1.0 - rho * rho).sqrt() * sway_rad * normal(rng);
             if t < walk.walk_start_s {
                 let f = (t - u.start_s) / u.initial_turn_s.max(1e-9);
-                return yaw - TAU * (1.0 - f.clamp(0.0, 1.0)) + sway;
+                return yaw - TAU * (1.0 - f.clamp(0.0, 1.0)) + sway + u.phone_yaw_offset_rad;
             }
             let target = walk.direction_rad(t);
             let diff = (target - yaw + std::f64::consts::PI).rem_euclid(TAU) - std::f64::consts::PI;
             yaw += diff * (1.0 - (-dt / 0.4).exp());
-            yaw + sway
+            yaw + sway + u.phone_yaw_offset_rad
         })
         .collect()
 }
@@ -174,6 +179,36 @@ fn to_phone(tilt: f64, v: [f64; 3]) -> [f64; 3] {
 fn sample_times(start_s: f64, end_s: f64, hz: f64) -> Vec<f64> {
     let n = ((end_s - start_s) * hz).floor().max(0.0) as usize;
     (1..=n).map(|i| start_s + i as f64 / hz).collect()
+}
+
+/// A smooth random horizontal disturbance of the Earth field (map frame), from random Fourier
+/// features: stationary, with the scenario's σ and correlation length. The same building for
+/// every user of a run.
+#[derive(Debug, Clone)]
+pub struct MagneticAnomaly {
+    waves: Vec<([f64; 2], f64, [f64; 2])>,
+}
+
+impl MagneticAnomaly {
+    const WAVES: usize = 24;
+
+    pub fn new(sigma_ut: f64, length_m: f64, rng: &mut Stream) -> Self {
+        let amp = sigma_ut * (2.0 / Self::WAVES as f64).sqrt();
+        let waves = (0..Self::WAVES)
+            .map(|_| {
+                let k = [normal(rng) / length_m, normal(rng) / length_m];
+                (k, rng.random::<f64>() * TAU, [amp * normal(rng).signum(), amp * normal(rng).signum()])
+            })
+            .collect();
+        MagneticAnomaly { waves }
+    }
+
+    pub fn field_ut(&self, p: P2) -> [f64; 2] {
+        self.waves.iter().fold([0.0, 0.0], |acc, (k, phase, a)| {
+            let c = (k[0] * p[0] + k[1] * p[1] + phase).cos();
+            [acc[0] + a[0] * c, acc[1] + a[1] * c]
+        })
+    }
 }
 
 fn phone_signals(sc: &Scenario, i: usize, walk: &Walk, seed: u64, end_s: f64) -> (Vec<AccelSample>, Vec<MagSample>) {
@@ -192,7 +227,7 @@ fn phone_signals(sc: &Scenario, i: usize, walk: &Walk, seed: u64, end_s: f64) ->
                 Some(k) => {
                     let (t0, t1) = (walk.step_t_s[k], walk.step_t_s[k + 1]);
                     let len = walk.step_s_m[k + 1] - walk.step_s_m[k];
-                    let amp = 0.5 * (len / u.gait_weinberg_k).powi(4);
+                    let amp = 0.5 * (len / u.gait_weinberg_k).powi(4) * walk.bounce[k];
                     let ph = TAU * (t - t0) / (t1 - t0);
                     (amp * ph.sin(), 0.3 * amp * ph.cos())
                 }
@@ -214,11 +249,16 @@ fn phone_signals(sc: &Scenario, i: usize, walk: &Walk, seed: u64, end_s: f64) ->
         sc.floor.magnetic_north_rad,
     );
     let soft = nalgebra::Matrix3::from_fn(|r, c| u.soft_iron[r][c]);
+    let anomaly = MagneticAnomaly::new(sc.earth_field.anomaly_ut, sc.earth_field.anomaly_length_m, &mut stream(seed, "mag-anomaly", 0));
     let mag = mag_t
         .iter()
         .zip(&yaw)
         .map(|(&t, &psi)| {
-            let level = [-bh * (north - psi).sin(), bh * (north - psi).cos(), bv];
+            // The horizontal field in the map frame, then in the phone's level frame.
+            let d = anomaly.field_ut(walk.position_m(t));
+            let (bx, by) = (bh * north.cos() + d[0], bh * north.sin() + d[1]);
+            let (s, c) = psi.sin_cos();
+            let level = [bx * s - by * c, bx * c + by * s, bv];
             let m = soft * nalgebra::Vector3::from(to_phone(u.phone_tilt_rad, level));
             let mag_ut = std::array::from_fn(|k| m[k] + u.hard_iron_ut[k] + sn.mag_noise_ut * normal(&mut rng_noise));
             MagSample {
