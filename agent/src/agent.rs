@@ -442,6 +442,10 @@ impl Agent {
         };
         let heading = heading_rad(level, self.cfg.magnetic_north_map_rad);
         let length = weinberg_step_length_m(self.cfg.filter.weinberg_k, step.a_max_mps2, step.a_min_mps2);
+        if !(heading.is_finite() && length.is_finite()) {
+            out.rejected_samples += 1;
+            return;
+        }
         self.move_particles(length, heading, step.stamp_ns, out);
     }
 

@@ -49,7 +49,8 @@ pub fn cluster(
             }
             let p = positions[i];
             let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
-            if dx * dx + dy * dy > r2 || map.is_some_and(|m| !m.line_of_sight(c, p)) {
+            // The seed always joins its own cluster, even when it sits exactly on a wall.
+            if i != seed && (dx * dx + dy * dy > r2 || map.is_some_and(|m| !m.line_of_sight(c, p))) {
                 continue;
             }
             taken[i] = true;
@@ -120,6 +121,14 @@ mod tests {
         let c = cluster(&positions, &weights, 3.0, 8, Some(&map));
         assert_eq!(c.len(), 2);
         assert!((c[0].weight - 0.7).abs() < 1e-12 && (c[1].weight - 0.3).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_particle_on_a_wall_still_forms_a_cluster() {
+        let map = FloorMap::new(vec![[[0.0, 0.0], [10.0, 0.0]]], [0.0, 0.0, 10.0, 10.0], 2.0).expect("map");
+        let c = cluster(&[[5.0, 0.0], [5.0, 1.0]], &[0.6, 0.4], 3.0, 8, Some(&map));
+        assert!(c.iter().all(|c| c.particles >= 1 && c.mean_m[0].is_finite()), "{c:?}");
+        assert!((c[0].weight - 0.6).abs() < 1e-12);
     }
 
     #[test]

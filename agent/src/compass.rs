@@ -113,8 +113,9 @@ pub fn fit_ellipse(points_ut: &[[f64; 2]]) -> Result<EllipseCorrection, EllipseE
     let c_rot = a * sa * sa - b * ca * sa + c * ca * ca;
     let s1 = (-f_centre / a_rot).sqrt() * scale;
     let s2 = (-f_centre / c_rot).sqrt() * scale;
+    // f64::max ignores NaN, so check each semi-axis before the ratio.
     let ratio = s1.max(s2) / s1.min(s2);
-    if !(ratio.is_finite() && ratio < 4.0) {
+    if !(s1.is_finite() && s2.is_finite() && s1 > 0.0 && s2 > 0.0 && ratio < 4.0) {
         return Err(EllipseError::Degenerate(ratio));
     }
     Ok(EllipseCorrection {

@@ -3,15 +3,14 @@
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use coloc_agent::Variant;
-use coloc_sim::output::{self, Summary, Timing};
-use coloc_sim::runner::{calibrate, run_seed};
+use coloc_sim::experiment::{self, RunOptions, work_units};
+use coloc_sim::output;
+use coloc_sim::runner::calibrate;
 use coloc_sim::scenario::{Scenario, ScenarioError};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
-use std::sync::Arc;
-use std::time::Instant;
 
 #[derive(Parser, Debug)]
 #[command(name = "coloc-sim", version, about = "Cooperative indoor localization simulator")]
@@ -111,110 +110,50 @@ fn run(
     jobs: Option<usize>,
     variants: Option<Vec<Variant>>,
 ) -> Result<()> {
-    let started = Instant::now();
     let sc = Scenario::load(&path)?;
-    let runs = runs.unwrap_or(sc.run.runs).max(1);
-    let seed = seed.unwrap_or(sc.run.seed);
-    let variants = variants.unwrap_or_else(|| Variant::ALL.to_vec());
-    let out = out.unwrap_or_else(|| PathBuf::from("out").join(&sc.name));
-    let map = Arc::new(sc.floor_map().context("building the floor map")?);
-    let fit = calibrate(&sc, &map).context("calibrating the path-loss model on the calibration walk")?;
-    let model = fit.model;
+    let opts = RunOptions {
+        runs: runs.unwrap_or(sc.run.runs).max(1),
+        seed: seed.unwrap_or(sc.run.seed),
+        out: out.unwrap_or_else(|| PathBuf::from("out").join(&sc.name)),
+        jobs: jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
+        variants: variants.unwrap_or_else(|| Variant::ALL.to_vec()),
+    };
     println!(
-        "{}: {} users, {} anchors, {} s, {} runs from seed {}; calibrated P0 {:.1} dBm, n {:.2}, sigma {:.1} dB",
+        "{}: {} users, {} anchors, {} s, {} runs from seed {}",
         sc.name,
         sc.users.len(),
         sc.anchors.len(),
         sc.run.duration_s,
-        runs,
-        seed,
-        model.p0_dbm,
-        model.exponent,
-        model.sigma_db
+        opts.runs,
+        opts.seed
     );
-
-    let total = u64::from(runs) * (variants.len() * sc.users.len()) as u64;
-    let bar = ProgressBar::with_draw_target(
-        Some(total),
-        if std::io::stdout().is_terminal() {
-            ProgressDrawTarget::stderr()
-        } else {
-            ProgressDrawTarget::hidden()
-        },
-    );
+    let target = if std::io::stdout().is_terminal() {
+        ProgressDrawTarget::stderr()
+    } else {
+        ProgressDrawTarget::hidden()
+    };
+    let bar = ProgressBar::with_draw_target(Some(work_units(&sc, &opts)), target);
     bar.set_style(
         ProgressStyle::with_template("{bar:40} {pos}/{len} user-runs  {elapsed} (eta {eta})")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let jobs = jobs
-        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()))
-        .clamp(1, runs as usize);
-    let tick = || bar.inc(1);
-    let mut outcomes: Vec<_> = std::thread::scope(|s| {
-        let workers: Vec<_> = (0..jobs)
-            .map(|w| {
-                let (sc, map, variants, tick) = (&sc, &map, &variants, &tick);
-                s.spawn(move || {
-                    (0..runs)
-                        .filter(|r| *r as usize % jobs == w)
-                        .map(|r| run_seed(sc, map, model, variants, r, seed + u64::from(r), tick))
-                        .collect::<Vec<_>>()
-                })
-            })
-            .collect();
-        workers
-            .into_iter()
-            .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
-            .collect::<Result<Vec<_>, _>>()
-    })
-    .context("configuring the agents")?;
+    let report = experiment::run(&sc, &opts, &|| bar.inc(1))?;
     bar.finish_and_clear();
-    outcomes.sort_by_key(|o| o.run);
-
-    let entries: Vec<_> = output::results(&outcomes, &variants)
-        .into_iter()
-        .map(|(e, _)| e)
-        .collect();
-    print!("{}", output::table(&entries));
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
-    let rows = outcomes
-        .iter()
-        .flat_map(|o| o.variants.iter().flat_map(|v| v.rows.iter().copied()));
-    let csv = out.join("errors.csv");
-    std::fs::write(&csv, output::errors_csv(rows)).with_context(|| format!("writing {}", csv.display()))?;
-    output::write_plots(&out, &sc, &outcomes, &variants)?;
-    let wall_s = started.elapsed().as_secs_f64();
-    let simulated_s = f64::from(runs) * sc.run.duration_s;
-    let summary = Summary {
-        scenario: sc.name.clone(),
-        seed,
-        runs,
-        calibration: output::calibration_summary(&fit),
-        results: entries,
-        pdr: output::PdrSummary {
-            steps_true: outcomes.iter().map(|o| o.steps_true).sum(),
-            steps_detected: outcomes
-                .iter()
-                .filter_map(|o| o.variants.first())
-                .map(|v| v.steps_detected)
-                .sum(),
-        },
-        timing: Timing {
-            wall_s,
-            simulated_s,
-            realtime_factor: simulated_s / wall_s,
-        },
-    };
-    let json = out.join("summary.json");
-    std::fs::write(&json, serde_json::to_string_pretty(&summary)? + "\n")
-        .with_context(|| format!("writing {}", json.display()))?;
+    let s = &report.summary;
+    let c = &s.calibration;
+    println!(
+        "calibrated path loss: P0 {:.1} dBm, exponent {:.2}, sigma {:.1} dB ({} pairs)",
+        c.p0_dbm, c.exponent, c.sigma_db, c.pairs
+    );
+    print!("{}", output::table(&s.results));
+    let t = &s.timing;
     println!(
         "{} simulated s in {:.1} s wall ({:.0}x real time, {} threads); wrote {}",
-        simulated_s,
-        wall_s,
-        simulated_s / wall_s,
-        jobs,
-        out.display()
+        t.simulated_s,
+        t.wall_s,
+        t.realtime_factor,
+        t.threads,
+        opts.out.display()
     );
     Ok(())
 }

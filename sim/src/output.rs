@@ -1,6 +1,6 @@
 //! What a run leaves in `--out DIR`: `summary.json`, `errors.csv`, `cdf.svg`, `map.svg`.
 
-use crate::metrics::{ErrorStats, error_stats};
+use crate::metrics::error_stats;
 use crate::plots::{ErrorSeries, MapPlot, Track, write_error_cdf_svg, write_map_svg};
 use crate::runner::{ErrorRow, SeedOutcome};
 use crate::scenario::Scenario;
@@ -41,6 +41,8 @@ pub struct ResultEntry {
     pub p50_m_per_run: Vec<f64>,
     pub recoveries: usize,
     pub rejected_samples: usize,
+    /// Estimates that were NaN or infinite (left out of the statistics; should be 0).
+    pub non_finite_estimates: usize,
 }
 
 #[derive(Debug, Serialize)]
@@ -55,9 +57,10 @@ pub struct Timing {
     pub wall_s: f64,
     pub simulated_s: f64,
     pub realtime_factor: f64,
+    pub threads: usize,
 }
 
-pub fn results(outcomes: &[SeedOutcome], variants: &[Variant]) -> Vec<(ResultEntry, ErrorStats)> {
+pub fn results(outcomes: &[SeedOutcome], variants: &[Variant]) -> Vec<ResultEntry> {
     variants
         .iter()
         .map(|&v| {
@@ -71,7 +74,7 @@ pub fn results(outcomes: &[SeedOutcome], variants: &[Variant]) -> Vec<(ResultEnt
                 .iter()
                 .map(|o| error_stats(&o.rows.iter().map(|r| r.error_m).collect::<Vec<_>>()).p50_m)
                 .collect();
-            let entry = ResultEntry {
+            ResultEntry {
                 mode: "individual",
                 variant: v.name(),
                 p50_m: stats.p50_m,
@@ -81,8 +84,8 @@ pub fn results(outcomes: &[SeedOutcome], variants: &[Variant]) -> Vec<(ResultEnt
                 p50_m_per_run,
                 recoveries: per_run.iter().map(|o| o.recoveries).sum(),
                 rejected_samples: per_run.iter().map(|o| o.rejected_samples).sum(),
-            };
-            (entry, stats)
+                non_finite_estimates: all.len() - stats.samples,
+            }
         })
         .collect()
 }

@@ -197,7 +197,11 @@ impl MagneticAnomaly {
         let waves = (0..Self::WAVES)
             .map(|_| {
                 let k = [normal(rng) / length_m, normal(rng) / length_m];
-                (k, rng.random::<f64>() * TAU, [amp * normal(rng).signum(), amp * normal(rng).signum()])
+                (
+                    k,
+                    rng.random::<f64>() * TAU,
+                    [amp * normal(rng).signum(), amp * normal(rng).signum()],
+                )
             })
             .collect();
         MagneticAnomaly { waves }
@@ -249,7 +253,11 @@ fn phone_signals(sc: &Scenario, i: usize, walk: &Walk, seed: u64, end_s: f64) ->
         sc.floor.magnetic_north_rad,
     );
     let soft = nalgebra::Matrix3::from_fn(|r, c| u.soft_iron[r][c]);
-    let anomaly = MagneticAnomaly::new(sc.earth_field.anomaly_ut, sc.earth_field.anomaly_length_m, &mut stream(seed, "mag-anomaly", 0));
+    let anomaly = MagneticAnomaly::new(
+        sc.earth_field.anomaly_ut,
+        sc.earth_field.anomaly_length_m,
+        &mut stream(seed, "mag-anomaly", 0),
+    );
     let mag = mag_t
         .iter()
         .zip(&yaw)

@@ -1,0 +1,104 @@
+//! `coloc-sim run` as a library call: calibrate, run every seed (in parallel), write the outputs.
+
+use crate::output::{self, PdrSummary, ResultEntry, Summary, Timing};
+use crate::runner::{SeedOutcome, calibrate, run_seed};
+use crate::scenario::Scenario;
+use anyhow::{Context, Result};
+use coloc_agent::Variant;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::Instant;
+
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    pub runs: u32,
+    pub seed: u64,
+    pub out: PathBuf,
+    /// Worker threads over seeds; the results do not depend on it.
+    pub jobs: usize,
+    pub variants: Vec<Variant>,
+}
+
+#[derive(Debug)]
+pub struct RunReport {
+    pub summary: Summary,
+    pub outcomes: Vec<SeedOutcome>,
+}
+
+/// (variant, user) pairs that `run` completes, for a progress bar.
+pub fn work_units(sc: &Scenario, opts: &RunOptions) -> u64 {
+    u64::from(opts.runs) * (opts.variants.len() * sc.users.len()) as u64
+}
+
+pub fn run(sc: &Scenario, opts: &RunOptions, progress: &(dyn Fn() + Sync)) -> Result<RunReport> {
+    let started = Instant::now();
+    let map = Arc::new(sc.floor_map().context("building the floor map")?);
+    let fit = calibrate(sc, &map).context("calibrating the path-loss model on the calibration walk")?;
+    let jobs = opts.jobs.clamp(1, opts.runs.max(1) as usize);
+    let mut outcomes: Vec<SeedOutcome> = std::thread::scope(|s| {
+        let workers: Vec<_> = (0..jobs)
+            .map(|w| {
+                let map = &map;
+                s.spawn(move || {
+                    (0..opts.runs)
+                        .filter(|r| *r as usize % jobs == w)
+                        .map(|r| {
+                            run_seed(
+                                sc,
+                                map,
+                                fit.model,
+                                &opts.variants,
+                                r,
+                                opts.seed + u64::from(r),
+                                progress,
+                            )
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        workers
+            .into_iter()
+            .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            .collect::<Result<Vec<_>, _>>()
+    })
+    .context("configuring the agents")?;
+    outcomes.sort_by_key(|o| o.run);
+
+    let results: Vec<ResultEntry> = output::results(&outcomes, &opts.variants);
+    let out = &opts.out;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let rows = outcomes
+        .iter()
+        .flat_map(|o| o.variants.iter().flat_map(|v| v.rows.iter().copied()));
+    let csv = out.join("errors.csv");
+    std::fs::write(&csv, output::errors_csv(rows)).with_context(|| format!("writing {}", csv.display()))?;
+    output::write_plots(out, sc, &outcomes, &opts.variants)?;
+    let wall_s = started.elapsed().as_secs_f64();
+    let simulated_s = f64::from(opts.runs) * sc.run.duration_s;
+    let summary = Summary {
+        scenario: sc.name.clone(),
+        seed: opts.seed,
+        runs: opts.runs,
+        calibration: output::calibration_summary(&fit),
+        results,
+        pdr: PdrSummary {
+            steps_true: outcomes.iter().map(|o| o.steps_true).sum(),
+            steps_detected: outcomes
+                .iter()
+                .filter_map(|o| o.variants.first())
+                .map(|v| v.steps_detected)
+                .sum(),
+        },
+        timing: Timing {
+            wall_s,
+            simulated_s,
+            realtime_factor: simulated_s / wall_s,
+            threads: jobs,
+        },
+    };
+    let json = out.join("summary.json");
+    std::fs::write(&json, serde_json::to_string_pretty(&summary)? + "\n")
+        .with_context(|| format!("writing {}", json.display()))?;
+    Ok(RunReport { summary, outcomes })
+}
