@@ -272,11 +272,19 @@ impl Scenario {
             let mut bare = e.clone();
             bare.set_input(None);
             let rendered = bare.to_string();
-            let key = rendered
+            let mut key = rendered
                 .lines()
                 .rev()
                 .find_map(|l| l.strip_prefix("in `").and_then(|k| k.strip_suffix('`')))
                 .map(str::to_string);
+            // For an unknown key, name the key itself rather than the table holding it.
+            if let Some(unknown) = e
+                .message()
+                .strip_prefix("unknown field `")
+                .and_then(|m| m.split('`').next())
+            {
+                key = Some(key.map_or_else(|| unknown.to_string(), |k| format!("{k}.{unknown}")));
+            }
             ScenarioError {
                 file: file.to_string(),
                 line,
@@ -542,8 +550,9 @@ soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
     #[test]
     fn unknown_key_names_line_and_key() {
         let e = parse_err(&MINIMAL.replace("speed_mps = 1.2", "speed_mps = 1.2\nspeed = 3.0"));
-        assert_eq!(e.line, Some(55), "{e}");
+        assert_eq!(e.line, Some(45), "{e}");
         assert!(e.message.contains("unknown field `speed`"), "{e}");
+        assert_eq!(e.key.as_deref(), Some("users.speed"), "{e}");
     }
 
     #[test]
@@ -558,10 +567,10 @@ soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
         let e = parse_err(&MINIMAL.replace("speed_mps = 1.2", "speed_mps = -1.2"));
         assert_eq!(
             e.to_string(),
-            "x.toml:47: key `users[0].speed_mps`: expected a positive finite number, got -1.2"
+            "x.toml:44: key `users[0].speed_mps`: expected a positive finite number, got -1.2"
         );
         let e = parse_err(&MINIMAL.replace("[[2.0, 9.0], [18.0, 9.0]]", "[[2.0, 5.0], [18.0, 5.0]]"));
-        assert_eq!(e.line, Some(44), "{e}");
+        assert_eq!(e.line, Some(42), "{e}");
         assert!(e.message.contains("goes through wall 0"), "{e}");
     }
 }
