@@ -199,7 +199,7 @@ fn line_of_path(text: &str, path: &[Seg<'_>]) -> Option<usize> {
             (Seg::Key(k), Some(DeValue::Table(t))) => {
                 t.iter().find(|(key, _)| key.get_ref().as_ref() == *k).map(|(_, v)| v)
             }
-            (Seg::Index(i), Some(DeValue::Array(a))) => a.iter().nth(*i),
+            (Seg::Index(i), Some(DeValue::Array(a))) => a.get(*i),
             _ => None,
         };
         let Some(next) = next else { break };

@@ -1,0 +1,92 @@
+//! The `coloc-sim` binary as a user runs it.
+
+use std::process::Command;
+
+fn coloc_sim() -> Command {
+    let mut c = Command::new(env!("CARGO_BIN_EXE_coloc-sim"));
+    c.env_remove("RUST_BACKTRACE");
+    c
+}
+
+#[test]
+fn broken_scenario_is_one_line_and_exit_code_2() {
+    let out = coloc_sim()
+        .args(["run", "../tests/invalid_scenarios/route_through_wall.toml"])
+        .output()
+        .expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(err.lines().count(), 1, "one line, no backtrace: {err}");
+    assert!(
+        err.starts_with("error: ../tests/invalid_scenarios/route_through_wall.toml:"),
+        "{err}"
+    );
+    assert!(err.contains("key `users[0].route_m[1]`"), "{err}");
+}
+
+#[test]
+fn missing_file_is_a_clear_error() {
+    let out = coloc_sim()
+        .args(["run", "no/such/scenario.toml"])
+        .output()
+        .expect("runs");
+    assert_eq!(out.status.code(), Some(2));
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("no/such/scenario.toml") && err.contains("cannot read"),
+        "{err}"
+    );
+}
+
+#[test]
+fn run_writes_every_output_and_no_progress_bar_when_piped() {
+    let dir = std::env::temp_dir().join(format!("coloc-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let out = coloc_sim()
+        .args(["run", "../tests/scenarios/small.toml", "--runs", "1", "--out"])
+        .arg(&dir)
+        .output()
+        .expect("runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    for v in ["rss", "pdr-raw", "pdr", "pdr-map"] {
+        assert!(
+            stdout
+                .lines()
+                .any(|l| l.starts_with("individual") && l.split_whitespace().nth(1) == Some(v)),
+            "table row {v}: {stdout}"
+        );
+    }
+    assert!(
+        out.stderr.is_empty(),
+        "nothing on stderr when piped: {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("summary.json")).expect("summary")).expect("JSON");
+    assert_eq!(summary["scenario"], "small");
+    assert_eq!(summary["results"].as_array().map(Vec::len), Some(4));
+    assert!(summary["timing"]["realtime_factor"].as_f64().is_some_and(|f| f > 0.0));
+    let csv = std::fs::read_to_string(dir.join("errors.csv")).expect("csv");
+    assert!(csv.starts_with("run,user,variant,t_s,true_x_m,true_y_m,est_x_m,est_y_m,error_m\n"));
+    for f in ["cdf.svg", "map.svg"] {
+        let svg = std::fs::read_to_string(dir.join(f)).expect("svg");
+        assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"), "{f}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn calibrate_reports_the_fit_beside_the_truth() {
+    let out = coloc_sim()
+        .args(["calibrate", "../tests/scenarios/small.toml"])
+        .output()
+        .expect("runs");
+    assert!(out.status.success());
+    let s = String::from_utf8_lossy(&out.stdout);
+    assert!(s.contains("fitted  P0 =") && s.contains("world   P0 ="), "{s}");
+}
