@@ -602,3 +602,172 @@ impl Agent {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::pdr::GRAVITY_MPS2;
+
+    fn agent(variant: Variant, walls: Vec<[P2; 2]>, bounds: [f64; 4]) -> Agent {
+        let map = Arc::new(FloorMap::new(walls, bounds, 2.0).expect("map"));
+        let cfg = AgentConfig {
+            user: UserId(1),
+            variant,
+            filter: FilterConfig {
+                particles: 300,
+                ..FilterConfig::default()
+            },
+            path_loss: PathLossModel {
+                p0_dbm: -40.0,
+                exponent: 2.0,
+                sigma_db: 4.0,
+            },
+            anchors: vec![(TagId(1), [1.0, 1.0])],
+            map,
+            magnetic_north_map_rad: std::f64::consts::FRAC_PI_2,
+            seed: 5,
+        };
+        Agent::new(cfg).expect("valid config")
+    }
+
+    /// Half a second of a flat phone walking east (map +x, north is +y): one bounce, field ahead-left.
+    fn tick(k: u64, bounce: bool) -> AgentInput {
+        let t0 = k * 500_000_000;
+        let accel = (1..=25)
+            .map(|i| {
+                let ph = std::f64::consts::TAU * i as f64 / 25.0;
+                let a = if bounce { 3.0 * ph.sin() } else { 0.0 };
+                AccelSample {
+                    stamp_ns: t0 + i * 20_000_000,
+                    accel_mps2: [0.0, 0.0, GRAVITY_MPS2 + a],
+                }
+            })
+            .collect();
+        // Heading 0 with north at +90°: the field points to the walker's left.
+        let mag = (1..=25)
+            .map(|i| MagSample {
+                stamp_ns: t0 + i * 20_000_000,
+                mag_ut: [-22.0, 0.0, -40.0],
+            })
+            .collect();
+        AgentInput {
+            stamp_ns: t0 + 500_000_000,
+            accel,
+            mag,
+            rfid: Vec::new(),
+        }
+    }
+
+    #[test]
+    fn nan_samples_are_rejected_and_counted() {
+        let mut a = agent(Variant::PdrMap, vec![], [0.0, 0.0, 20.0, 20.0]);
+        let mut input = tick(1, true);
+        input.accel[3].accel_mps2[1] = f64::NAN;
+        input.mag[2].mag_ut[0] = f64::INFINITY;
+        input.rfid.push(RfidReading {
+            stamp_ns: input.stamp_ns,
+            tag: TagId(1),
+            rss_dbm: [Some(f64::NAN), Some(-60.0)],
+        });
+        let out = a.step(&input);
+        assert_eq!(out.rejected_samples, 3);
+        assert_eq!(out.rss_updates, 0);
+        assert!(out.estimate_m.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn steps_move_the_particles_east_by_weinberg_lengths() {
+        let mut a = agent(Variant::Pdr, vec![], [0.0, 0.0, 400.0, 20.0]);
+        a.step(&tick(0, false));
+        let mean = |a: &Agent| {
+            let p = &a.particles().expect("initialized").pos_m;
+            [
+                p.iter().map(|p| p[0]).sum::<f64>() / p.len() as f64,
+                p.iter().map(|p| p[1]).sum::<f64>() / p.len() as f64,
+            ]
+        };
+        let start = mean(&a);
+        let steps: u32 = (1..=20).map(|k| a.step(&tick(k, true)).steps).sum();
+        let end = mean(&a);
+        assert!((19..=20).contains(&steps), "{steps} steps");
+        // Each bounce swings about 6 m/s², so a step is about 0.45·6^¼ ≈ 0.70 m, heading east.
+        let expected = f64::from(steps) * 0.45 * 6f64.powf(0.25);
+        assert!(
+            (end[0] - start[0] - expected).abs() < 0.1 * expected,
+            "moved {:.2} m, expected {expected:.2} m",
+            end[0] - start[0]
+        );
+        assert!((end[1] - start[1]).abs() < 0.5, "{start:?} -> {end:?}");
+    }
+
+    #[test]
+    fn walking_into_a_closed_box_recovers_instead_of_failing() {
+        // A 3 m box: walking east kills every particle within a few steps.
+        let walls = vec![
+            [[0.0, 0.0], [3.0, 0.0]],
+            [[3.0, 0.0], [3.0, 3.0]],
+            [[3.0, 3.0], [0.0, 3.0]],
+            [[0.0, 3.0], [0.0, 0.0]],
+        ];
+        let mut a = agent(Variant::PdrMap, walls, [0.0, 0.0, 3.0, 3.0]);
+        let mut recoveries = Vec::new();
+        for k in 0..30 {
+            let o = a.step(&tick(k, k > 0));
+            assert!(
+                o.estimate_m.iter().all(|v| v.is_finite()),
+                "tick {k}: {:?}",
+                o.estimate_m
+            );
+            recoveries.extend(o.recoveries);
+        }
+        assert!(!recoveries.is_empty(), "walking through a wall must force a re-seed");
+        assert!(recoveries.iter().any(|r| r.kind == RecoveryKind::ReseedLocal));
+        assert!(
+            recoveries.iter().any(|r| r.kind == RecoveryKind::ReseedGlobal),
+            "repeated collapses escalate: {recoveries:?}"
+        );
+    }
+
+    #[test]
+    fn same_seed_same_output() {
+        let run = || {
+            let mut a = agent(
+                Variant::PdrMap,
+                vec![[[10.0, 0.0], [10.0, 8.0]]],
+                [0.0, 0.0, 20.0, 20.0],
+            );
+            (0..10).map(|k| a.step(&tick(k, true))).collect::<Vec<_>>()
+        };
+        assert_eq!(run(), run());
+    }
+
+    #[test]
+    fn bad_config_is_an_error() {
+        let map = Arc::new(FloorMap::new(vec![], [0.0, 0.0, 1.0, 1.0], 1.0).expect("map"));
+        let cfg = AgentConfig {
+            user: UserId(1),
+            variant: Variant::Rss,
+            filter: FilterConfig {
+                particles: 0,
+                ..FilterConfig::default()
+            },
+            path_loss: PathLossModel {
+                p0_dbm: -40.0,
+                exponent: 2.0,
+                sigma_db: 4.0,
+            },
+            anchors: vec![],
+            map,
+            magnetic_north_map_rad: 0.0,
+            seed: 1,
+        };
+        assert_eq!(
+            Agent::new(cfg).err(),
+            Some(ConfigError::Bad {
+                key: "particles",
+                expected: "at least 1",
+                value: 0.0
+            })
+        );
+    }
+}

@@ -372,3 +372,83 @@ pub fn simulate(sc: &Scenario, map: &FloorMap, seed: u64, end_s: f64) -> World {
     }
     World { users }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use coloc_agent::pdr::{StepDetector, StepDetectorConfig};
+
+    fn small() -> (Scenario, FloorMap) {
+        let sc = Scenario::load(std::path::Path::new("../tests/scenarios/small.toml")).expect("fixture");
+        let map = sc.floor_map().expect("map");
+        (sc, map)
+    }
+
+    #[test]
+    fn the_detector_counts_the_simulated_steps_within_two_percent() {
+        let (sc, map) = small();
+        let world = simulate(&sc, &map, 3, 120.0);
+        for u in &world.users {
+            let mut det = StepDetector::new(StepDetectorConfig::default());
+            let found = u
+                .accel
+                .iter()
+                .filter_map(|s| det.push(s.stamp_ns, s.accel_mps2))
+                .count() as f64;
+            let walked = u.walk.steps() as f64;
+            assert!(walked > 150.0, "{walked}");
+            assert!(
+                (found / walked - 1.0).abs() <= 0.02,
+                "{}: {found} detected, {walked} walked",
+                u.user
+            );
+        }
+    }
+
+    #[test]
+    fn true_walks_never_cross_a_wall() {
+        let (sc, map) = small();
+        let world = simulate(&sc, &map, 4, 60.0);
+        for u in &world.users {
+            let pts: Vec<P2> = (0..6000).map(|i| u.walk.position_m(i as f64 * 0.01)).collect();
+            assert!(
+                pts.windows(2).all(|w| w[0] == w[1] || !map.crosses_wall(w[0], w[1])),
+                "{}",
+                u.user
+            );
+        }
+    }
+
+    #[test]
+    fn readings_respect_the_floor_and_never_include_the_own_tag() {
+        let (sc, map) = small();
+        let world = simulate(&sc, &map, 5, 60.0);
+        for u in &world.users {
+            assert!(!u.rfid.is_empty());
+            assert!(u.rfid.iter().all(|r| r.tag != u.tag));
+            assert!(
+                u.rfid
+                    .iter()
+                    .flat_map(|r| r.rss_dbm.iter().flatten())
+                    .all(|v| *v >= sc.radio.sensitivity_dbm)
+            );
+            assert!(u.rfid.iter().any(|r| r.tag.0 > 100), "peers' tags are heard too");
+            assert!(u.rfid.windows(2).all(|w| w[0].stamp_ns <= w[1].stamp_ns));
+        }
+    }
+
+    #[test]
+    fn same_seed_same_world_and_streams_are_independent() {
+        let (mut sc, map) = small();
+        let a = simulate(&sc, &map, 6, 30.0);
+        let b = simulate(&sc, &map, 6, 30.0);
+        assert_eq!(a.users[0].accel, b.users[0].accel);
+        assert_eq!(a.users[0].rfid, b.users[0].rfid);
+        // More magnetometer noise changes the magnetometer, not the accelerometer or the radio.
+        sc.sensors.mag_noise_ut *= 2.0;
+        let c = simulate(&sc, &map, 6, 30.0);
+        assert_eq!(a.users[0].accel, c.users[0].accel);
+        assert_eq!(a.users[0].rfid, c.users[0].rfid);
+        assert_ne!(a.users[0].mag, c.users[0].mag);
+    }
+}
