@@ -502,12 +502,17 @@ impl Agent {
         let inlier = (1.0 - eps) / (model.sigma_db * (std::f64::consts::TAU).sqrt());
         let outlier = eps / RSS_OUTLIER_SPAN_DB;
         let inv_sigma = 1.0 / model.sigma_db;
-        let Some(set) = self.particles.as_mut() else {
-            return;
-        };
+        // Far in the tail the Gaussian term is below 1e-13 of the outlier floor: skip exp and ln.
+        let ln_outlier = outlier.ln();
+        let Some(set) = self.particles.as_mut() else { return };
         for (p, w) in set.pos_m.iter().zip(set.log_w.iter_mut()) {
             let z = (rss - model.expected_rss_dbm(dist_m(*p, anchor))) * inv_sigma;
-            *w += (inlier * (-0.5 * z * z).exp() + outlier).ln();
+            let z2 = z * z;
+            *w += if z2 > 60.0 {
+                ln_outlier
+            } else {
+                (inlier * (-0.5 * z2).exp() + outlier).ln()
+            };
         }
         out.rss_updates += 1;
         self.ensure_alive(r.stamp_ns, out);

@@ -29,25 +29,26 @@ pub fn cluster(
     max_clusters: usize,
     map: Option<&FloorMap>,
 ) -> Vec<Cluster> {
-    let mut order: Vec<usize> = (0..positions.len()).filter(|&i| weights[i] > 0.0).collect();
-    // Ties broken by index so the result does not depend on the sort's stability.
-    order.sort_by(|&a, &b| weights[b].total_cmp(&weights[a]).then(a.cmp(&b)));
-    let mut taken = vec![false; positions.len()];
+    // Dead particles never join a cluster.
+    let mut taken: Vec<bool> = weights.iter().map(|w| !(*w > 0.0)).collect();
     let r2 = radius_m * radius_m;
     let mut clusters = Vec::new();
-    let mut next = 0;
     while clusters.len() < max_clusters {
-        while next < order.len() && taken[order[next]] {
-            next += 1;
+        // A scan per cluster (at most `max_clusters` of them) is cheaper than sorting every
+        // particle; ties go to the lowest index, so the result is deterministic.
+        let mut seed = None;
+        for (i, &w) in weights.iter().enumerate() {
+            if !taken[i] && seed.is_none_or(|s: usize| w > weights[s]) {
+                seed = Some(i);
+            }
         }
-        let Some(&seed) = order.get(next) else { break };
+        let Some(seed) = seed else { break };
         let c = positions[seed];
         let (mut w, mut sx, mut sy, mut sxx, mut sxy, mut syy, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0u32);
-        for &i in &order[next..] {
+        for (i, &p) in positions.iter().enumerate() {
             if taken[i] {
                 continue;
             }
-            let p = positions[i];
             let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
             // The seed always joins its own cluster, even when it sits exactly on a wall.
             if i != seed && (dx * dx + dy * dy > r2 || map.is_some_and(|m| !m.line_of_sight(c, p))) {

@@ -137,7 +137,8 @@ pub fn errors_csv(rows: impl Iterator<Item = ErrorRow>) -> String {
     s
 }
 
-/// The error CDF of every variant, and the first run's tracks in the best variant on the map.
+/// The error CDF of every variant, and on the map the first run's tracks in the last variant run
+/// (`pdr-map` unless `--variants` says otherwise).
 pub fn write_plots(
     dir: &Path,
     sc: &Scenario,
