@@ -30,7 +30,7 @@ pub fn cluster(
     map: Option<&FloorMap>,
 ) -> Vec<Cluster> {
     // Dead particles never join a cluster.
-    let mut taken: Vec<bool> = weights.iter().map(|w| !(*w > 0.0)).collect();
+    let mut taken: Vec<bool> = weights.iter().map(|w| w.is_nan() || *w <= 0.0).collect();
     let r2 = radius_m * radius_m;
     let mut clusters = Vec::new();
     while clusters.len() < max_clusters {
