@@ -1,5 +1,6 @@
 //! coloc-sim: scenarios, the simulated world and phone sensors, runners, metrics and plots.
 
+pub mod crlb;
 pub mod experiment;
 pub mod metrics;
 pub mod output;

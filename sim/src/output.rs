@@ -37,7 +37,12 @@ pub struct ResultEntry {
     pub p90_m: f64,
     pub rmse_m: f64,
     pub samples: usize,
-    /// Median of each seed's own median: the spread across seeds.
+    /// Posterior Cramér–Rao bound (root of the trace) averaged over the scored ticks; it ignores
+    /// walls, so `pdr-map` can beat it.
+    pub crlb_m: f64,
+    /// `rmse_m / crlb_m`.
+    pub crlb_ratio: f64,
+    /// Each seed's own median: the spread across seeds.
     pub p50_m_per_run: Vec<f64>,
     pub recoveries: usize,
     pub rejected_samples: usize,
@@ -70,6 +75,8 @@ pub fn results(outcomes: &[SeedOutcome], variants: &[Variant]) -> Vec<ResultEntr
                 .collect();
             let all: Vec<f64> = per_run.iter().flat_map(|o| o.rows.iter().map(|r| r.error_m)).collect();
             let stats = error_stats(&all);
+            let ticks: usize = per_run.iter().map(|o| o.crlb_ticks).sum();
+            let crlb_m = per_run.iter().map(|o| o.crlb_sum_m).sum::<f64>() / ticks as f64;
             let p50_m_per_run = per_run
                 .iter()
                 .map(|o| error_stats(&o.rows.iter().map(|r| r.error_m).collect::<Vec<_>>()).p50_m)
@@ -81,6 +88,8 @@ pub fn results(outcomes: &[SeedOutcome], variants: &[Variant]) -> Vec<ResultEntr
                 p90_m: stats.p90_m,
                 rmse_m: stats.rmse_m,
                 samples: stats.samples,
+                crlb_m,
+                crlb_ratio: stats.rmse_m / crlb_m,
                 p50_m_per_run,
                 recoveries: per_run.iter().map(|o| o.recoveries).sum(),
                 rejected_samples: per_run.iter().map(|o| o.rejected_samples).sum(),
@@ -104,14 +113,14 @@ pub fn table(entries: &[ResultEntry]) -> String {
     let mut s = String::new();
     let _ = writeln!(
         s,
-        "{:<12} {:<9} {:>8} {:>8} {:>8} {:>9}",
-        "mode", "variant", "p50 [m]", "p90 [m]", "rmse [m]", "samples"
+        "{:<12} {:<9} {:>8} {:>8} {:>8} {:>8} {:>9}",
+        "mode", "variant", "p50 [m]", "p90 [m]", "rmse [m]", "crlb [m]", "samples"
     );
     for e in entries {
         let _ = writeln!(
             s,
-            "{:<12} {:<9} {:>8.2} {:>8.2} {:>8.2} {:>9}",
-            e.mode, e.variant, e.p50_m, e.p90_m, e.rmse_m, e.samples
+            "{:<12} {:<9} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>9}",
+            e.mode, e.variant, e.p50_m, e.p90_m, e.rmse_m, e.crlb_m, e.samples
         );
     }
     s

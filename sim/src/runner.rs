@@ -1,5 +1,6 @@
 //! The in-process runner: the world and every user's agent in one process, lockstep by tick.
 
+use crate::crlb::{PosteriorCrb, reading_information, rss_information_scale, step_noise};
 use crate::scenario::Scenario;
 use crate::world::{World, simulate, stamp_ns};
 use coloc_agent::agent::{AgentInput, ConfigError};
@@ -7,6 +8,7 @@ use coloc_agent::floor_map::FloorMap;
 use coloc_agent::geometry::{P2, dist_m};
 use coloc_agent::path_loss::{FitError, PathLossFit, fit_path_loss};
 use coloc_agent::{Agent, AgentConfig, PathLossModel, TagId, UserId, Variant};
+use nalgebra::Matrix2;
 use std::sync::Arc;
 
 /// Fits the anchor→user path-loss model on the scenario's calibration walk: the users walk their
@@ -49,6 +51,9 @@ pub struct VariantOutcome {
     pub recoveries: usize,
     pub steps_detected: usize,
     pub rejected_samples: usize,
+    /// Sum and count of the posterior CRB over the scored ticks.
+    pub crlb_sum_m: f64,
+    pub crlb_ticks: usize,
 }
 
 #[derive(Debug, Clone)]
@@ -79,6 +84,8 @@ pub fn run_seed(
             recoveries: 0,
             steps_detected: 0,
             rejected_samples: 0,
+            crlb_sum_m: 0.0,
+            crlb_ticks: 0,
         };
         for (i, u) in sc.users.iter().enumerate() {
             let cfg = AgentConfig {
@@ -115,6 +122,11 @@ fn run_user(world: &World, i: usize, mut agent: Agent, sc: &Scenario, run: u32, 
     let rfid_ns: Vec<u64> = rec.rfid.iter().map(|s| s.stamp_ns).collect();
     let start_s = rec.walk.start_s;
     let mut prev_ns = stamp_ns(start_s);
+    let f = &sc.filter;
+    let anchors = anchors(sc);
+    let b = rss_information_scale(agent.config().path_loss.exponent, agent.config().path_loss.sigma_db);
+    let mut crb = PosteriorCrb::uniform_prior(sc.floor.bounds_m);
+    let walk = &rec.walk;
     let mut k = 1u64;
     loop {
         let t_s = start_s + k as f64 * tick_s;
@@ -130,6 +142,33 @@ fn run_user(world: &World, i: usize, mut agent: Agent, sc: &Scenario, run: u32, 
             rfid: rec.rfid[range(&rfid_ns)].to_vec(),
         };
         let o = agent.step(&input);
+        // The bound along the true trajectory, with the filter's own motion noise.
+        let q = if out.variant.uses_pdr() {
+            let (t0, t1) = (prev_ns as f64 * 1e-9, t_s);
+            let first = walk.step_t_s.partition_point(|&t| t <= t0).max(1);
+            let last = walk.step_t_s.partition_point(|&t| t <= t1);
+            (first..last).fold(Matrix2::zeros(), |q, k| {
+                let len = walk.step_s_m[k] - walk.step_s_m[k - 1];
+                let dir = walk.direction_rad(0.5 * (walk.step_t_s[k - 1] + walk.step_t_s[k]));
+                q + step_noise(
+                    len,
+                    dir,
+                    f.step_length_sigma_m,
+                    f.heading_sigma_rad,
+                    f.step_jitter_sigma_m,
+                )
+            })
+        } else {
+            Matrix2::identity() * f.random_walk_sigma_m_per_sqrt_s.powi(2) * tick_s
+        };
+        crb.predict(&q);
+        for r in &input.rfid {
+            if let (Some(_), Some((_, a))) = (r.mean_rss_dbm(), anchors.iter().find(|(t, _)| *t == r.tag)) {
+                crb.update(&reading_information(b, walk.position_m(r.stamp_ns as f64 * 1e-9), *a));
+            }
+        }
+        out.crlb_sum_m += crb.bound_m();
+        out.crlb_ticks += 1;
         out.recoveries += o.recoveries.len();
         out.steps_detected += o.steps as usize;
         out.rejected_samples += o.rejected_samples as usize;
