@@ -28,6 +28,13 @@ fn individual_medians_follow_the_paper() {
             .expect("every variant reported");
         assert_eq!(e.non_finite_estimates, 0, "{}: NaN estimates", e.variant);
         assert_eq!(e.samples, 10 * 4 * 705, "{}: one estimate per user and tick", e.variant);
+        assert!(
+            e.crlb_m.is_finite() && e.crlb_m > 0.0 && e.crlb_m < e.rmse_m,
+            "{}: bound {} vs rmse {}",
+            e.variant,
+            e.crlb_m,
+            e.rmse_m
+        );
         e.p50_m
     };
     let [rss, raw, pdr, map] = Variant::ALL.map(p50);
