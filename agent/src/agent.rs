@@ -1,18 +1,20 @@
 //! The per-user agent: PDR or random-walk prediction, anchor RSS updates, map matching, resampling,
-//! recovery and the clustered estimate, behind one pure `step` function.
+//! recovery, the clustered estimate and, when cooperating, peer RSS fused against the peers'
+//! belief summaries, behind one pure `step` function.
 
-use crate::clustering::{Cluster, cluster};
-use crate::compass::{EllipseCorrection, covers_circle, fit_ellipse, heading_rad, level_components};
+use crate::belief::BeliefSummary;
+use crate::clustering::Cluster;
 use crate::floor_map::FloorMap;
 use crate::geometry::{P2, dist_m};
 use crate::ids::{TagId, UserId};
+use crate::joint::JointFilter;
+use crate::likelihood::{PeerSpread, RssLikelihood};
+use crate::motion::{AccelOutcome, MotionFrontEnd};
 use crate::particles::ParticleSet;
 use crate::path_loss::PathLossModel;
-use crate::pdr::{StepDetector, StepDetectorConfig, weinberg_step_length_m};
-use crate::rng::{Stream, stream};
-use rand_distr::{Distribution, StandardNormal};
+use crate::pdr::StepDetectorConfig;
+use crate::rng::stream;
 use serde::{Deserialize, Serialize};
-use std::collections::VecDeque;
 use std::sync::Arc;
 use thiserror::Error;
 
@@ -90,6 +92,16 @@ pub struct FilterConfig {
     /// Level-field samples (taken at 4 Hz) needed before the first ellipse fit.
     pub compass_min_samples: usize,
     pub step_detector: StepDetectorConfig,
+    /// K: the clusters a belief summary carries (its size budget).
+    pub summary_max_clusters: usize,
+    /// The double-counting rule: a peer reading's log-likelihood is multiplied by this weight ω
+    /// (1 = counted in full). A peer's belief already holds what it learnt from us, so counting
+    /// its information in full would count ours twice.
+    pub peer_information_weight: f64,
+    /// How fast a peer's position uncertainty grows with its summary's age.
+    pub peer_drift_sigma_m_per_sqrt_s: f64,
+    /// Summaries older than this are ignored (the peer is considered gone).
+    pub peer_max_age_s: f64,
 }
 
 impl Default for FilterConfig {
@@ -109,6 +121,10 @@ impl Default for FilterConfig {
             compass_refit_interval_s: 10.0,
             compass_min_samples: 24,
             step_detector: StepDetectorConfig::default(),
+            summary_max_clusters: 8,
+            peer_information_weight: 0.5,
+            peer_drift_sigma_m_per_sqrt_s: 1.0,
+            peer_max_age_s: 5.0,
         }
     }
 }
@@ -125,6 +141,17 @@ pub struct AgentConfig {
     /// Where magnetic north points in the map frame (radians, counter-clockwise from +x).
     pub magnetic_north_map_rad: f64,
     pub seed: u64,
+    /// `None`: the individual filter, peers' tags are ignored (and counted as unused).
+    pub cooperation: Option<Cooperation>,
+}
+
+/// What an agent needs to fuse readings of its peers' tags.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Cooperation {
+    /// The calibrated user→user model: two bodies in the way, so not the anchor model.
+    pub path_loss: PathLossModel,
+    /// Which peer wears which tag.
+    pub peer_tags: Vec<(TagId, UserId)>,
 }
 
 #[derive(Debug, Error, PartialEq)]
@@ -137,14 +164,41 @@ pub enum ConfigError {
     },
 }
 
+/// The largest summary budget a user may configure (the wire format's size limit is far above).
+pub const MAX_SUMMARY_CLUSTERS: usize = 32;
+
 /// Checks the tuning a user can set; the key names the field as written in a scenario file.
 pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
     let positive = |v: f64| v.is_finite() && v > 0.0;
     let non_negative = |v: f64| v.is_finite() && v >= 0.0;
     let d = &f.step_detector;
-    let checks: [(&'static str, f64, bool, &'static str); 15] = [
+    let checks: [(&'static str, f64, bool, &'static str); 19] = [
         ("particles", f.particles as f64, f.particles > 0, "at least 1"),
         ("max_clusters", f.max_clusters as f64, f.max_clusters > 0, "at least 1"),
+        (
+            "summary_max_clusters",
+            f.summary_max_clusters as f64,
+            (1..=MAX_SUMMARY_CLUSTERS).contains(&f.summary_max_clusters),
+            "between 1 and 32",
+        ),
+        (
+            "peer_information_weight",
+            f.peer_information_weight,
+            f.peer_information_weight > 0.0 && f.peer_information_weight <= 1.0,
+            "in (0, 1]",
+        ),
+        (
+            "peer_drift_sigma_m_per_sqrt_s",
+            f.peer_drift_sigma_m_per_sqrt_s,
+            non_negative(f.peer_drift_sigma_m_per_sqrt_s),
+            "≥ 0",
+        ),
+        (
+            "peer_max_age_s",
+            f.peer_max_age_s,
+            positive(f.peer_max_age_s),
+            "positive",
+        ),
         ("weinberg_k", f.weinberg_k, positive(f.weinberg_k), "positive"),
         (
             "step_length_sigma_m",
@@ -263,6 +317,9 @@ pub struct AgentInput {
     pub accel: Vec<AccelSample>,
     pub mag: Vec<MagSample>,
     pub rfid: Vec<RfidReading>,
+    /// The latest summary received from each peer (any age: the agent ignores stale ones).
+    #[serde(default)]
+    pub peers: Vec<BeliefSummary>,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -286,10 +343,20 @@ pub struct AgentOutput {
     pub stamp_ns: u64,
     /// The heaviest cluster's mean.
     pub estimate_m: P2,
+    /// The radius around the estimate that holds 90 % of the belief.
+    pub credible90_m: f64,
     /// The belief, heaviest first (at most `max_clusters`).
     pub clusters: Vec<Cluster>,
+    /// What to publish to the peers: the belief after this tick, at most `summary_max_clusters`.
+    pub summary: BeliefSummary,
     pub steps: u32,
+    /// Anchor readings fused.
     pub rss_updates: u32,
+    /// Peer readings fused against a summary.
+    pub peer_updates: u32,
+    /// Readings of tags that are not anchors and could not be fused (no cooperation, an unknown
+    /// tag, or no recent summary of its wearer).
+    pub unused_readings: u32,
     pub recoveries: Vec<Recovery>,
     /// Samples ignored because they held NaN or infinite values.
     pub rejected_samples: u32,
@@ -297,30 +364,15 @@ pub struct AgentOutput {
     pub resampled: bool,
 }
 
-/// Within this time of a local re-seed, a second collapse means the local re-seed was wrong.
-const GLOBAL_RESEED_WINDOW_NS: u64 = 10_000_000_000;
-/// Level-field samples for the ellipse fit are taken at this period.
-const COMPASS_SAMPLE_PERIOD_NS: u64 = 250_000_000;
-const COMPASS_MAX_SAMPLES: usize = 2400;
-/// The RSS span over which an outlier reading is uniformly distributed.
-const RSS_OUTLIER_SPAN_DB: f64 = 60.0;
-
 #[derive(Debug)]
 pub struct Agent {
     cfg: AgentConfig,
-    rng: Stream,
-    particles: Option<ParticleSet>,
-    steps: StepDetector,
-    gravity_mps2: Option<[f64; 3]>,
-    last_accel_ns: Option<u64>,
-    level_mag_ut: Option<[f64; 2]>,
-    compass_samples: VecDeque<[f64; 2]>,
-    last_compass_sample_ns: Option<u64>,
-    last_compass_fit_ns: Option<u64>,
-    correction: Option<EllipseCorrection>,
+    motion: MotionFrontEnd,
+    filter: JointFilter,
+    anchor_rss: RssLikelihood,
+    peer_rss: Option<RssLikelihood>,
     last_tick_ns: Option<u64>,
-    last_estimate_m: Option<P2>,
-    last_local_reseed_ns: Option<u64>,
+    seq: u64,
 }
 
 enum Event<'a> {
@@ -332,30 +384,40 @@ enum Event<'a> {
 impl Agent {
     pub fn new(cfg: AgentConfig) -> Result<Self, ConfigError> {
         validate_filter(&cfg.filter)?;
-        let sigma = cfg.path_loss.sigma_db;
-        if !(sigma.is_finite() && sigma > 0.0) {
-            return Err(ConfigError::Bad {
-                key: "path_loss.sigma_db",
-                expected: "positive",
-                value: sigma,
-            });
+        let models = std::iter::once(("path_loss.sigma_db", cfg.path_loss)).chain(
+            cfg.cooperation
+                .as_ref()
+                .map(|c| ("peer_path_loss.sigma_db", c.path_loss)),
+        );
+        for (key, model) in models {
+            if !(model.sigma_db.is_finite() && model.sigma_db > 0.0) {
+                return Err(ConfigError::Bad {
+                    key,
+                    expected: "positive",
+                    value: model.sigma_db,
+                });
+            }
         }
+        let f = &cfg.filter;
         let rng = stream(cfg.seed, "filter", u64::from(cfg.user.0) << 8 | cfg.variant as u64);
         Ok(Agent {
-            steps: StepDetector::new(cfg.filter.step_detector),
+            motion: MotionFrontEnd::new(
+                cfg.variant,
+                f.weinberg_k,
+                f.step_detector,
+                f.compass_refit_interval_s,
+                f.compass_min_samples,
+                cfg.magnetic_north_map_rad,
+            ),
+            filter: JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), rng),
+            anchor_rss: RssLikelihood::new(cfg.path_loss, f.rss_outlier_prob),
+            peer_rss: cfg
+                .cooperation
+                .as_ref()
+                .map(|c| RssLikelihood::new(c.path_loss, f.rss_outlier_prob)),
             cfg,
-            rng,
-            particles: None,
-            gravity_mps2: None,
-            last_accel_ns: None,
-            level_mag_ut: None,
-            compass_samples: VecDeque::new(),
-            last_compass_sample_ns: None,
-            last_compass_fit_ns: None,
-            correction: None,
             last_tick_ns: None,
-            last_estimate_m: None,
-            last_local_reseed_ns: None,
+            seq: 0,
         })
     }
 
@@ -365,27 +427,26 @@ impl Agent {
 
     /// The particles as they stand (for plots and the bound); `None` before the first step.
     pub fn particles(&self) -> Option<&ParticleSet> {
-        self.particles.as_ref()
+        self.filter.particles()
     }
 
     pub fn step(&mut self, input: &AgentInput) -> AgentOutput {
         let mut out = AgentOutput {
             stamp_ns: input.stamp_ns,
             estimate_m: [0.0, 0.0],
+            credible90_m: f64::INFINITY,
             clusters: Vec::new(),
+            summary: BeliefSummary::from_clusters(self.cfg.user, self.seq, input.stamp_ns, &[], 0),
             steps: 0,
             rss_updates: 0,
+            peer_updates: 0,
+            unused_readings: 0,
             recoveries: Vec::new(),
             rejected_samples: 0,
             compass_calibrated: false,
             resampled: false,
         };
-        if self.particles.is_none() {
-            // Uniform over the walkable area: with sparse anchors the first RSS fix is a ring or
-            // worse, and a wrong confident start would take longer to undo than a flat one.
-            let bounds = self.cfg.map.bounds_m();
-            self.particles = Some(ParticleSet::uniform(self.cfg.filter.particles, bounds, &mut self.rng));
-        }
+        self.filter.init();
         let mut events: Vec<(u64, u8, Event<'_>)> =
             Vec::with_capacity(input.accel.len() + input.mag.len() + input.rfid.len());
         events.extend(input.accel.iter().map(|s| (s.stamp_ns, 0, Event::Accel(s))));
@@ -394,217 +455,93 @@ impl Agent {
         events.sort_by_key(|e| (e.0, e.1));
         for (_, _, ev) in events {
             match ev {
-                Event::Accel(s) => self.on_accel(s, &mut out),
-                Event::Mag(s) => self.on_mag(s, &mut out),
-                Event::Rfid(r) => self.on_rfid(r, &mut out),
+                Event::Accel(s) => match self.motion.on_accel(s) {
+                    AccelOutcome::Nothing => {}
+                    AccelOutcome::Rejected => out.rejected_samples += 1,
+                    AccelOutcome::StepOnly => out.steps += 1,
+                    AccelOutcome::Step(step) => {
+                        out.steps += 1;
+                        self.filter.step_user(0, &step, &mut out.recoveries);
+                    }
+                },
+                Event::Mag(s) => {
+                    if !self.motion.on_mag(s) {
+                        out.rejected_samples += 1;
+                    }
+                }
+                Event::Rfid(r) => self.on_rfid(r, &input.peers, &mut out),
             }
         }
-        if !self.cfg.variant.uses_pdr() {
-            self.diffuse(input.stamp_ns);
+        if !self.cfg.variant.uses_pdr()
+            && let Some(last) = self.last_tick_ns
+        {
+            self.filter.diffuse(input.stamp_ns.saturating_sub(last) as f64 * 1e-9);
         }
         self.last_tick_ns = Some(input.stamp_ns);
-        self.ensure_alive(input.stamp_ns, &mut out);
-        self.estimate(&mut out);
-        out.compass_calibrated = self.correction.is_some();
+        let (beliefs, resampled) = self.filter.estimate();
+        if let Some(b) = beliefs.into_iter().next() {
+            if let Some(best) = b.clusters.first() {
+                out.estimate_m = best.mean_m;
+            }
+            out.credible90_m = b.credible90_m;
+            out.summary = BeliefSummary::from_clusters(
+                self.cfg.user,
+                self.seq,
+                input.stamp_ns,
+                &b.clusters,
+                self.cfg.filter.summary_max_clusters,
+            );
+            out.clusters = b.clusters;
+        }
+        self.seq += 1;
+        out.resampled = resampled;
+        out.compass_calibrated = self.motion.compass_calibrated();
         out
     }
 
-    fn on_accel(&mut self, s: &AccelSample, out: &mut AgentOutput) {
-        if !s.accel_mps2.iter().all(|v| v.is_finite()) {
-            out.rejected_samples += 1;
-            return;
-        }
-        // Gravity by a one-second exponential average: the gait's accelerations average out.
-        let dt_s = self
-            .last_accel_ns
-            .map_or(0.02, |t| s.stamp_ns.saturating_sub(t) as f64 * 1e-9)
-            .min(1.0);
-        self.last_accel_ns = Some(s.stamp_ns);
-        let alpha = (dt_s / 1.0).clamp(0.0, 1.0);
-        let g = match self.gravity_mps2 {
-            None => s.accel_mps2,
-            Some(g) => std::array::from_fn(|i| g[i] + alpha * (s.accel_mps2[i] - g[i])),
-        };
-        self.gravity_mps2 = Some(g);
-        let Some(step) = self.steps.push(s.stamp_ns, s.accel_mps2) else {
-            return;
-        };
-        out.steps += 1;
-        if !self.cfg.variant.uses_pdr() {
-            return;
-        }
-        let Some(level) = self.level_mag_ut else {
-            return;
-        };
-        let level = match (self.cfg.variant.corrects_compass(), &self.correction) {
-            (true, Some(c)) => c.apply(level),
-            _ => level,
-        };
-        let heading = heading_rad(level, self.cfg.magnetic_north_map_rad);
-        let length = weinberg_step_length_m(self.cfg.filter.weinberg_k, step.a_max_mps2, step.a_min_mps2);
-        if !(heading.is_finite() && length.is_finite()) {
-            out.rejected_samples += 1;
-            return;
-        }
-        self.move_particles(length, heading, step.stamp_ns, out);
-    }
-
-    fn on_mag(&mut self, s: &MagSample, out: &mut AgentOutput) {
-        if !s.mag_ut.iter().all(|v| v.is_finite()) {
-            out.rejected_samples += 1;
-            return;
-        }
-        let Some(g) = self.gravity_mps2 else { return };
-        let Some(level) = level_components(g, s.mag_ut) else {
-            return;
-        };
-        // A light average (about 0.2 s at 50 Hz) against sensor noise.
-        self.level_mag_ut = Some(match self.level_mag_ut {
-            None => level,
-            Some(p) => [p[0] + 0.1 * (level[0] - p[0]), p[1] + 0.1 * (level[1] - p[1])],
-        });
-        if self
-            .last_compass_sample_ns
-            .is_none_or(|t| s.stamp_ns >= t + COMPASS_SAMPLE_PERIOD_NS)
-        {
-            self.last_compass_sample_ns = Some(s.stamp_ns);
-            if self.compass_samples.len() == COMPASS_MAX_SAMPLES {
-                self.compass_samples.pop_front();
-            }
-            self.compass_samples.push_back(level);
-        }
-        let refit_ns = (self.cfg.filter.compass_refit_interval_s * 1e9) as u64;
-        let due = self.last_compass_fit_ns.is_none_or(|t| s.stamp_ns >= t + refit_ns);
-        if due && self.compass_samples.len() >= self.cfg.filter.compass_min_samples {
-            self.last_compass_fit_ns = Some(s.stamp_ns);
-            let pts: Vec<[f64; 2]> = self.compass_samples.iter().copied().collect();
-            // Without the field going round the centre the fit is not identifiable: keep the
-            // previous correction (or none) rather than a wild one.
-            if covers_circle(&pts, 6)
-                && let Ok(c) = fit_ellipse(&pts)
-            {
-                self.correction = Some(c);
-            }
-        }
-    }
-
-    fn on_rfid(&mut self, r: &RfidReading, out: &mut AgentOutput) {
+    fn on_rfid(&mut self, r: &RfidReading, peers: &[BeliefSummary], out: &mut AgentOutput) {
         if r.rss_dbm.iter().flatten().any(|v| !v.is_finite()) {
             out.rejected_samples += 1;
             return;
         }
         let Some(rss) = r.mean_rss_dbm() else { return };
-        let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) else {
+        if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
+            let l = self.anchor_rss;
+            self.filter.weight(
+                0,
+                |p| l.ln_known(rss, dist_m(p, anchor)),
+                r.stamp_ns,
+                &mut out.recoveries,
+            );
+            out.rss_updates += 1;
             return;
-        };
-        let model = self.cfg.path_loss;
-        let eps = self.cfg.filter.rss_outlier_prob;
-        let inlier = (1.0 - eps) / (model.sigma_db * (std::f64::consts::TAU).sqrt());
-        let outlier = eps / RSS_OUTLIER_SPAN_DB;
-        let inv_sigma = 1.0 / model.sigma_db;
-        // Far in the tail the Gaussian term is below 1e-13 of the outlier floor: skip exp and ln.
-        let ln_outlier = outlier.ln();
-        let Some(set) = self.particles.as_mut() else { return };
-        for (p, w) in set.pos_m.iter().zip(set.log_w.iter_mut()) {
-            let z = (rss - model.expected_rss_dbm(dist_m(*p, anchor))) * inv_sigma;
-            let z2 = z * z;
-            *w += if z2 > 60.0 {
-                ln_outlier
-            } else {
-                (inlier * (-0.5 * z2).exp() + outlier).ln()
-            };
         }
-        out.rss_updates += 1;
-        self.ensure_alive(r.stamp_ns, out);
-    }
-
-    fn move_particles(&mut self, length_m: f64, heading_rad: f64, stamp_ns: u64, out: &mut AgentOutput) {
         let f = &self.cfg.filter;
-        let map = self.cfg.variant.uses_map().then_some(&*self.cfg.map);
-        let bounds = self.cfg.map.bounds_m();
-        let Some(set) = self.particles.as_mut() else {
+        let summary = self.cfg.cooperation.as_ref().and_then(|c| {
+            let (_, peer) = c.peer_tags.iter().find(|(t, _)| *t == r.tag)?;
+            peers.iter().find(|s| {
+                s.user == *peer
+                    && !s.clusters.is_empty()
+                    && r.stamp_ns.saturating_sub(s.stamp_ns) as f64 * 1e-9 <= f.peer_max_age_s
+            })
+        });
+        let (Some(summary), Some(l)) = (summary, self.peer_rss) else {
+            // A worn tag whose wearer we know nothing recent about, or cooperation off.
+            out.unused_readings += 1;
             return;
         };
-        for (p, w) in set.pos_m.iter_mut().zip(set.log_w.iter_mut()) {
-            let n: [f64; 4] = std::array::from_fn(|_| StandardNormal.sample(&mut self.rng));
-            let l = (length_m + f.step_length_sigma_m * n[0]).max(0.0);
-            let h = heading_rad + f.heading_sigma_rad * n[1];
-            let next = [
-                p[0] + l * h.cos() + f.step_jitter_sigma_m * n[2],
-                p[1] + l * h.sin() + f.step_jitter_sigma_m * n[3],
-            ];
-            // Without the map variant the building outline is not used either: leaving it clamps.
-            if map.is_some_and(|m| m.crosses_wall(*p, next) || !m.contains(next)) {
-                *w = f64::NEG_INFINITY;
-            }
-            *p = [next[0].clamp(bounds[0], bounds[2]), next[1].clamp(bounds[1], bounds[3])];
-        }
-        self.ensure_alive(stamp_ns, out);
-    }
-
-    fn diffuse(&mut self, stamp_ns: u64) {
-        let Some(last) = self.last_tick_ns else {
-            return;
+        let spread = PeerSpread {
+            drift_sigma_m_per_sqrt_s: f.peer_drift_sigma_m_per_sqrt_s,
+            age_s: r.stamp_ns.saturating_sub(summary.stamp_ns) as f64 * 1e-9,
         };
-        let dt_s = stamp_ns.saturating_sub(last) as f64 * 1e-9;
-        let sigma = self.cfg.filter.random_walk_sigma_m_per_sqrt_s * dt_s.sqrt();
-        let bounds = self.cfg.map.bounds_m();
-        let Some(set) = self.particles.as_mut() else {
-            return;
-        };
-        for p in &mut set.pos_m {
-            let dx: f64 = StandardNormal.sample(&mut self.rng);
-            let dy: f64 = StandardNormal.sample(&mut self.rng);
-            *p = [
-                (p[0] + sigma * dx).clamp(bounds[0], bounds[2]),
-                (p[1] + sigma * dy).clamp(bounds[1], bounds[3]),
-            ];
-        }
-    }
-
-    /// Normalizes the weights; when no particle is left alive, re-seeds and records why.
-    fn ensure_alive(&mut self, stamp_ns: u64, out: &mut AgentOutput) {
-        let Some(set) = self.particles.as_mut() else {
-            return;
-        };
-        if set.normalize() {
-            return;
-        }
-        let n = self.cfg.filter.particles;
-        let bounds = self.cfg.map.bounds_m();
-        let recent_local = self
-            .last_local_reseed_ns
-            .is_some_and(|t| stamp_ns.saturating_sub(t) < GLOBAL_RESEED_WINDOW_NS);
-        let kind = match self.last_estimate_m {
-            Some(centre) if !recent_local => {
-                self.last_local_reseed_ns = Some(stamp_ns);
-                *set = ParticleSet::around(n, centre, self.cfg.filter.recovery_sigma_m, bounds, &mut self.rng);
-                RecoveryKind::ReseedLocal
-            }
-            _ => {
-                *set = ParticleSet::uniform(n, bounds, &mut self.rng);
-                RecoveryKind::ReseedGlobal
-            }
-        };
-        out.recoveries.push(Recovery { stamp_ns, kind });
-    }
-
-    fn estimate(&mut self, out: &mut AgentOutput) {
-        let f = &self.cfg.filter;
-        let map = self.cfg.variant.uses_map().then_some(&*self.cfg.map);
-        let Some(set) = self.particles.as_mut() else {
-            return;
-        };
-        let weights = set.weights();
-        out.clusters = cluster(&set.pos_m, &weights, f.cluster_radius_m, f.max_clusters, map);
-        if let Some(best) = out.clusters.first() {
-            out.estimate_m = best.mean_m;
-            self.last_estimate_m = Some(best.mean_m);
-        }
-        if ParticleSet::ess(&weights) < f.resample_ess_fraction * set.len() as f64 {
-            set.resample_systematic(&weights, &mut self.rng);
-            out.resampled = true;
-        }
+        let omega = f.peer_information_weight;
+        self.filter.weight(
+            0,
+            |p| omega * l.ln_peer(rss, p, summary, spread),
+            r.stamp_ns,
+            &mut out.recoveries,
+        );
+        out.peer_updates += 1;
     }
 }
 
@@ -631,6 +568,7 @@ mod tests {
             map,
             magnetic_north_map_rad: std::f64::consts::FRAC_PI_2,
             seed: 5,
+            cooperation: None,
         };
         Agent::new(cfg).expect("valid config")
     }
@@ -660,6 +598,7 @@ mod tests {
             accel,
             mag,
             rfid: Vec::new(),
+            peers: Vec::new(),
         }
     }
 
@@ -765,6 +704,7 @@ mod tests {
             map,
             magnetic_north_map_rad: 0.0,
             seed: 1,
+            cooperation: None,
         };
         assert_eq!(
             Agent::new(cfg).err(),

@@ -1,4 +1,8 @@
 //! A weighted particle set in log-weights, and systematic resampling.
+//!
+//! A particle holds the positions of `users` pedestrians: one for an agent's own filter, all of
+//! them for the centralized joint filter. `pos_m` is particle-major: particle `p`, user `u` is at
+//! `pos_m[p * users + u]`.
 
 use crate::geometry::P2;
 use rand::Rng;
@@ -6,15 +10,16 @@ use rand_distr::{Distribution, StandardNormal};
 
 #[derive(Debug, Clone)]
 pub struct ParticleSet {
+    pub users: usize,
     pub pos_m: Vec<P2>,
     /// Log-weights, normalized so the largest is 0 after [`ParticleSet::normalize`]; `-inf` is dead.
     pub log_w: Vec<f64>,
 }
 
 impl ParticleSet {
-    pub fn uniform<R: Rng>(n: usize, bounds_m: [f64; 4], rng: &mut R) -> Self {
+    pub fn uniform<R: Rng>(n: usize, users: usize, bounds_m: [f64; 4], rng: &mut R) -> Self {
         let [x0, y0, x1, y1] = bounds_m;
-        let pos_m = (0..n)
+        let pos_m = (0..n * users)
             .map(|_| {
                 [
                     x0 + (x1 - x0) * rng.random::<f64>(),
@@ -23,36 +28,52 @@ impl ParticleSet {
             })
             .collect();
         ParticleSet {
+            users,
             pos_m,
             log_w: vec![0.0; n],
         }
     }
 
-    /// Gaussian around `centre_m`, clamped into the bounds.
-    pub fn around<R: Rng>(n: usize, centre_m: P2, sigma_m: f64, bounds_m: [f64; 4], rng: &mut R) -> Self {
+    /// Gaussian around each user's centre (uniform over the bounds for a user without one),
+    /// clamped into the bounds.
+    pub fn around<R: Rng>(n: usize, centres_m: &[Option<P2>], sigma_m: f64, bounds_m: [f64; 4], rng: &mut R) -> Self {
         let [x0, y0, x1, y1] = bounds_m;
-        let pos_m = (0..n)
-            .map(|_| {
-                let dx: f64 = StandardNormal.sample(rng);
-                let dy: f64 = StandardNormal.sample(rng);
-                [
-                    (centre_m[0] + sigma_m * dx).clamp(x0, x1),
-                    (centre_m[1] + sigma_m * dy).clamp(y0, y1),
-                ]
-            })
-            .collect();
+        let users = centres_m.len();
+        let mut pos_m = Vec::with_capacity(n * users);
+        for _ in 0..n {
+            for c in centres_m {
+                pos_m.push(match c {
+                    Some(c) => {
+                        let dx: f64 = StandardNormal.sample(rng);
+                        let dy: f64 = StandardNormal.sample(rng);
+                        [(c[0] + sigma_m * dx).clamp(x0, x1), (c[1] + sigma_m * dy).clamp(y0, y1)]
+                    }
+                    None => [
+                        x0 + (x1 - x0) * rng.random::<f64>(),
+                        y0 + (y1 - y0) * rng.random::<f64>(),
+                    ],
+                });
+            }
+        }
         ParticleSet {
+            users,
             pos_m,
             log_w: vec![0.0; n],
         }
     }
 
+    /// The number of particles (joint hypotheses).
     pub fn len(&self) -> usize {
-        self.pos_m.len()
+        self.log_w.len()
     }
 
     pub fn is_empty(&self) -> bool {
-        self.pos_m.is_empty()
+        self.log_w.is_empty()
+    }
+
+    /// User `u`'s position in every particle.
+    pub fn user_positions(&self, u: usize) -> Vec<P2> {
+        self.pos_m.iter().skip(u).step_by(self.users).copied().collect()
     }
 
     /// Shifts log-weights so the largest is 0. Returns `false` when no particle has a finite
@@ -94,13 +115,13 @@ impl ParticleSet {
         let mut u = rng.random::<f64>() * step;
         let mut cum = weights[0];
         let mut j = 0;
-        let mut pos = Vec::with_capacity(n);
+        let mut pos = Vec::with_capacity(n * self.users);
         for _ in 0..n {
             while u > cum && j + 1 < n {
                 j += 1;
                 cum += weights[j];
             }
-            pos.push(self.pos_m[j]);
+            pos.extend_from_slice(&self.pos_m[j * self.users..(j + 1) * self.users]);
             u += step;
         }
         self.pos_m = pos;
@@ -115,6 +136,7 @@ mod tests {
     #[test]
     fn systematic_resampling_keeps_proportions() {
         let mut set = ParticleSet {
+            users: 1,
             pos_m: vec![[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [3.0, 0.0]],
             log_w: vec![0.0; 4],
         };
@@ -129,8 +151,23 @@ mod tests {
     }
 
     #[test]
+    fn joint_particles_resample_as_whole_tuples() {
+        let mut set = ParticleSet {
+            users: 2,
+            pos_m: vec![[0.0, 0.0], [0.0, 1.0], [1.0, 0.0], [1.0, 1.0]],
+            log_w: vec![f64::NEG_INFINITY, 0.0],
+        };
+        assert!(set.normalize());
+        let w = set.weights();
+        set.resample_systematic(&w, &mut crate::rng::stream(1, "test", 0));
+        assert_eq!(set.pos_m, vec![[1.0, 0.0], [1.0, 1.0], [1.0, 0.0], [1.0, 1.0]]);
+        assert_eq!(set.user_positions(1), vec![[1.0, 1.0], [1.0, 1.0]]);
+    }
+
+    #[test]
     fn all_dead_or_nan_is_reported() {
         let mut set = ParticleSet {
+            users: 1,
             pos_m: vec![[0.0, 0.0]; 3],
             log_w: vec![f64::NEG_INFINITY, f64::NAN, f64::NEG_INFINITY],
         };

@@ -135,6 +135,7 @@ pub fn run_seed(
                 map: Arc::clone(map),
                 magnetic_north_map_rad: sc.floor.magnetic_north_rad,
                 seed,
+                cooperation: None,
             };
             run_user(&world, i, Agent::new(cfg)?, sc, run, &mut out);
             progress();
@@ -168,6 +169,7 @@ fn run_user(world: &World, i: usize, mut agent: Agent, sc: &Scenario, run: u32, 
             accel: window(&rec.accel, |s| s.stamp_ns, prev_ns, now_ns).to_vec(),
             mag: window(&rec.mag, |s| s.stamp_ns, prev_ns, now_ns).to_vec(),
             rfid: window(&rec.rfid, |s| s.stamp_ns, prev_ns, now_ns).to_vec(),
+            peers: Vec::new(),
         };
         let o = agent.step(&input);
         // The bound along the true trajectory, with the filter's own motion noise.

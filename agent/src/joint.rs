@@ -1,0 +1,282 @@
+//! The particle engine shared by an agent's own filter (one user) and the paper's centralized
+//! filter (every user in one particle): motion, weighting, recovery, clustering and resampling.
+//!
+//! With one user it is exactly the individual filter; with several, a particle is a tuple of
+//! positions, a reading between two users weights the tuple by their distance *within* it, and a
+//! step through a wall by any one user kills the whole tuple (§2.6).
+
+use crate::agent::{FilterConfig, Recovery, RecoveryKind};
+use crate::clustering::{Cluster, cluster};
+use crate::floor_map::FloorMap;
+use crate::geometry::{P2, dist_m};
+use crate::motion::StepEvent;
+use crate::particles::ParticleSet;
+use crate::rng::Stream;
+use rand_distr::{Distribution, StandardNormal};
+use std::sync::Arc;
+
+/// Within this time of a local re-seed, a second collapse means the local re-seed was wrong.
+const GLOBAL_RESEED_WINDOW_NS: u64 = 10_000_000_000;
+
+/// One user's marginal belief after a tick.
+#[derive(Debug, Clone, PartialEq)]
+pub struct UserBelief {
+    /// Heaviest first, at most `max_clusters`.
+    pub clusters: Vec<Cluster>,
+    /// The radius around the estimate (the heaviest cluster's mean) holding 90 % of the weight:
+    /// the filter's own 90 % credible disk.
+    pub credible90_m: f64,
+}
+
+#[derive(Debug)]
+pub struct JointFilter {
+    users: usize,
+    filter: FilterConfig,
+    map: Arc<FloorMap>,
+    use_map: bool,
+    rng: Stream,
+    set: Option<ParticleSet>,
+    last_estimate_m: Vec<Option<P2>>,
+    last_local_reseed_ns: Option<u64>,
+}
+
+impl JointFilter {
+    pub fn new(users: usize, filter: FilterConfig, map: Arc<FloorMap>, use_map: bool, rng: Stream) -> Self {
+        JointFilter {
+            users,
+            filter,
+            map,
+            use_map,
+            rng,
+            set: None,
+            last_estimate_m: vec![None; users],
+            last_local_reseed_ns: None,
+        }
+    }
+
+    pub fn particles(&self) -> Option<&ParticleSet> {
+        self.set.as_ref()
+    }
+
+    /// Draws the prior on first use: uniform over the walkable area. With sparse anchors the first
+    /// RSS fix is a ring or worse, and a wrong confident start takes longer to undo than a flat one.
+    pub fn init(&mut self) {
+        if self.set.is_none() {
+            let bounds = self.map.bounds_m();
+            self.set = Some(ParticleSet::uniform(
+                self.filter.particles,
+                self.users,
+                bounds,
+                &mut self.rng,
+            ));
+        }
+    }
+
+    /// Moves user `u` by one PDR step, with the filter's length, heading and jitter noise.
+    pub fn step_user(&mut self, u: usize, step: &StepEvent, recoveries: &mut Vec<Recovery>) {
+        let f = &self.filter;
+        let map = self.use_map.then_some(&*self.map);
+        let bounds = self.map.bounds_m();
+        let Some(set) = self.set.as_mut() else { return };
+        let users = set.users;
+        for (p, w) in set.log_w.iter_mut().enumerate() {
+            let pos = &mut set.pos_m[p * users + u];
+            let n: [f64; 4] = std::array::from_fn(|_| StandardNormal.sample(&mut self.rng));
+            let l = (step.length_m + f.step_length_sigma_m * n[0]).max(0.0);
+            let h = step.heading_rad + f.heading_sigma_rad * n[1];
+            let next = [
+                pos[0] + l * h.cos() + f.step_jitter_sigma_m * n[2],
+                pos[1] + l * h.sin() + f.step_jitter_sigma_m * n[3],
+            ];
+            // Without the map variant the building outline is not used either: leaving it clamps.
+            if map.is_some_and(|m| m.crosses_wall(*pos, next) || !m.contains(next)) {
+                *w = f64::NEG_INFINITY;
+            }
+            *pos = [next[0].clamp(bounds[0], bounds[2]), next[1].clamp(bounds[1], bounds[3])];
+        }
+        self.ensure_alive(step.stamp_ns, recoveries);
+    }
+
+    /// The random-walk motion of the RSS-only variant, for every user, over `dt_s`.
+    pub fn diffuse(&mut self, dt_s: f64) {
+        let sigma = self.filter.random_walk_sigma_m_per_sqrt_s * dt_s.max(0.0).sqrt();
+        let bounds = self.map.bounds_m();
+        let Some(set) = self.set.as_mut() else { return };
+        for p in &mut set.pos_m {
+            let dx: f64 = StandardNormal.sample(&mut self.rng);
+            let dy: f64 = StandardNormal.sample(&mut self.rng);
+            *p = [
+                (p[0] + sigma * dx).clamp(bounds[0], bounds[2]),
+                (p[1] + sigma * dy).clamp(bounds[1], bounds[3]),
+            ];
+        }
+    }
+
+    /// Adds `ln_likelihood(position of user u)` to every particle's log-weight.
+    pub fn weight(
+        &mut self,
+        u: usize,
+        ln_likelihood: impl Fn(P2) -> f64,
+        stamp_ns: u64,
+        recoveries: &mut Vec<Recovery>,
+    ) {
+        let Some(set) = self.set.as_mut() else { return };
+        let users = set.users;
+        for (p, w) in set.log_w.iter_mut().enumerate() {
+            *w += ln_likelihood(set.pos_m[p * users + u]);
+        }
+        self.ensure_alive(stamp_ns, recoveries);
+    }
+
+    /// Adds `ln_likelihood(distance between users u and v within the particle)`.
+    pub fn weight_pair(
+        &mut self,
+        u: usize,
+        v: usize,
+        ln_likelihood: impl Fn(f64) -> f64,
+        stamp_ns: u64,
+        recoveries: &mut Vec<Recovery>,
+    ) {
+        let Some(set) = self.set.as_mut() else { return };
+        let users = set.users;
+        for (p, w) in set.log_w.iter_mut().enumerate() {
+            *w += ln_likelihood(dist_m(set.pos_m[p * users + u], set.pos_m[p * users + v]));
+        }
+        self.ensure_alive(stamp_ns, recoveries);
+    }
+
+    /// Normalizes the weights; when no particle is left alive, re-seeds and records why.
+    fn ensure_alive(&mut self, stamp_ns: u64, recoveries: &mut Vec<Recovery>) {
+        let Some(set) = self.set.as_mut() else { return };
+        if set.normalize() {
+            return;
+        }
+        let n = self.filter.particles;
+        let bounds = self.map.bounds_m();
+        let recent_local = self
+            .last_local_reseed_ns
+            .is_some_and(|t| stamp_ns.saturating_sub(t) < GLOBAL_RESEED_WINDOW_NS);
+        let kind = if !recent_local && self.last_estimate_m.iter().any(Option::is_some) {
+            self.last_local_reseed_ns = Some(stamp_ns);
+            *set = ParticleSet::around(
+                n,
+                &self.last_estimate_m,
+                self.filter.recovery_sigma_m,
+                bounds,
+                &mut self.rng,
+            );
+            RecoveryKind::ReseedLocal
+        } else {
+            *set = ParticleSet::uniform(n, self.users, bounds, &mut self.rng);
+            RecoveryKind::ReseedGlobal
+        };
+        recoveries.push(Recovery { stamp_ns, kind });
+    }
+
+    /// Every user's clusters and credible radius, then resampling if the effective sample size
+    /// fell below the configured fraction. Returns the beliefs and whether it resampled.
+    pub fn estimate(&mut self) -> (Vec<UserBelief>, bool) {
+        let f = &self.filter;
+        let map = self.use_map.then_some(&*self.map);
+        let Some(set) = self.set.as_mut() else {
+            return (Vec::new(), false);
+        };
+        let weights = set.weights();
+        let mut beliefs = Vec::with_capacity(self.users);
+        for u in 0..self.users {
+            let own;
+            let positions: &[P2] = if self.users == 1 {
+                &set.pos_m
+            } else {
+                own = set.user_positions(u);
+                &own
+            };
+            let clusters = cluster(positions, &weights, f.cluster_radius_m, f.max_clusters, map);
+            let credible90_m = clusters.first().map_or(f64::INFINITY, |best| {
+                credible_radius_m(positions, &weights, best.mean_m, 0.9)
+            });
+            if let Some(best) = clusters.first() {
+                self.last_estimate_m[u] = Some(best.mean_m);
+            }
+            beliefs.push(UserBelief { clusters, credible90_m });
+        }
+        let resampled = ParticleSet::ess(&weights) < f.resample_ess_fraction * set.len() as f64;
+        if resampled {
+            set.resample_systematic(&weights, &mut self.rng);
+        }
+        (beliefs, resampled)
+    }
+}
+
+/// The smallest radius around `centre_m` holding `mass` of the (normalized) weight.
+fn credible_radius_m(positions: &[P2], weights: &[f64], centre_m: P2, mass: f64) -> f64 {
+    let mut by_dist: Vec<(f64, f64)> = positions
+        .iter()
+        .zip(weights)
+        .filter(|(_, w)| **w > 0.0)
+        .map(|(p, w)| (dist_m(*p, centre_m), *w))
+        .collect();
+    by_dist.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let mut acc = 0.0;
+    for (d, w) in &by_dist {
+        acc += w;
+        // A hair of slack so that ten weights of 0.1 do reach 0.9 despite rounding.
+        if acc >= mass - 1e-12 {
+            return *d;
+        }
+    }
+    by_dist.last().map_or(f64::INFINITY, |l| l.0)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn credible_radius_holds_the_requested_mass() {
+        let positions: Vec<P2> = (0..10).map(|i| [f64::from(i), 0.0]).collect();
+        let weights = vec![0.1; 10];
+        assert_eq!(credible_radius_m(&positions, &weights, [0.0, 0.0], 0.9), 8.0);
+        assert_eq!(credible_radius_m(&positions, &weights, [0.0, 0.0], 0.05), 0.0);
+    }
+
+    #[test]
+    fn a_wall_crossed_by_one_user_kills_the_whole_tuple() {
+        // A wall at x = 5; user 0 is left of it in every particle, user 1 far to the right.
+        let map = Arc::new(FloorMap::new(vec![[[5.0, 0.0], [5.0, 10.0]]], [0.0, 0.0, 30.0, 10.0], 1.0).expect("map"));
+        let filter = FilterConfig {
+            particles: 50,
+            step_length_sigma_m: 0.0,
+            heading_sigma_rad: 0.0,
+            step_jitter_sigma_m: 0.0,
+            ..FilterConfig::default()
+        };
+        let mut j = JointFilter::new(2, filter, map, true, crate::rng::stream(1, "test", 0));
+        j.set = Some(ParticleSet {
+            users: 2,
+            pos_m: (0..50)
+                .flat_map(|i| [[3.98 - 0.05 * f64::from(i), 5.0], [20.0, 5.0]])
+                .collect(),
+            log_w: vec![0.0; 50],
+        });
+        let mut rec = Vec::new();
+        // A 1.5 m step east takes the particles with x > 3.5 through the wall.
+        let step = StepEvent {
+            stamp_ns: 1,
+            length_m: 1.5,
+            heading_rad: 0.0,
+        };
+        j.step_user(0, &step, &mut rec);
+        let set = j.particles().expect("set");
+        let alive: Vec<bool> = set.log_w.iter().map(|w| w.is_finite()).collect();
+        assert!(rec.is_empty());
+        assert_eq!(
+            alive.iter().filter(|a| !**a).count(),
+            10,
+            "particles 0..=9 start within 0.5 m"
+        );
+        assert!(alive[10..].iter().all(|a| *a));
+        // User 1 did not move in any particle.
+        assert!(set.user_positions(1).iter().all(|p| *p == [20.0, 5.0]));
+    }
+}

@@ -1,0 +1,196 @@
+//! RSS likelihoods: a reading of a tag at a known place (an anchor, or a peer inside the same joint
+//! particle), and a reading of a peer known only through its belief summary.
+//!
+//! Both are robust: a Gaussian in the dB residual mixed with a small uniform floor, so one reading
+//! through an unmodelled wall cannot kill every particle.
+
+use crate::belief::BeliefSummary;
+use crate::geometry::P2;
+use crate::path_loss::{MIN_DIST_M, PathLossModel};
+use std::f64::consts::{LN_10, TAU};
+
+/// The RSS span over which an outlier reading is uniformly distributed.
+const RSS_OUTLIER_SPAN_DB: f64 = 60.0;
+
+#[derive(Debug, Clone, Copy)]
+pub struct RssLikelihood {
+    pub model: PathLossModel,
+    outlier_prob: f64,
+    inlier_norm: f64,
+    outlier_density: f64,
+    ln_outlier_density: f64,
+    inv_sigma_db: f64,
+}
+
+impl RssLikelihood {
+    pub fn new(model: PathLossModel, outlier_prob: f64) -> Self {
+        let outlier_density = outlier_prob / RSS_OUTLIER_SPAN_DB;
+        RssLikelihood {
+            model,
+            outlier_prob,
+            inlier_norm: (1.0 - outlier_prob) / (model.sigma_db * TAU.sqrt()),
+            outlier_density,
+            ln_outlier_density: outlier_density.ln(),
+            inv_sigma_db: 1.0 / model.sigma_db,
+        }
+    }
+
+    /// Log-likelihood of `rss_dbm` heard from a tag `dist_m` away.
+    pub fn ln_known(&self, rss_dbm: f64, dist_m: f64) -> f64 {
+        let z = (rss_dbm - self.model.expected_rss_dbm(dist_m)) * self.inv_sigma_db;
+        let z2 = z * z;
+        // Far in the tail the Gaussian term is below 1e-13 of the outlier floor: skip exp and ln.
+        if z2 > 60.0 {
+            self.ln_outlier_density
+        } else {
+            (self.inlier_norm * (-0.5 * z2).exp() + self.outlier_density).ln()
+        }
+    }
+
+    /// Log-likelihood, at `reader_m`, of `rss_dbm` heard from a peer's tag, the peer being known
+    /// through `summary` issued `age_s` before the reading.
+    ///
+    /// Linearized marginalization over each cluster (mean μ, covariance Σ): the peer's position
+    /// uncertainty along the line of sight becomes extra dB variance,
+    /// `σ² + (10·n / ln 10)² · uᵀ Σ' u / d²`, with `Σ' = Σ + drift²·age·I`. It costs one
+    /// exp per cluster and particle; sigma points would cost five. The linearization is poor only
+    /// when the peer's spread is comparable to the distance, which is where the path-loss model
+    /// itself (clamped at 0.5 m, body-shadowed) is least trustworthy anyway.
+    pub fn ln_peer(&self, rss_dbm: f64, reader_m: P2, summary: &BeliefSummary, spread: PeerSpread) -> f64 {
+        let k = (10.0 * self.model.exponent / LN_10).powi(2);
+        let sigma2 = self.model.sigma_db * self.model.sigma_db;
+        let grow = spread.drift_var_m2();
+        let mut p = 0.0;
+        for c in &summary.clusters {
+            let mu = [f64::from(c.mean_m[0]), f64::from(c.mean_m[1])];
+            let (dx, dy) = (reader_m[0] - mu[0], reader_m[1] - mu[1]);
+            let d2 = (dx * dx + dy * dy).max(MIN_DIST_M * MIN_DIST_M);
+            let [sxx, sxy, syy] = c.cov_m2.map(f64::from);
+            let u_sigma_u = (dx * dx * (sxx + grow) + 2.0 * dx * dy * sxy + dy * dy * (syy + grow)) / d2;
+            let var = sigma2 + k * u_sigma_u.max(0.0) / d2;
+            let r = rss_dbm - self.model.expected_rss_dbm(d2.sqrt());
+            p += f64::from(c.weight) * (-0.5 * r * r / var).exp() / (TAU * var).sqrt();
+        }
+        ((1.0 - self.outlier_prob) * p + self.outlier_density).ln()
+    }
+}
+
+/// How much a peer may have moved since its summary.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeerSpread {
+    /// The peer's random-walk drift since the summary was issued.
+    pub drift_sigma_m_per_sqrt_s: f64,
+    pub age_s: f64,
+}
+
+impl PeerSpread {
+    fn drift_var_m2(&self) -> f64 {
+        self.drift_sigma_m_per_sqrt_s.powi(2) * self.age_s.max(0.0)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::belief::SummaryCluster;
+    use crate::ids::UserId;
+
+    const MODEL: PathLossModel = PathLossModel {
+        p0_dbm: -45.0,
+        exponent: 2.2,
+        sigma_db: 4.0,
+    };
+
+    fn gaussian_peer(mean: P2, cov: [f32; 3]) -> BeliefSummary {
+        BeliefSummary {
+            user: UserId(2),
+            seq: 0,
+            stamp_ns: 0,
+            clusters: vec![SummaryCluster {
+                weight: 1.0,
+                mean_m: [mean[0] as f32, mean[1] as f32],
+                cov_m2: cov,
+            }],
+        }
+    }
+
+    /// `∫ N(r; h(|x − y|), σ²) N(y; μ, Σ) dy` on a fine grid over ±6 standard deviations.
+    fn brute_force(rss: f64, reader: P2, mean: P2, cov: [f64; 3]) -> f64 {
+        let [sxx, sxy, syy] = cov;
+        let det = sxx * syy - sxy * sxy;
+        let (ixx, ixy, iyy) = (syy / det, -sxy / det, sxx / det);
+        let (hx, hy) = (6.0 * sxx.sqrt(), 6.0 * syy.sqrt());
+        let n = 600;
+        let (ex, ey) = (2.0 * hx / n as f64, 2.0 * hy / n as f64);
+        let s2 = MODEL.sigma_db * MODEL.sigma_db;
+        let mut total = 0.0;
+        for i in 0..n {
+            for j in 0..n {
+                let dx = -hx + (i as f64 + 0.5) * ex;
+                let dy = -hy + (j as f64 + 0.5) * ey;
+                let prior = (-0.5 * (ixx * dx * dx + 2.0 * ixy * dx * dy + iyy * dy * dy)).exp() / (TAU * det.sqrt());
+                let d = ((reader[0] - mean[0] - dx).powi(2) + (reader[1] - mean[1] - dy).powi(2)).sqrt();
+                let r = rss - MODEL.expected_rss_dbm(d);
+                total += prior * (-0.5 * r * r / s2).exp() / (TAU * s2).sqrt() * ex * ey;
+            }
+        }
+        total
+    }
+
+    #[test]
+    fn peer_likelihood_matches_the_integral_over_a_gaussian_peer() {
+        // A nearly outlier-free model so the comparison is of the Gaussian part alone.
+        let l = RssLikelihood::new(MODEL, 1e-12);
+        let spread = PeerSpread {
+            drift_sigma_m_per_sqrt_s: 0.0,
+            age_s: 0.0,
+        };
+        let reader = [0.0, 0.0];
+        for (mean, cov) in [
+            ([8.0, 0.0], [4.0, 0.0, 4.0]),
+            ([6.0, 3.0], [3.0, 1.0, 1.5]),
+            ([0.0, 12.0], [1.0, -0.4, 6.0]),
+        ] {
+            let peer = gaussian_peer(mean, cov.map(|v| v as f32));
+            let d = (mean[0].powi(2) + mean[1].powi(2)).sqrt();
+            let (mut approx_err, mut point_err) = (0.0, 0.0);
+            for offset_db in [-6.0, -2.0, 0.0, 3.0, 8.0] {
+                let rss = MODEL.expected_rss_dbm(d) + offset_db;
+                let exact = brute_force(rss, reader, mean, cov);
+                let approx = l.ln_peer(rss, reader, &peer, spread).exp();
+                let err = (approx / exact).ln().abs();
+                assert!(
+                    err < 0.1,
+                    "mean {mean:?} cov {cov:?} r {offset_db}: {approx} vs {exact}"
+                );
+                approx_err += err;
+                // Treating the peer as a point at its mean, as if it were an anchor.
+                point_err += (l.ln_known(rss, d).exp() / exact).ln().abs();
+            }
+            assert!(
+                approx_err < 0.5 * point_err,
+                "mean {mean:?}: the spread must matter: {approx_err} vs point {point_err}"
+            );
+        }
+    }
+
+    #[test]
+    fn an_old_summary_is_a_wider_one() {
+        let l = RssLikelihood::new(MODEL, 0.05);
+        let peer = gaussian_peer([6.0, 0.0], [0.2, 0.0, 0.2]);
+        let fresh = PeerSpread {
+            drift_sigma_m_per_sqrt_s: 1.0,
+            age_s: 0.0,
+        };
+        let old = PeerSpread { age_s: 30.0, ..fresh };
+        // A reading far from what the mean predicts is more plausible when the peer may have moved.
+        let rss = MODEL.expected_rss_dbm(6.0) + 12.0;
+        assert!(l.ln_peer(rss, [0.0, 0.0], &peer, old) > l.ln_peer(rss, [0.0, 0.0], &peer, fresh));
+        // An empty summary carries no information: only the outlier floor is left.
+        let empty = BeliefSummary {
+            clusters: vec![],
+            ..peer.clone()
+        };
+        assert!((l.ln_peer(rss, [0.0, 0.0], &empty, fresh) - (0.05f64 / 60.0).ln()).abs() < 1e-12);
+    }
+}

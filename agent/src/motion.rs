@@ -1,0 +1,160 @@
+//! The phone's motion front-end: accelerometer and magnetometer samples in, steps (stamp, length,
+//! heading) out. It holds gravity, the tilt-compensated field and the online §4.3 compass
+//! correction. The individual agent and the centralized joint filter run one per user.
+
+use crate::agent::{AccelSample, MagSample, Variant};
+use crate::compass::{EllipseCorrection, covers_circle, fit_ellipse, heading_rad, level_components};
+use crate::pdr::{StepDetector, StepDetectorConfig, weinberg_step_length_m};
+use std::collections::VecDeque;
+
+/// Level-field samples for the ellipse fit are taken at this period.
+const COMPASS_SAMPLE_PERIOD_NS: u64 = 250_000_000;
+const COMPASS_MAX_SAMPLES: usize = 2400;
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepEvent {
+    pub stamp_ns: u64,
+    pub length_m: f64,
+    pub heading_rad: f64,
+}
+
+/// What one accelerometer sample gave.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum AccelOutcome {
+    Nothing,
+    /// A step was detected but the variant does not use PDR, or no heading is known yet.
+    StepOnly,
+    Step(StepEvent),
+    /// NaN or infinite values (in the sample or in the step it completed).
+    Rejected,
+}
+
+#[derive(Debug, Clone)]
+pub struct MotionFrontEnd {
+    variant: Variant,
+    weinberg_k: f64,
+    magnetic_north_map_rad: f64,
+    compass_refit_ns: u64,
+    compass_min_samples: usize,
+    steps: StepDetector,
+    gravity_mps2: Option<[f64; 3]>,
+    last_accel_ns: Option<u64>,
+    level_mag_ut: Option<[f64; 2]>,
+    compass_samples: VecDeque<[f64; 2]>,
+    last_compass_sample_ns: Option<u64>,
+    last_compass_fit_ns: Option<u64>,
+    correction: Option<EllipseCorrection>,
+}
+
+impl MotionFrontEnd {
+    pub fn new(
+        variant: Variant,
+        weinberg_k: f64,
+        step_detector: StepDetectorConfig,
+        compass_refit_interval_s: f64,
+        compass_min_samples: usize,
+        magnetic_north_map_rad: f64,
+    ) -> Self {
+        MotionFrontEnd {
+            variant,
+            weinberg_k,
+            magnetic_north_map_rad,
+            compass_refit_ns: (compass_refit_interval_s * 1e9) as u64,
+            compass_min_samples,
+            steps: StepDetector::new(step_detector),
+            gravity_mps2: None,
+            last_accel_ns: None,
+            level_mag_ut: None,
+            compass_samples: VecDeque::new(),
+            last_compass_sample_ns: None,
+            last_compass_fit_ns: None,
+            correction: None,
+        }
+    }
+
+    pub fn compass_calibrated(&self) -> bool {
+        self.correction.is_some()
+    }
+
+    pub fn on_accel(&mut self, s: &AccelSample) -> AccelOutcome {
+        if !s.accel_mps2.iter().all(|v| v.is_finite()) {
+            return AccelOutcome::Rejected;
+        }
+        // Gravity by a one-second exponential average: the gait's accelerations average out.
+        let dt_s = self
+            .last_accel_ns
+            .map_or(0.02, |t| s.stamp_ns.saturating_sub(t) as f64 * 1e-9)
+            .min(1.0);
+        self.last_accel_ns = Some(s.stamp_ns);
+        let alpha = (dt_s / 1.0).clamp(0.0, 1.0);
+        let g = match self.gravity_mps2 {
+            None => s.accel_mps2,
+            Some(g) => std::array::from_fn(|i| g[i] + alpha * (s.accel_mps2[i] - g[i])),
+        };
+        self.gravity_mps2 = Some(g);
+        let Some(step) = self.steps.push(s.stamp_ns, s.accel_mps2) else {
+            return AccelOutcome::Nothing;
+        };
+        if !self.variant.uses_pdr() {
+            return AccelOutcome::StepOnly;
+        }
+        let Some(level) = self.level_mag_ut else {
+            return AccelOutcome::StepOnly;
+        };
+        let level = match (self.variant.corrects_compass(), &self.correction) {
+            (true, Some(c)) => c.apply(level),
+            _ => level,
+        };
+        let heading_rad = heading_rad(level, self.magnetic_north_map_rad);
+        let length_m = weinberg_step_length_m(self.weinberg_k, step.a_max_mps2, step.a_min_mps2);
+        if !(heading_rad.is_finite() && length_m.is_finite()) {
+            return AccelOutcome::Rejected;
+        }
+        AccelOutcome::Step(StepEvent {
+            stamp_ns: step.stamp_ns,
+            length_m,
+            heading_rad,
+        })
+    }
+
+    /// Returns `false` when the sample was rejected (NaN or infinite values).
+    pub fn on_mag(&mut self, s: &MagSample) -> bool {
+        if !s.mag_ut.iter().all(|v| v.is_finite()) {
+            return false;
+        }
+        let Some(g) = self.gravity_mps2 else { return true };
+        let Some(level) = level_components(g, s.mag_ut) else {
+            return true;
+        };
+        // A light average (about 0.2 s at 50 Hz) against sensor noise.
+        self.level_mag_ut = Some(match self.level_mag_ut {
+            None => level,
+            Some(p) => [p[0] + 0.1 * (level[0] - p[0]), p[1] + 0.1 * (level[1] - p[1])],
+        });
+        if self
+            .last_compass_sample_ns
+            .is_none_or(|t| s.stamp_ns >= t + COMPASS_SAMPLE_PERIOD_NS)
+        {
+            self.last_compass_sample_ns = Some(s.stamp_ns);
+            if self.compass_samples.len() == COMPASS_MAX_SAMPLES {
+                self.compass_samples.pop_front();
+            }
+            self.compass_samples.push_back(level);
+        }
+        let due = self
+            .last_compass_fit_ns
+            .is_none_or(|t| s.stamp_ns >= t + self.compass_refit_ns);
+        if due && self.compass_samples.len() >= self.compass_min_samples {
+            self.last_compass_fit_ns = Some(s.stamp_ns);
+            let pts: Vec<[f64; 2]> = self.compass_samples.iter().copied().collect();
+            // Without the field going round the centre the fit is not identifiable: keep the
+            // previous correction (or none) rather than a wild one.
+            if covers_circle(&pts, 6)
+                && let Ok(c) = fit_ellipse(&pts)
+            {
+                self.correction = Some(c);
+            }
+        }
+        true
+    }
+}
