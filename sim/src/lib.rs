@@ -1,6 +1,8 @@
 //! coloc-sim: scenarios, the simulated world and phone sensors, runners, metrics and plots.
 
 pub mod crlb;
+pub mod datasets;
+pub mod eval;
 pub mod experiment;
 pub mod metrics;
 pub mod output;

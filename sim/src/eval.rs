@@ -1,0 +1,1 @@
+//! `coloc-sim eval`: coloc's filters on real recordings (filled in below).
