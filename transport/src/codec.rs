@@ -1,0 +1,526 @@
+//! The versioned envelope and its bincode payload — the only file that names bincode.
+//!
+//! Layout of an encoded message (all integers little-endian):
+//!
+//! | offset | size | field |
+//! |---|---|---|
+//! | 0 | 4 | magic `b"CLOC"` |
+//! | 4 | 2 | schema version ([`SCHEMA_VERSION`]) |
+//! | 6 | 1 | message kind ([`MessageKind`]) |
+//! | 7 | 4 | sender id |
+//! | 11 | 8 | sequence number (per sender and stream) |
+//! | 19 | 8 | timestamp, ns (when the sender encoded it) |
+//! | 27 | .. | payload: the kind's wire struct, bincode 2 `standard()` (varint) |
+//!
+//! Decoding never panics. Every failure is a [`CodecError`]: short input, wrong magic, another
+//! schema version, an unknown kind, more than [`MAX_MESSAGE_BYTES`], bytes after the payload, or
+//! a payload that does not decode. The payload must also be the canonical encoding of the value
+//! it decodes to (bincode accepts over-long varints; we do not), so every accepted buffer is
+//! exactly `encode(decode(buffer))`.
+
+use bincode::config::{Configuration, Limit, LittleEndian, Varint};
+use bincode::error::DecodeError;
+use serde::Serialize;
+use serde::de::DeserializeOwned;
+
+use crate::wire::{BeliefSummary, Control, Estimate, SensorBatch};
+
+/// First four bytes of every envelope.
+pub const MAGIC: [u8; 4] = *b"CLOC";
+/// The schema version this build writes and the only one it reads.
+pub const SCHEMA_VERSION: u16 = 1;
+/// Size of the fixed envelope header in bytes.
+pub const HEADER_LEN: usize = 27;
+/// Largest accepted envelope (header + payload), bytes. Also the bincode decode limit.
+pub const MAX_MESSAGE_BYTES: usize = 1 << 20;
+
+fn config() -> Configuration<LittleEndian, Varint, Limit<MAX_MESSAGE_BYTES>> {
+    bincode::config::standard().with_limit::<MAX_MESSAGE_BYTES>()
+}
+
+/// What a message is; its byte in the envelope.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+#[repr(u8)]
+pub enum MessageKind {
+    /// [`SensorBatch`].
+    Sensors = 1,
+    /// [`BeliefSummary`].
+    Belief = 2,
+    /// [`Estimate`].
+    Estimate = 3,
+    /// [`Control`].
+    Control = 4,
+}
+
+impl MessageKind {
+    /// Every kind, in byte order.
+    pub const ALL: [MessageKind; 4] = [Self::Sensors, Self::Belief, Self::Estimate, Self::Control];
+
+    /// The kind for an envelope byte, if any.
+    pub fn from_byte(byte: u8) -> Option<Self> {
+        Self::ALL.into_iter().find(|k| *k as u8 == byte)
+    }
+
+    /// Lower-case name (`sensors`, `belief`, `estimate`, `control`).
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Sensors => "sensors",
+            Self::Belief => "belief",
+            Self::Estimate => "estimate",
+            Self::Control => "control",
+        }
+    }
+}
+
+impl std::fmt::Display for MessageKind {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+/// A decoded or to-be-encoded message body.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Message {
+    /// Sensor samples for one agent and tick.
+    Sensors(SensorBatch),
+    /// A belief summary.
+    Belief(BeliefSummary),
+    /// A position estimate.
+    Estimate(Estimate),
+    /// A lockstep control message.
+    Control(Control),
+}
+
+impl Message {
+    /// The kind byte this message is sent under.
+    pub fn kind(&self) -> MessageKind {
+        match self {
+            Self::Sensors(_) => MessageKind::Sensors,
+            Self::Belief(_) => MessageKind::Belief,
+            Self::Estimate(_) => MessageKind::Estimate,
+            Self::Control(_) => MessageKind::Control,
+        }
+    }
+}
+
+/// The envelope header.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Header {
+    /// Schema version; [`SCHEMA_VERSION`] for everything this build encodes or accepts.
+    pub version: u16,
+    /// Kind of the payload.
+    pub kind: MessageKind,
+    /// Sender id (agent id; the world uses its own id, see the topics module).
+    pub sender: u32,
+    /// Sequence number, per sender and stream.
+    pub seq: u64,
+    /// When the sender encoded the message, ns (sender's clock).
+    pub stamp_ns: u64,
+}
+
+impl Header {
+    /// A header of the current schema version for `msg`.
+    pub fn for_message(msg: &Message, sender: u32, seq: u64, stamp_ns: u64) -> Self {
+        Self { version: SCHEMA_VERSION, kind: msg.kind(), sender, seq, stamp_ns }
+    }
+}
+
+/// Why bytes could not be decoded (or a message could not be encoded).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+pub enum CodecError {
+    /// The input ends before the header or payload does.
+    #[error("message truncated: {len} bytes is shorter than the envelope needs")]
+    Truncated {
+        /// Bytes received.
+        len: usize,
+    },
+    /// The first four bytes are not `CLOC`.
+    #[error("not a coloc message (bad magic {found:02x?})")]
+    BadMagic {
+        /// The bytes found (at most four).
+        found: Vec<u8>,
+    },
+    /// Another schema version.
+    #[error("schema version {got} is not supported (this build speaks {supported})")]
+    UnsupportedVersion {
+        /// Version in the envelope.
+        got: u16,
+        /// The version this build speaks.
+        supported: u16,
+    },
+    /// The kind byte names no message kind.
+    #[error("unknown message kind {0}")]
+    UnknownKind(u8),
+    /// More than [`MAX_MESSAGE_BYTES`].
+    #[error("message of {len} bytes exceeds the {max}-byte limit")]
+    Oversized {
+        /// Size of the input (or of the encoding), bytes; 0 when the decoder's limit tripped.
+        len: usize,
+        /// The limit.
+        max: usize,
+    },
+    /// Bytes left after the payload.
+    #[error("{extra} trailing bytes after the payload")]
+    TrailingBytes {
+        /// How many.
+        extra: usize,
+    },
+    /// The payload does not decode (or does not encode).
+    #[error("malformed payload: {0}")]
+    Malformed(String),
+    /// The message is not of the expected kind (or the header names another kind than the body).
+    #[error("expected a {expected} message, got {got}")]
+    KindMismatch {
+        /// Kind wanted.
+        expected: MessageKind,
+        /// Kind found.
+        got: MessageKind,
+    },
+}
+
+fn write_header(h: &Header, out: &mut Vec<u8>) {
+    out.extend_from_slice(&MAGIC);
+    out.extend_from_slice(&h.version.to_le_bytes());
+    out.push(h.kind as u8);
+    out.extend_from_slice(&h.sender.to_le_bytes());
+    out.extend_from_slice(&h.seq.to_le_bytes());
+    out.extend_from_slice(&h.stamp_ns.to_le_bytes());
+}
+
+fn encode_body<T: Serialize>(value: &T, out: &mut Vec<u8>) -> Result<(), CodecError> {
+    bincode::serde::encode_into_std_write(value, out, config())
+        .map(|_| ())
+        .map_err(|e| CodecError::Malformed(e.to_string()))
+}
+
+fn encode_payload(msg: &Message, out: &mut Vec<u8>) -> Result<(), CodecError> {
+    match msg {
+        Message::Sensors(v) => encode_body(v, out),
+        Message::Belief(v) => encode_body(v, out),
+        Message::Estimate(v) => encode_body(v, out),
+        Message::Control(v) => encode_body(v, out),
+    }
+}
+
+/// Appends the encoding of `msg` under `header` to `out` (which is not cleared).
+///
+/// Fails with [`CodecError::KindMismatch`] if `header.kind` is not `msg.kind()`,
+/// [`CodecError::UnsupportedVersion`] if `header.version` is not [`SCHEMA_VERSION`] and
+/// [`CodecError::Oversized`] if the envelope would exceed [`MAX_MESSAGE_BYTES`] (then `out` is
+/// left as it was).
+pub fn encode_into(header: &Header, msg: &Message, out: &mut Vec<u8>) -> Result<(), CodecError> {
+    if header.kind != msg.kind() {
+        return Err(CodecError::KindMismatch { expected: header.kind, got: msg.kind() });
+    }
+    if header.version != SCHEMA_VERSION {
+        return Err(CodecError::UnsupportedVersion { got: header.version, supported: SCHEMA_VERSION });
+    }
+    let start = out.len();
+    write_header(header, out);
+    let result = encode_payload(msg, out);
+    let len = out.len() - start;
+    if result.is_err() || len > MAX_MESSAGE_BYTES {
+        out.truncate(start);
+    }
+    result?;
+    if len > MAX_MESSAGE_BYTES {
+        return Err(CodecError::Oversized { len, max: MAX_MESSAGE_BYTES });
+    }
+    Ok(())
+}
+
+/// Encodes `msg` under `header` (see [`encode_into`]).
+pub fn encode(header: &Header, msg: &Message) -> Result<Vec<u8>, CodecError> {
+    let mut out = Vec::with_capacity(HEADER_LEN + 64);
+    encode_into(header, msg, &mut out)?;
+    Ok(out)
+}
+
+/// Size in bytes of the envelope [`encode`] would produce for `msg` (for byte accounting).
+pub fn encoded_len(msg: &Message) -> Result<usize, CodecError> {
+    let mut sizer = bincode::enc::write::SizeWriter::default();
+    let r = match msg {
+        Message::Sensors(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
+        Message::Belief(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
+        Message::Estimate(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
+        Message::Control(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
+    };
+    r.map_err(|e| CodecError::Malformed(e.to_string()))?;
+    Ok(HEADER_LEN + sizer.bytes_written)
+}
+
+fn read_array<const N: usize>(bytes: &[u8], at: usize) -> Result<[u8; N], CodecError> {
+    bytes
+        .get(at..at + N)
+        .and_then(|s| <[u8; N]>::try_from(s).ok())
+        .ok_or(CodecError::Truncated { len: bytes.len() })
+}
+
+/// Decodes only the envelope header (checks magic, version, kind and size; not the payload).
+pub fn decode_header(bytes: &[u8]) -> Result<Header, CodecError> {
+    if bytes.len() > MAX_MESSAGE_BYTES {
+        return Err(CodecError::Oversized { len: bytes.len(), max: MAX_MESSAGE_BYTES });
+    }
+    let prefix = &bytes[..bytes.len().min(MAGIC.len())];
+    if prefix != &MAGIC[..prefix.len()] {
+        return Err(CodecError::BadMagic { found: prefix.to_vec() });
+    }
+    if bytes.len() < MAGIC.len() + 2 {
+        return Err(CodecError::Truncated { len: bytes.len() });
+    }
+    let version = u16::from_le_bytes(read_array(bytes, 4)?);
+    if version != SCHEMA_VERSION {
+        return Err(CodecError::UnsupportedVersion { got: version, supported: SCHEMA_VERSION });
+    }
+    let [kind_byte] = read_array::<1>(bytes, 6)?;
+    let kind = MessageKind::from_byte(kind_byte).ok_or(CodecError::UnknownKind(kind_byte))?;
+    let sender = u32::from_le_bytes(read_array(bytes, 7)?);
+    let seq = u64::from_le_bytes(read_array(bytes, 11)?);
+    let stamp_ns = u64::from_le_bytes(read_array(bytes, 19)?);
+    Ok(Header { version, kind, sender, seq, stamp_ns })
+}
+
+fn decode_body<T: DeserializeOwned + Serialize>(payload: &[u8]) -> Result<T, CodecError> {
+    let (value, used): (T, usize) = bincode::serde::decode_from_slice(payload, config()).map_err(|e| match e {
+        DecodeError::UnexpectedEnd { .. } => CodecError::Truncated { len: payload.len() + HEADER_LEN },
+        DecodeError::LimitExceeded => CodecError::Oversized { len: 0, max: MAX_MESSAGE_BYTES },
+        other => CodecError::Malformed(other.to_string()),
+    })?;
+    if used != payload.len() {
+        return Err(CodecError::TrailingBytes { extra: payload.len() - used });
+    }
+    // Canonical form only: bincode also accepts over-long varints, which would make two byte
+    // strings mean the same message.
+    let mut again = Vec::with_capacity(payload.len());
+    encode_body(&value, &mut again)?;
+    if again != payload {
+        return Err(CodecError::Malformed("non-canonical encoding".to_string()));
+    }
+    Ok(value)
+}
+
+/// Decodes one envelope.
+pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
+    let header = decode_header(bytes)?;
+    let payload = bytes.get(HEADER_LEN..).ok_or(CodecError::Truncated { len: bytes.len() })?;
+    let msg = match header.kind {
+        MessageKind::Sensors => Message::Sensors(decode_body(payload)?),
+        MessageKind::Belief => Message::Belief(decode_body(payload)?),
+        MessageKind::Estimate => Message::Estimate(decode_body(payload)?),
+        MessageKind::Control => Message::Control(decode_body(payload)?),
+    };
+    Ok((header, msg))
+}
+
+/// Decodes one envelope that must be of kind `expected` ([`CodecError::KindMismatch`] otherwise).
+pub fn decode_expect(bytes: &[u8], expected: MessageKind) -> Result<(Header, Message), CodecError> {
+    let header = decode_header(bytes)?;
+    if header.kind != expected {
+        return Err(CodecError::KindMismatch { expected, got: header.kind });
+    }
+    decode(bytes)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::wire::{WireAccel, WireCluster, WireMag, WireRfid};
+    use rand::{Rng, SeedableRng};
+    use rand_chacha::ChaCha8Rng;
+
+    fn cluster(i: u32) -> WireCluster {
+        let f = i as f32;
+        WireCluster { weight: 0.125, mean_m: [f * 1.5, -f], cov_m2: [0.5 + f, 0.01 * f, 0.7] }
+    }
+
+    pub(crate) fn samples() -> Vec<Message> {
+        let sensors = SensorBatch {
+            stamp_ns: 500_000_000,
+            accel: (0..25)
+                .map(|i| WireAccel { stamp_ns: i * 20_000_000, accel_mps2: [0.1 * i as f64, -0.2, 9.81] })
+                .collect(),
+            mag: (0..25).map(|i| WireMag { stamp_ns: i * 20_000_000, mag_ut: [21.0, -3.5, 40.0 + i as f64] }).collect(),
+            rfid: vec![
+                WireRfid { stamp_ns: 1, reader: 1, tag: 7, rss_dbm: [Some(-61.0), None] },
+                WireRfid { stamp_ns: 2, reader: 2, tag: 1_000_001, rss_dbm: [None, Some(-80.5)] },
+                WireRfid { stamp_ns: 3, reader: 1, tag: 3, rss_dbm: [Some(-55.25), Some(-57.0)] },
+            ],
+        };
+        vec![
+            Message::Sensors(sensors),
+            Message::Sensors(SensorBatch::default()),
+            Message::Belief(BeliefSummary {
+                agent: 3,
+                seq: 99,
+                stamp_ns: u64::MAX,
+                clusters: (0..8).map(cluster).collect(),
+            }),
+            Message::Estimate(Estimate {
+                agent: 1,
+                stamp_ns: 123,
+                position_m: [12.5, -3.25],
+                clusters: (0..3).map(cluster).collect(),
+                steps: 1000,
+                recoveries: 2,
+                rejected_samples: 5,
+            }),
+            Message::Control(Control::Hello { agent: 2, pid: 4242 }),
+            Message::Control(Control::Tick { stamp_ns: 1 << 40, tick: 300 }),
+            Message::Control(Control::Done { agent: 2, tick: 300 }),
+            Message::Control(Control::Bye { agent: 2 }),
+            Message::Control(Control::Shutdown),
+        ]
+    }
+
+    fn enc(msg: &Message) -> Vec<u8> {
+        encode(&Header::for_message(msg, 7, 42, 1_000), msg).unwrap()
+    }
+
+    #[test]
+    fn round_trip_every_kind() {
+        for msg in samples() {
+            let bytes = enc(&msg);
+            assert_eq!(encoded_len(&msg).unwrap(), bytes.len());
+            let (h, back) = decode(&bytes).unwrap();
+            assert_eq!(back, msg);
+            assert_eq!(h, Header { version: SCHEMA_VERSION, kind: msg.kind(), sender: 7, seq: 42, stamp_ns: 1_000 });
+            assert_eq!(decode_expect(&bytes, msg.kind()).unwrap().1, msg);
+        }
+    }
+
+    #[test]
+    fn header_layout_is_fixed() {
+        let msg = Message::Control(Control::Shutdown);
+        let bytes = encode(&Header::for_message(&msg, 0x0102_0304, 5, 6), &msg).unwrap();
+        assert_eq!(&bytes[..4], b"CLOC");
+        assert_eq!(&bytes[4..6], &[1, 0]);
+        assert_eq!(bytes[6], 4);
+        assert_eq!(&bytes[7..11], &[4, 3, 2, 1]);
+        assert_eq!(bytes[11], 5);
+        assert_eq!(bytes[19], 6);
+        assert_eq!(bytes.len(), HEADER_LEN + 1);
+    }
+
+    #[test]
+    fn each_error() {
+        let msg = &samples()[2];
+        let good = enc(msg);
+        assert_eq!(decode(&[]), Err(CodecError::Truncated { len: 0 }));
+        assert_eq!(decode(b"CL"), Err(CodecError::Truncated { len: 2 }));
+        assert_eq!(decode(&good[..10]), Err(CodecError::Truncated { len: 10 }));
+        assert!(matches!(decode(&good[..good.len() - 1]), Err(CodecError::Truncated { .. })));
+        assert!(matches!(decode(b"XLOC\x01\x00"), Err(CodecError::BadMagic { .. })));
+        let mut v7 = good.clone();
+        v7[4] = 7;
+        let err = decode(&v7).unwrap_err();
+        assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 1 });
+        assert_eq!(err.to_string(), "schema version 7 is not supported (this build speaks 1)");
+        let mut k = good.clone();
+        k[6] = 9;
+        assert_eq!(decode(&k), Err(CodecError::UnknownKind(9)));
+        let mut trailing = good.clone();
+        trailing.push(0);
+        assert_eq!(decode(&trailing), Err(CodecError::TrailingBytes { extra: 1 }));
+        let big = vec![0u8; MAX_MESSAGE_BYTES + 1];
+        assert!(matches!(decode(&big), Err(CodecError::Oversized { .. })));
+        // A control payload with an unknown variant index.
+        let mut bad = enc(&Message::Control(Control::Shutdown));
+        bad[HEADER_LEN] = 200;
+        assert!(matches!(decode(&bad), Err(CodecError::Malformed(_))));
+        // An over-long varint for the agent id (3 as a 0xfb-prefixed u16) decodes in bincode but
+        // is not canonical.
+        let mut long = good[..HEADER_LEN].to_vec();
+        long.extend_from_slice(&[0xfb, 3, 0]);
+        long.extend_from_slice(&good[HEADER_LEN + 1..]);
+        assert_eq!(decode(&long), Err(CodecError::Malformed("non-canonical encoding".into())));
+        assert_eq!(
+            decode_expect(&good, MessageKind::Control),
+            Err(CodecError::KindMismatch { expected: MessageKind::Control, got: MessageKind::Belief })
+        );
+        let h = Header::for_message(&Message::Control(Control::Shutdown), 0, 0, 0);
+        assert!(matches!(encode(&h, msg), Err(CodecError::KindMismatch { .. })));
+        let h = Header { version: 2, ..Header::for_message(msg, 0, 0, 0) };
+        assert!(matches!(encode(&h, msg), Err(CodecError::UnsupportedVersion { got: 2, .. })));
+    }
+
+    #[test]
+    fn oversized_encode_and_length_claims() {
+        let huge = Message::Belief(BeliefSummary {
+            clusters: vec![WireCluster { weight: 1.0, mean_m: [0.0; 2], cov_m2: [0.0; 3] }; 60_000],
+            ..Default::default()
+        });
+        let mut out = vec![1, 2, 3];
+        assert!(matches!(
+            encode_into(&Header::for_message(&huge, 0, 0, 0), &huge, &mut out),
+            Err(CodecError::Oversized { .. })
+        ));
+        assert_eq!(out, vec![1, 2, 3]);
+        // A sensor batch claiming 2^40 accel samples must not allocate them.
+        let mut claim = enc(&Message::Sensors(SensorBatch::default()));
+        claim.truncate(HEADER_LEN + 1);
+        claim.push(0xfd); // u64 varint follows
+        claim.extend_from_slice(&(1u64 << 40).to_le_bytes());
+        assert!(decode(&claim).is_err());
+    }
+
+    /// ≥ 100 000 random and mutated envelopes: never a panic; each one an error or a message
+    /// whose encoding is exactly the input.
+    #[test]
+    fn fuzz_decode_never_panics() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0xC010C);
+        let valid: Vec<Vec<u8>> = samples().iter().map(enc).collect();
+        let (mut ok, mut err) = (0u32, 0u32);
+        let total = 120_000;
+        for i in 0..total {
+            let mut buf = valid[rng.random_range(0..valid.len())].clone();
+            match i % 6 {
+                0 => {
+                    let n = rng.random_range(0..300);
+                    buf = (0..n).map(|_| rng.random()).collect();
+                    if rng.random_bool(0.5) && buf.len() >= 6 {
+                        buf[..4].copy_from_slice(&MAGIC);
+                        buf[4..6].copy_from_slice(&SCHEMA_VERSION.to_le_bytes());
+                        if buf.len() > 6 {
+                            buf[6] = rng.random_range(1..=4);
+                        }
+                    }
+                }
+                1 => {
+                    for _ in 0..rng.random_range(1..4) {
+                        let at = rng.random_range(0..buf.len());
+                        buf[at] ^= 1 << rng.random_range(0..8);
+                    }
+                }
+                2 => {
+                    let at = rng.random_range(0..=buf.len());
+                    buf.insert(at, rng.random());
+                }
+                3 => {
+                    let at = rng.random_range(0..buf.len());
+                    buf.remove(at);
+                }
+                4 => {
+                    let at = rng.random_range(0..buf.len());
+                    buf.truncate(at);
+                }
+                _ => {
+                    // Mutate only the payload, keeping a valid header.
+                    if buf.len() > HEADER_LEN {
+                        let at = rng.random_range(HEADER_LEN..buf.len());
+                        buf[at] = rng.random();
+                    }
+                }
+            }
+            match decode(&buf) {
+                Ok((h, msg)) => {
+                    ok += 1;
+                    assert_eq!(encode(&h, &msg).unwrap(), buf, "accepted bytes must re-encode identically");
+                }
+                Err(_) => err += 1,
+            }
+        }
+        eprintln!("fuzz: {ok} accepted, {err} rejected");
+        assert_eq!(ok + err, total);
+        assert!(err > total / 2, "most mutations must be rejected ({err} of {total})");
+    }
+}

@@ -1,0 +1,398 @@
+//! iceoryx2 backend: zero-copy shared memory between processes on one host.
+//!
+//! - One `ipc::Service` pair per topic: a publish-subscribe service of `[u8]` slices with a
+//!   `u64` user header (the publisher's sequence number), and an event service of the same name
+//!   whose notifier the publisher triggers after each send. Subscribers block on the event
+//!   listener (one subscriber) or a `WaitSet` of listeners (several): event-driven, no spinning.
+//! - Every service is opened or created by [`open_services`], the single place holding the
+//!   limits, all sized from [`IceoryxOptions::max_agents`] (iceoryx2 requires an opener's
+//!   settings to be compatible with the creator's, so every process of a run must pass the
+//!   same `max_agents`).
+//! - Payloads are slices: a publisher starts with room for [`INITIAL_SLICE_BYTES`] and grows its
+//!   data segment by powers of two for larger messages (up to [`crate::MAX_PAYLOAD_BYTES`]).
+//!   Shared memory per publisher ≈ max_subscribers × (depth + 1) × largest slice.
+//! - The explicit default [`Config`] is always used: iceoryx2 never reads
+//!   `./config/iceoryx2.toml` (or a user/global config file). Signal handling is disabled
+//!   (`SignalHandlingMode::Disabled`): the process owner decides about Ctrl-C.
+//! - Start-up cleanup: [`IceoryxTransport::new`] lists all nodes (`Node::list`) and removes the
+//!   stale resources of dead ones (a crashed or killed process), so a new run can start.
+//!   [`crate::Subscriber::publishers`] runs the same cleanup before counting, which is how a
+//!   killed publisher is detected.
+//! - Drops: services use safe overflow (a full subscriber buffer overwrites its oldest sample,
+//!   publishers never block). iceoryx2 does not report the overwrite, so each sample carries
+//!   its publisher's sequence number in the user header and the subscriber counts gaps per
+//!   publisher id (a gap is counted when the next sample from that publisher is received).
+
+use std::cell::RefCell;
+use std::rc::Rc;
+use std::time::{Duration, Instant};
+
+use ::iceoryx2::node::NodeView;
+use ::iceoryx2::port::listener::Listener;
+use ::iceoryx2::port::notifier::Notifier;
+use ::iceoryx2::port::publisher::Publisher as IoxPublisher;
+use ::iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use ::iceoryx2::prelude::*;
+use ::iceoryx2::service::port_factory::event::PortFactory as EventFactory;
+use ::iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+use crate::{
+    BackendKind, GapCounter, MAX_DEPTH, Publisher, Subscriber, Topic, Transport, TransportError, WaitHandle,
+    WaitInner, check_depth, check_payload,
+};
+
+/// The listener type [`crate::wait_any`] blocks on.
+pub type IceListener = Listener<ipc::Service>;
+
+type PubId = ::iceoryx2::identifiers::UniquePublisherId;
+
+/// Initial slice capacity of a publisher, bytes (grows by powers of two beyond).
+pub const INITIAL_SLICE_BYTES: usize = 4096;
+
+const EVENT_DATA: usize = 0;
+const EVENT_PUBLISHER_DROPPED: usize = 1;
+const EVENT_PUBLISHER_DEAD: usize = 2;
+
+fn err(what: impl std::fmt::Display) -> TransportError {
+    TransportError::backend(BackendKind::Iceoryx2, what.to_string())
+}
+
+/// Options of the iceoryx2 backend.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct IceoryxOptions {
+    /// Largest number of agents of a run; sizes every service's limits. All processes of a run
+    /// must use the same value.
+    pub max_agents: usize,
+    /// Node name (shows in iceoryx2 tooling); default `coloc-<pid>`.
+    pub node_name: Option<String>,
+}
+
+impl IceoryxOptions {
+    /// Options for a run of up to `max_agents` agents.
+    pub fn new(max_agents: usize) -> Self {
+        Self { max_agents, node_name: None }
+    }
+}
+
+/// The limits of every service, derived from `max_agents`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Publishers per topic: the owner, a restarted owner whose dead predecessor is not yet
+    /// cleaned up, and tools — `max_agents + 2`.
+    pub max_publishers: usize,
+    /// Subscribers per topic: every other agent, the world and a recorder — `max_agents + 2`.
+    pub max_subscribers: usize,
+    /// Nodes (one per process) per topic: `2 * max_agents + 4` (world, agents, restarts, tools).
+    pub max_nodes: usize,
+    /// Largest subscriber buffer: [`MAX_DEPTH`].
+    pub max_buffer: usize,
+    /// History kept for late subscribers: 0 (none, like every backend).
+    pub history: usize,
+}
+
+impl Limits {
+    /// The limits for a run of up to `max_agents` agents.
+    pub fn for_agents(max_agents: usize) -> Self {
+        let n = max_agents.max(1);
+        Self { max_publishers: n + 2, max_subscribers: n + 2, max_nodes: 2 * n + 4, max_buffer: MAX_DEPTH, history: 0 }
+    }
+}
+
+struct Services {
+    pubsub: PubSubFactory<ipc::Service, [u8], u64>,
+    event: EventFactory<ipc::Service>,
+}
+
+/// Opens or creates the pub/sub and event services of `topic` — the only place services are
+/// built, so all processes agree on their settings.
+fn open_services(node: &Node<ipc::Service>, topic: &Topic, limits: &Limits) -> Result<Services, TransportError> {
+    let name: ServiceName = topic
+        .iceoryx2_service_name()
+        .try_into()
+        .map_err(|e| err(format!("service name {:?}: {e:?}", topic.key())))?;
+    let hint = "(all processes of a run must use the same iceoryx2 version and max_agents)";
+    let pubsub = node
+        .service_builder(&name)
+        .publish_subscribe::<[u8]>()
+        .user_header::<u64>()
+        .max_publishers(limits.max_publishers)
+        .max_subscribers(limits.max_subscribers)
+        .max_nodes(limits.max_nodes)
+        .subscriber_max_buffer_size(limits.max_buffer)
+        .subscriber_max_borrowed_samples(1)
+        .history_size(limits.history)
+        .enable_safe_overflow(true)
+        .open_or_create()
+        .map_err(|e| err(format!("pub/sub service {}: {e} {hint}", topic.key())))?;
+    let event = node
+        .service_builder(&name)
+        .event()
+        .max_notifiers(limits.max_publishers)
+        .max_listeners(limits.max_subscribers)
+        .max_nodes(limits.max_nodes)
+        .event_id_max_value(EVENT_PUBLISHER_DEAD)
+        .notifier_dropped_event(EventId::new(EVENT_PUBLISHER_DROPPED))
+        .notifier_dead_event(EventId::new(EVENT_PUBLISHER_DEAD))
+        .open_or_create()
+        .map_err(|e| err(format!("event service {}: {e} {hint}", topic.key())))?;
+    Ok(Services { pubsub, event })
+}
+
+/// Removes the stale resources of every dead node visible under `config`; returns how many
+/// nodes were cleaned.
+fn cleanup_dead_nodes(config: &Config) -> Result<usize, TransportError> {
+    let mut dead = Vec::new();
+    Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    })
+    .map_err(|e| err(format!("listing nodes: {e:?}")))?;
+    let mut cleaned = 0;
+    for view in dead {
+        let id = *view.id();
+        match view.try_remove_stale_resources() {
+            Ok(()) => cleaned += 1,
+            // Another process is cleaning it, or it is gone already: fine.
+            Err(e) => {
+                let _ = (id, e);
+            }
+        }
+    }
+    Ok(cleaned)
+}
+
+/// The iceoryx2 backend: one node per instance. Not `Send` (iceoryx2 ipc ports are not).
+#[derive(Debug)]
+pub struct IceoryxTransport {
+    node: Rc<Node<ipc::Service>>,
+    config: Rc<Config>,
+    limits: Limits,
+    cleaned_at_start: usize,
+}
+
+impl std::fmt::Debug for Services {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("Services")
+    }
+}
+
+impl IceoryxTransport {
+    /// Creates a node (explicit default config, signal handling disabled) and cleans up the
+    /// stale resources of dead nodes.
+    pub fn new(options: &IceoryxOptions) -> Result<Self, TransportError> {
+        if options.max_agents == 0 {
+            return Err(TransportError::Config("iceoryx2: max_agents must be at least 1".into()));
+        }
+        let config = Config::default();
+        let name = options.node_name.clone().unwrap_or_else(|| format!("coloc-{}", std::process::id()));
+        let node_name = NodeName::new(&name).map_err(|e| err(format!("node name {name:?}: {e:?}")))?;
+        let cleaned_at_start = cleanup_dead_nodes(&config)?;
+        let node = NodeBuilder::new()
+            .config(&config)
+            .name(&node_name)
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| err(format!("creating node {name:?}: {e:?}")))?;
+        Ok(Self {
+            node: Rc::new(node),
+            config: Rc::new(config),
+            limits: Limits::for_agents(options.max_agents),
+            cleaned_at_start,
+        })
+    }
+
+    /// The service limits in use.
+    pub fn limits(&self) -> Limits {
+        self.limits
+    }
+
+    /// Dead nodes whose resources were removed when this transport started.
+    pub fn cleaned_at_start(&self) -> usize {
+        self.cleaned_at_start
+    }
+
+    /// Removes the stale resources of dead nodes now; returns how many were cleaned.
+    pub fn cleanup_dead_nodes(&self) -> Result<usize, TransportError> {
+        cleanup_dead_nodes(&self.config)
+    }
+}
+
+impl Transport for IceoryxTransport {
+    fn kind(&self) -> BackendKind {
+        BackendKind::Iceoryx2
+    }
+
+    fn publisher(&self, topic: &Topic) -> Result<Box<dyn Publisher>, TransportError> {
+        let services = open_services(&self.node, topic, &self.limits)?;
+        let port = services
+            .pubsub
+            .publisher_builder()
+            .initial_max_slice_len(INITIAL_SLICE_BYTES)
+            .allocation_strategy(AllocationStrategy::PowerOfTwo)
+            .max_loaned_samples(1)
+            .create()
+            .map_err(|e| err(format!("publisher on {topic}: {e}")))?;
+        let notifier = services
+            .event
+            .notifier_builder()
+            .default_event_id(EventId::new(EVENT_DATA))
+            .create()
+            .map_err(|e| err(format!("notifier on {topic}: {e:?}")))?;
+        Ok(Box::new(IcePublisher { topic: topic.clone(), port, notifier, services, seq: 0 }))
+    }
+
+    fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError> {
+        check_depth(depth)?;
+        let services = open_services(&self.node, topic, &self.limits)?;
+        let port = services
+            .pubsub
+            .subscriber_builder()
+            .buffer_size(depth)
+            .create()
+            .map_err(|e| err(format!("subscriber on {topic}: {e:?}")))?;
+        let listener = services
+            .event
+            .listener_builder()
+            .create()
+            .map_err(|e| err(format!("listener on {topic}: {e:?}")))?;
+        Ok(Box::new(IceSubscriber {
+            topic: topic.clone(),
+            port,
+            listener,
+            services,
+            config: self.config.clone(),
+            gaps: RefCell::new(GapCounter::new()),
+        }))
+    }
+}
+
+struct IcePublisher {
+    topic: Topic,
+    port: IoxPublisher<ipc::Service, [u8], u64>,
+    notifier: Notifier<ipc::Service>,
+    services: Services,
+    seq: u64,
+}
+
+impl std::fmt::Debug for IcePublisher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("IcePublisher").field("topic", &self.topic).field("seq", &self.seq).finish()
+    }
+}
+
+impl Publisher for IcePublisher {
+    fn topic(&self) -> &Topic {
+        &self.topic
+    }
+
+    fn send(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+        check_payload(bytes)?;
+        let mut sample = self
+            .port
+            .loan_slice_uninit(bytes.len())
+            .map_err(|e| err(format!("loan of {} bytes on {}: {e:?}", bytes.len(), self.topic)))?;
+        *sample.user_header_mut() = self.seq;
+        let sample = sample.write_from_slice(bytes);
+        sample.send().map_err(|e| err(format!("send on {}: {e:?}", self.topic)))?;
+        self.seq += 1;
+        self.notifier.notify().map_err(|e| err(format!("notify on {}: {e:?}", self.topic)))?;
+        Ok(())
+    }
+
+    fn has_subscribers(&self) -> Result<bool, TransportError> {
+        Ok(self.services.pubsub.dynamic_config().number_of_subscribers() > 0)
+    }
+}
+
+struct IceSubscriber {
+    topic: Topic,
+    port: IoxSubscriber<ipc::Service, [u8], u64>,
+    listener: IceListener,
+    services: Services,
+    config: Rc<Config>,
+    gaps: RefCell<GapCounter<PubId>>,
+}
+
+impl std::fmt::Debug for IceSubscriber {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("IceSubscriber").field("topic", &self.topic).finish()
+    }
+}
+
+impl Subscriber for IceSubscriber {
+    fn topic(&self) -> &Topic {
+        &self.topic
+    }
+
+    fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
+        match self.port.receive() {
+            Ok(Some(sample)) => {
+                self.gaps.borrow_mut().observe(sample.header().publisher_id(), *sample.user_header());
+                Ok(Some(sample.payload().to_vec()))
+            }
+            Ok(None) => Ok(None),
+            Err(e) => Err(err(format!("receive on {}: {e:?}", self.topic))),
+        }
+    }
+
+    fn has_pending(&self) -> Result<bool, TransportError> {
+        self.port.has_samples().map_err(|e| err(format!("has_samples on {}: {e:?}", self.topic)))
+    }
+
+    fn dropped(&self) -> u64 {
+        self.gaps.borrow().lost()
+    }
+
+    fn publishers(&mut self) -> Result<usize, TransportError> {
+        cleanup_dead_nodes(&self.config)?;
+        Ok(self.services.pubsub.dynamic_config().number_of_publishers())
+    }
+
+    fn wait_handle(&self) -> WaitHandle<'_> {
+        WaitHandle(WaitInner::Iceoryx2(&self.listener))
+    }
+}
+
+fn drain(listener: &IceListener) -> Result<(), TransportError> {
+    listener.try_wait(|_| {}).map(|_| ()).map_err(|e| err(format!("listener: {e:?}")))
+}
+
+/// Blocks on the listeners until `pending()` holds or `deadline` passes. Drains each
+/// listener's events before checking, so an event that arrives after the check wakes us.
+pub(crate) fn wait_listeners(
+    listeners: &[&IceListener],
+    deadline: Instant,
+    mut pending: impl FnMut() -> Result<bool, TransportError>,
+) -> Result<bool, TransportError> {
+    loop {
+        for l in listeners {
+            drain(l)?;
+        }
+        if pending()? {
+            return Ok(true);
+        }
+        let now = Instant::now();
+        if now >= deadline {
+            return Ok(false);
+        }
+        let remaining = (deadline - now).max(Duration::from_micros(1));
+        if let [only] = listeners {
+            only.timed_wait(|_| {}, remaining).map_err(|e| err(format!("timed_wait: {e:?}")))?;
+        } else {
+            let waitset = WaitSetBuilder::new()
+                .signal_handling_mode(SignalHandlingMode::Disabled)
+                .create::<ipc::Service>()
+                .map_err(|e| err(format!("waitset: {e:?}")))?;
+            let mut guards = Vec::with_capacity(listeners.len());
+            for l in listeners {
+                guards.push(waitset.attach_notification(*l).map_err(|e| err(format!("waitset attach: {e:?}")))?);
+            }
+            waitset
+                .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, remaining)
+                .map_err(|e| err(format!("waitset wait: {e:?}")))?;
+            drop(guards);
+        }
+    }
+}

@@ -1,0 +1,394 @@
+//! zenoh backend: TCP peers, for the field (and for multi-process runs without shared memory).
+//!
+//! - **Peer mode** with explicit endpoints. Unless the user's config file sets them, this
+//!   backend sets: `mode = "peer"`, `scouting/multicast/enabled = false` (no multicast
+//!   discovery), `scouting/gossip/enabled = true` (a peer learns the loopback/listen locators of
+//!   the peers of its peers and connects to them, so processes that all connect to one
+//!   well-known peer — the world — form a full mesh), `listen/endpoints =
+//!   ["tcp/127.0.0.1:0"]` (or [`ZenohOptions::listen`]), `connect/endpoints =
+//!   `[`ZenohOptions::connect`] and a faster connect retry (50 ms → 1 s instead of 1 s → 4 s).
+//!   A JSON5 config file ([`ZenohOptions::config_file`]) is the base; any key it sets is left
+//!   alone (giving the same key both in the file and as an option is an error).
+//! - A multi-thread tokio runtime with one worker is owned by the transport (zenoh panics on a
+//!   current-thread runtime); session and declarations are resolved on it, puts are
+//!   synchronous. Do not call this API from inside an async runtime.
+//! - Subscribers are callbacks that push into a bounded queue (drop oldest, counted) and wake
+//!   the transport's condition variable; [`crate::wait_any`] blocks on it.
+//! - Each put carries a 16-byte attachment (publisher id, sequence number): subscribers count
+//!   sequence gaps as lost messages (e.g. belief summaries dropped under congestion).
+//! - `CongestionControl::Block` for the streams where [`crate::Stream::must_arrive`] (control,
+//!   sensors, estimates), `Drop` for belief summaries.
+//! - Liveness: each publisher declares a liveliness token below its topic
+//!   ([`crate::Topic::liveliness_key`]); each subscriber watches them, so
+//!   [`crate::Subscriber::publishers`] drops within milliseconds when a publisher process is
+//!   killed (its TCP link closes), or after the link lease (10 s by default) when it freezes.
+//! - Publications sent before a subscriber's declaration has reached the publisher's session
+//!   are lost: use [`crate::wait_for_subscribers`] or [`ZenohTransport::wait_for_peers`].
+
+use std::collections::{HashSet, VecDeque};
+use std::hash::{Hash, Hasher};
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use ::zenoh::Wait;
+use ::zenoh::qos::CongestionControl;
+use ::zenoh::sample::{Sample, SampleKind};
+
+use crate::{
+    BackendKind, GapCounter, Publisher, Signal, Subscriber, Topic, Transport, TransportError, WaitHandle, WaitInner,
+    check_depth, check_payload,
+};
+
+fn err(what: impl std::fmt::Display) -> TransportError {
+    TransportError::backend(BackendKind::Zenoh, what.to_string())
+}
+
+/// Options of the zenoh backend.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct ZenohOptions {
+    /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`; empty = `tcp/127.0.0.1:0` (an
+    /// ephemeral loopback port) unless the config file sets `listen/endpoints`.
+    pub listen: Vec<String>,
+    /// Endpoints to connect to, e.g. `tcp/127.0.0.1:7447`.
+    pub connect: Vec<String>,
+    /// A zenoh JSON5 config file (field use: TLS, other interfaces, multicast...).
+    pub config_file: Option<PathBuf>,
+}
+
+impl ZenohOptions {
+    /// Listen on `listen`, connect to `connect`, no config file.
+    pub fn endpoints(listen: &[&str], connect: &[&str]) -> Self {
+        Self {
+            listen: listen.iter().map(|s| s.to_string()).collect(),
+            connect: connect.iter().map(|s| s.to_string()).collect(),
+            config_file: None,
+        }
+    }
+}
+
+/// `tcp/127.0.0.1:PORT`.
+pub fn loopback_endpoint(port: u16) -> String {
+    format!("tcp/127.0.0.1:{port}")
+}
+
+fn user_sets(user: &serde_json::Value, path: &str) -> bool {
+    let mut v = user;
+    for chunk in path.split('/') {
+        match v.get(chunk) {
+            Some(next) => v = next,
+            None => return false,
+        }
+    }
+    true
+}
+
+fn json_list(items: &[String]) -> String {
+    serde_json::Value::from(items.to_vec()).to_string()
+}
+
+/// The zenoh config this backend opens with (exposed for inspection and tests).
+pub fn build_config(options: &ZenohOptions) -> Result<::zenoh::Config, TransportError> {
+    let (mut config, user) = match &options.config_file {
+        Some(path) => {
+            let text = std::fs::read_to_string(path)
+                .map_err(|e| TransportError::Config(format!("zenoh config {}: {e}", path.display())))?;
+            let user: serde_json::Value = json5::from_str(&text)
+                .map_err(|e| TransportError::Config(format!("zenoh config {}: {e}", path.display())))?;
+            let config = ::zenoh::Config::from_json5(&text)
+                .map_err(|e| TransportError::Config(format!("zenoh config {}: {e}", path.display())))?;
+            (config, user)
+        }
+        None => (::zenoh::Config::default(), serde_json::Value::Null),
+    };
+    let mut set = |key: &str, json: String| -> Result<(), TransportError> {
+        if user_sets(&user, key) {
+            return Ok(());
+        }
+        config.insert_json5(key, &json).map_err(|e| TransportError::Config(format!("zenoh {key} = {json}: {e}")))
+    };
+    set("mode", "\"peer\"".into())?;
+    set("scouting/multicast/enabled", "false".into())?;
+    set("scouting/gossip/enabled", "true".into())?;
+    set("connect/retry/period_init_ms", "50".into())?;
+    set("connect/retry/period_max_ms", "1000".into())?;
+    for (key, given) in [("listen/endpoints", &options.listen), ("connect/endpoints", &options.connect)] {
+        if !given.is_empty() && user_sets(&user, key) {
+            return Err(TransportError::Config(format!("zenoh {key} is set both in the config file and as an option")));
+        }
+    }
+    let listen = if options.listen.is_empty() { vec!["tcp/127.0.0.1:0".to_string()] } else { options.listen.clone() };
+    set("listen/endpoints", json_list(&listen))?;
+    set("connect/endpoints", json_list(&options.connect))?;
+    Ok(config)
+}
+
+#[derive(Debug)]
+struct Inner {
+    runtime: tokio::runtime::Runtime,
+    session: ::zenoh::Session,
+    signal: Arc<Signal>,
+    zid_hash: u64,
+    next_publisher: AtomicU64,
+}
+
+impl Drop for Inner {
+    fn drop(&mut self) {
+        let session = self.session.clone();
+        let _ = self.runtime.block_on(async move { session.close().await });
+    }
+}
+
+/// The zenoh backend: one session (cheap to clone; clones share it). `Send + Sync`.
+#[derive(Debug, Clone)]
+pub struct ZenohTransport {
+    inner: Arc<Inner>,
+}
+
+impl ZenohTransport {
+    /// Opens a peer session (see the module docs for the settings).
+    pub fn new(options: &ZenohOptions) -> Result<Self, TransportError> {
+        let config = build_config(options)?;
+        let runtime = tokio::runtime::Builder::new_multi_thread()
+            .worker_threads(1)
+            .thread_name("coloc-zenoh")
+            .enable_all()
+            .build()
+            .map_err(|e| err(format!("tokio runtime: {e}")))?;
+        let session = runtime
+            .block_on(async { ::zenoh::open(config).await })
+            .map_err(|e| err(format!("opening session: {e}")))?;
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        session.zid().to_string().hash(&mut h);
+        std::process::id().hash(&mut h);
+        let zid_hash = h.finish();
+        Ok(Self {
+            inner: Arc::new(Inner {
+                runtime,
+                session,
+                signal: Arc::new(Signal::default()),
+                zid_hash,
+                next_publisher: AtomicU64::new(0),
+            }),
+        })
+    }
+
+    /// This session's zenoh id.
+    pub fn zid(&self) -> String {
+        self.inner.session.zid().to_string()
+    }
+
+    /// Number of peers this session is connected to.
+    pub fn peers(&self) -> usize {
+        let session = self.inner.session.clone();
+        self.inner.runtime.block_on(async move { session.info().peers_zid().await.count() })
+    }
+
+    /// Polls (every 2 ms) until at least `n` peers are connected or `timeout` passes; returns
+    /// the last count.
+    pub fn wait_for_peers(&self, n: usize, timeout: Duration) -> usize {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let count = self.peers();
+            if count >= n || Instant::now() >= deadline {
+                return count;
+            }
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    }
+}
+
+impl Transport for ZenohTransport {
+    fn kind(&self) -> BackendKind {
+        BackendKind::Zenoh
+    }
+
+    fn publisher(&self, topic: &Topic) -> Result<Box<dyn Publisher>, TransportError> {
+        let congestion =
+            if topic.stream().must_arrive() { CongestionControl::Block } else { CongestionControl::Drop };
+        let n = self.inner.next_publisher.fetch_add(1, Ordering::Relaxed);
+        let id = self.inner.zid_hash.wrapping_add(n.wrapping_mul(0x9E37_79B9_7F4A_7C15));
+        let session = self.inner.session.clone();
+        let key = topic.key().to_string();
+        let token_key = topic.liveliness_key(id);
+        let (publisher, token) = self
+            .inner
+            .runtime
+            .block_on(async move {
+                let publisher = session.declare_publisher(key).congestion_control(congestion).await?;
+                let token = session.liveliness().declare_token(token_key).await?;
+                Ok::<_, ::zenoh::Error>((publisher, token))
+            })
+            .map_err(|e| err(format!("publisher on {topic}: {e}")))?;
+        Ok(Box::new(ZPublisher { topic: topic.clone(), publisher, _token: token, id, seq: 0 }))
+    }
+
+    fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError> {
+        check_depth(depth)?;
+        let shared = Arc::new(Shared {
+            depth,
+            state: Mutex::new(State { queue: VecDeque::new(), dropped: 0, gaps: GapCounter::new() }),
+            alive: Mutex::new(HashSet::new()),
+        });
+        let session = self.inner.session.clone();
+        let key = topic.key().to_string();
+        let pattern = topic.liveliness_pattern();
+        let (on_data, on_alive) = (shared.clone(), shared.clone());
+        let (sig_data, sig_alive) = (self.inner.signal.clone(), self.inner.signal.clone());
+        let (subscriber, liveliness) = self
+            .inner
+            .runtime
+            .block_on(async move {
+                let subscriber = session
+                    .declare_subscriber(key)
+                    .callback(move |sample: Sample| {
+                        on_data.push(&sample);
+                        sig_data.notify();
+                    })
+                    .await?;
+                let liveliness = session
+                    .liveliness()
+                    .declare_subscriber(pattern)
+                    .history(true)
+                    .callback(move |sample: Sample| {
+                        let key = sample.key_expr().as_str().to_string();
+                        let mut alive = on_alive.alive.lock().unwrap_or_else(|e| e.into_inner());
+                        match sample.kind() {
+                            SampleKind::Put => alive.insert(key),
+                            SampleKind::Delete => alive.remove(&key),
+                        };
+                        drop(alive);
+                        sig_alive.notify();
+                    })
+                    .await?;
+                Ok::<_, ::zenoh::Error>((subscriber, liveliness))
+            })
+            .map_err(|e| err(format!("subscriber on {topic}: {e}")))?;
+        Ok(Box::new(ZSubscriber {
+            topic: topic.clone(),
+            shared,
+            signal: self.inner.signal.clone(),
+            _subscriber: subscriber,
+            _liveliness: liveliness,
+        }))
+    }
+}
+
+struct ZPublisher {
+    topic: Topic,
+    publisher: ::zenoh::pubsub::Publisher<'static>,
+    _token: ::zenoh::liveliness::LivelinessToken,
+    id: u64,
+    seq: u64,
+}
+
+impl std::fmt::Debug for ZPublisher {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ZPublisher").field("topic", &self.topic).field("seq", &self.seq).finish()
+    }
+}
+
+impl Publisher for ZPublisher {
+    fn topic(&self) -> &Topic {
+        &self.topic
+    }
+
+    fn send(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+        check_payload(bytes)?;
+        let mut attachment = Vec::with_capacity(16);
+        attachment.extend_from_slice(&self.id.to_le_bytes());
+        attachment.extend_from_slice(&self.seq.to_le_bytes());
+        self.publisher
+            .put(bytes.to_vec())
+            .attachment(attachment)
+            .wait()
+            .map_err(|e| err(format!("put on {}: {e}", self.topic)))?;
+        self.seq += 1;
+        Ok(())
+    }
+
+    fn has_subscribers(&self) -> Result<bool, TransportError> {
+        self.publisher
+            .matching_status()
+            .wait()
+            .map(|s| s.matching())
+            .map_err(|e| err(format!("matching status on {}: {e}", self.topic)))
+    }
+}
+
+#[derive(Debug)]
+struct State {
+    queue: VecDeque<Vec<u8>>,
+    dropped: u64,
+    gaps: GapCounter<u64>,
+}
+
+#[derive(Debug)]
+struct Shared {
+    depth: usize,
+    state: Mutex<State>,
+    alive: Mutex<HashSet<String>>,
+}
+
+impl Shared {
+    fn push(&self, sample: &Sample) {
+        let bytes = sample.payload().to_bytes().into_owned();
+        let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(att) = sample.attachment() {
+            let att = att.to_bytes();
+            if let (Some(id), Some(seq)) = (
+                att.get(0..8).and_then(|s| <[u8; 8]>::try_from(s).ok()),
+                att.get(8..16).and_then(|s| <[u8; 8]>::try_from(s).ok()),
+            ) {
+                st.gaps.observe(u64::from_le_bytes(id), u64::from_le_bytes(seq));
+            }
+        }
+        if st.queue.len() >= self.depth {
+            st.queue.pop_front();
+            st.dropped += 1;
+        }
+        st.queue.push_back(bytes);
+    }
+}
+
+struct ZSubscriber {
+    topic: Topic,
+    shared: Arc<Shared>,
+    signal: Arc<Signal>,
+    _subscriber: ::zenoh::pubsub::Subscriber<()>,
+    _liveliness: ::zenoh::pubsub::Subscriber<()>,
+}
+
+impl std::fmt::Debug for ZSubscriber {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ZSubscriber").field("topic", &self.topic).finish()
+    }
+}
+
+impl Subscriber for ZSubscriber {
+    fn topic(&self) -> &Topic {
+        &self.topic
+    }
+
+    fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
+        Ok(self.shared.state.lock().unwrap_or_else(|e| e.into_inner()).queue.pop_front())
+    }
+
+    fn has_pending(&self) -> Result<bool, TransportError> {
+        Ok(!self.shared.state.lock().unwrap_or_else(|e| e.into_inner()).queue.is_empty())
+    }
+
+    fn dropped(&self) -> u64 {
+        let st = self.shared.state.lock().unwrap_or_else(|e| e.into_inner());
+        st.dropped + st.gaps.lost()
+    }
+
+    fn publishers(&mut self) -> Result<usize, TransportError> {
+        Ok(self.shared.alive.lock().unwrap_or_else(|e| e.into_inner()).len())
+    }
+
+    fn wait_handle(&self) -> WaitHandle<'_> {
+        WaitHandle(WaitInner::Signal(&self.signal))
+    }
+}
