@@ -42,6 +42,20 @@ enum Command {
     },
     /// Fit the path-loss model on the scenario's calibration walk and compare with the truth.
     Calibrate { scenario: PathBuf },
+    /// Run the filters and plain baselines on a real recording (xyz10 or rtt-two-phones folder).
+    Eval {
+        dataset: coloc_sim::eval::Dataset,
+        path: PathBuf,
+        /// Output directory (default: out/eval-<dataset>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// First seed of the filter runs; run r uses seed + r.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Number of seeds for the filter figures (the median over seeds is reported).
+        #[arg(long, default_value_t = 5)]
+        runs: u32,
+    },
 }
 
 fn main() -> ExitCode {
@@ -69,6 +83,26 @@ fn real_main() -> Result<()> {
             jobs,
             variants,
         } => run(scenario, runs, seed, out, jobs, variants),
+        Command::Eval {
+            dataset,
+            path,
+            out,
+            seed,
+            runs,
+        } => {
+            let opts = coloc_sim::eval::EvalOptions {
+                dataset,
+                path,
+                seed,
+                runs: runs.max(1),
+            };
+            let report = coloc_sim::eval::run(&opts)?;
+            let out = out.unwrap_or_else(|| PathBuf::from("out").join(format!("eval-{}", dataset.name())));
+            print!("{}", coloc_sim::eval::table(&report.summary.rows));
+            coloc_sim::eval::write_outputs(&out, &report)?;
+            println!("{:.1} s wall; wrote {}", report.summary.wall_s, out.display());
+            Ok(())
+        }
         Command::Calibrate { scenario } => {
             let sc = Scenario::load(&scenario)?;
             let map = sc.floor_map().context("building the floor map")?;

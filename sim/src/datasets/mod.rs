@@ -12,7 +12,7 @@
 //! Every reader returns a [`ReadError`] naming the file and the 1-based line of a malformed line,
 //! and counts the lines it skipped by type ([`Skipped`]) instead of dropping them silently.
 
-// baselines: added with the plain methods.
+pub mod baselines;
 pub mod getsensordata;
 pub mod rtt_two_phones;
 pub mod xyz10;
