@@ -11,7 +11,10 @@
 //!   are run: `rv`, magnetometer samples synthesized from the Android rotation vector (a unit
 //!   field pointing to magnetic north, rotated into the phone frame: the agent's tilt-compensated
 //!   heading is then the rotation-vector yaw, the same heading the baseline uses), and `mag`, the
-//!   raw magnetometer with the agent's own ellipse correction.
+//!   raw magnetometer. The agent's online ellipse correction is off on xyz10 ([`xyz10_filter`]
+//!   says why), and the `pdr` rows run on a wall-free map wider than the floor ([`open_map`]):
+//!   the agent clamps a variant without the map to the map's bounds, which would act as the
+//!   building's outline.
 //! - **rtt_two_phones** (`PATH` = the `Laboratory` folder, or any scenario folder with circles
 //!   1..5): path loss and RTT bias fitted on circle 1 per phone, evaluated on circles 2–5 for
 //!   both phones: RSS weighted centroid, RSS least-squares multilateration, RTT multilateration
@@ -181,8 +184,8 @@ pub fn run(opts: &EvalOptions) -> Result<EvalReport> {
 // ---------------------------------------------------------------------------------------------
 // xyz10
 
-/// Magnetometer samples synthesized from the rotation vector: a field of 1 µT... scaled to 40 µT
-/// pointing to magnetic north and 45° down, rotated into the phone frame.
+/// Magnetometer samples synthesized from the rotation vector: a 40 µT field pointing to magnetic
+/// north and 45° down, rotated into the phone frame.
 pub fn synthetic_mag(trace: &Xyz10Trace) -> Vec<MagSample> {
     let field_enu = [0.0, 28.0, -28.0];
     trace
@@ -521,7 +524,7 @@ pub const KALMAN_ACCEL_CANDIDATES: [f64; 5] = [0.005, 0.01, 0.02, 0.05, 0.1];
 /// Particles of the `rss` filter on the Laboratory floor (about 27 m × 11 m).
 pub const RTT_PARTICLES: usize = 2000;
 
-fn rtt_map(aps: &[(u32, P2)], walks: &[&Walk]) -> Result<Arc<FloorMap>> {
+pub fn rtt_map(aps: &[(u32, P2)], walks: &[&Walk]) -> Result<Arc<FloorMap>> {
     let pts = aps.iter().map(|a| a.1).chain(
         walks
             .iter()
@@ -557,7 +560,7 @@ fn scan_fixes(
 
 /// Errors of a per-scan method; a scan without a fix holds the previous fix (none before the
 /// first: not scored).
-fn fix_errors(fixes: &[(u64, Option<P2>, P2)]) -> (Vec<f64>, Vec<(u64, P2, P2)>) {
+fn fix_errors(fixes: &[(u64, Option<P2>, P2)]) -> ScoredRun {
     let mut last = None;
     let mut errs = Vec::new();
     let mut pts = Vec::new();
@@ -684,7 +687,7 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
             let log = pick(w);
             let walk = format!("c{} {phone}", w.circle);
             let model = cal.rss.model;
-            let mut add = |label: &str, kind: &'static str, runs: Vec<(Vec<f64>, Vec<(u64, P2, P2)>)>| {
+            let mut add = |label: &str, kind: &'static str, runs: Vec<ScoredRun>| {
                 let errs: Vec<Vec<f64>> = runs.iter().map(|r| r.0.clone()).collect();
                 for (r, (_, pts)) in runs.iter().enumerate() {
                     for &(t, truth, est) in pts {
@@ -773,7 +776,10 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
     })
 }
 
-fn kalman_errors(fixes: &[(u64, Option<P2>, P2)], accel_sigma: f64, fix_sigma: f64) -> (Vec<f64>, Vec<(u64, P2, P2)>) {
+/// One run's errors and its (stamp, truth, estimate) points.
+type ScoredRun = (Vec<f64>, Vec<(u64, P2, P2)>);
+
+fn kalman_errors(fixes: &[(u64, Option<P2>, P2)], accel_sigma: f64, fix_sigma: f64) -> ScoredRun {
     let input: Vec<(u64, Option<P2>)> = fixes.iter().map(|f| (f.0, f.1)).collect();
     let smoothed = cv_kalman(&input, accel_sigma, fix_sigma);
     let joined: Vec<(u64, Option<P2>, P2)> = smoothed.iter().zip(fixes).map(|(s, f)| (f.0, s.1, f.2)).collect();

@@ -129,7 +129,7 @@ pub(crate) fn parse_seconds_ns(field: &str, name: &str) -> Result<u64, String> {
             .ok_or_else(bad);
     }
     let v: f64 = t.parse().map_err(|_| bad())?;
-    if !(v.is_finite() && v >= 0.0 && v < 1.8e10) {
+    if !(0.0..1.8e10).contains(&v) {
         return Err(bad());
     }
     Ok((v * 1e9).round() as u64)
