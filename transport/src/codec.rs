@@ -121,7 +121,13 @@ pub struct Header {
 impl Header {
     /// A header of the current schema version for `msg`.
     pub fn for_message(msg: &Message, sender: u32, seq: u64, stamp_ns: u64) -> Self {
-        Self { version: SCHEMA_VERSION, kind: msg.kind(), sender, seq, stamp_ns }
+        Self {
+            version: SCHEMA_VERSION,
+            kind: msg.kind(),
+            sender,
+            seq,
+            stamp_ns,
+        }
     }
 }
 
@@ -210,10 +216,16 @@ fn encode_payload(msg: &Message, out: &mut Vec<u8>) -> Result<(), CodecError> {
 /// left as it was).
 pub fn encode_into(header: &Header, msg: &Message, out: &mut Vec<u8>) -> Result<(), CodecError> {
     if header.kind != msg.kind() {
-        return Err(CodecError::KindMismatch { expected: header.kind, got: msg.kind() });
+        return Err(CodecError::KindMismatch {
+            expected: header.kind,
+            got: msg.kind(),
+        });
     }
     if header.version != SCHEMA_VERSION {
-        return Err(CodecError::UnsupportedVersion { got: header.version, supported: SCHEMA_VERSION });
+        return Err(CodecError::UnsupportedVersion {
+            got: header.version,
+            supported: SCHEMA_VERSION,
+        });
     }
     let start = out.len();
     write_header(header, out);
@@ -224,7 +236,10 @@ pub fn encode_into(header: &Header, msg: &Message, out: &mut Vec<u8>) -> Result<
     }
     result?;
     if len > MAX_MESSAGE_BYTES {
-        return Err(CodecError::Oversized { len, max: MAX_MESSAGE_BYTES });
+        return Err(CodecError::Oversized {
+            len,
+            max: MAX_MESSAGE_BYTES,
+        });
     }
     Ok(())
 }
@@ -259,7 +274,10 @@ fn read_array<const N: usize>(bytes: &[u8], at: usize) -> Result<[u8; N], CodecE
 /// Decodes only the envelope header (checks magic, version, kind and size; not the payload).
 pub fn decode_header(bytes: &[u8]) -> Result<Header, CodecError> {
     if bytes.len() > MAX_MESSAGE_BYTES {
-        return Err(CodecError::Oversized { len: bytes.len(), max: MAX_MESSAGE_BYTES });
+        return Err(CodecError::Oversized {
+            len: bytes.len(),
+            max: MAX_MESSAGE_BYTES,
+        });
     }
     let prefix = &bytes[..bytes.len().min(MAGIC.len())];
     if prefix != &MAGIC[..prefix.len()] {
@@ -270,24 +288,40 @@ pub fn decode_header(bytes: &[u8]) -> Result<Header, CodecError> {
     }
     let version = u16::from_le_bytes(read_array(bytes, 4)?);
     if version != SCHEMA_VERSION {
-        return Err(CodecError::UnsupportedVersion { got: version, supported: SCHEMA_VERSION });
+        return Err(CodecError::UnsupportedVersion {
+            got: version,
+            supported: SCHEMA_VERSION,
+        });
     }
     let [kind_byte] = read_array::<1>(bytes, 6)?;
     let kind = MessageKind::from_byte(kind_byte).ok_or(CodecError::UnknownKind(kind_byte))?;
     let sender = u32::from_le_bytes(read_array(bytes, 7)?);
     let seq = u64::from_le_bytes(read_array(bytes, 11)?);
     let stamp_ns = u64::from_le_bytes(read_array(bytes, 19)?);
-    Ok(Header { version, kind, sender, seq, stamp_ns })
+    Ok(Header {
+        version,
+        kind,
+        sender,
+        seq,
+        stamp_ns,
+    })
 }
 
 fn decode_body<T: DeserializeOwned + Serialize>(payload: &[u8]) -> Result<T, CodecError> {
     let (value, used): (T, usize) = bincode::serde::decode_from_slice(payload, config()).map_err(|e| match e {
-        DecodeError::UnexpectedEnd { .. } => CodecError::Truncated { len: payload.len() + HEADER_LEN },
-        DecodeError::LimitExceeded => CodecError::Oversized { len: 0, max: MAX_MESSAGE_BYTES },
+        DecodeError::UnexpectedEnd { .. } => CodecError::Truncated {
+            len: payload.len() + HEADER_LEN,
+        },
+        DecodeError::LimitExceeded => CodecError::Oversized {
+            len: 0,
+            max: MAX_MESSAGE_BYTES,
+        },
         other => CodecError::Malformed(other.to_string()),
     })?;
     if used != payload.len() {
-        return Err(CodecError::TrailingBytes { extra: payload.len() - used });
+        return Err(CodecError::TrailingBytes {
+            extra: payload.len() - used,
+        });
     }
     // Canonical form only: bincode also accepts over-long varints, which would make two byte
     // strings mean the same message.
@@ -302,7 +336,9 @@ fn decode_body<T: DeserializeOwned + Serialize>(payload: &[u8]) -> Result<T, Cod
 /// Decodes one envelope.
 pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
     let header = decode_header(bytes)?;
-    let payload = bytes.get(HEADER_LEN..).ok_or(CodecError::Truncated { len: bytes.len() })?;
+    let payload = bytes
+        .get(HEADER_LEN..)
+        .ok_or(CodecError::Truncated { len: bytes.len() })?;
     let msg = match header.kind {
         MessageKind::Sensors => Message::Sensors(decode_body(payload)?),
         MessageKind::Belief => Message::Belief(decode_body(payload)?),
@@ -316,7 +352,10 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
 pub fn decode_expect(bytes: &[u8], expected: MessageKind) -> Result<(Header, Message), CodecError> {
     let header = decode_header(bytes)?;
     if header.kind != expected {
-        return Err(CodecError::KindMismatch { expected, got: header.kind });
+        return Err(CodecError::KindMismatch {
+            expected,
+            got: header.kind,
+        });
     }
     decode(bytes)
 }
@@ -330,20 +369,47 @@ mod tests {
 
     fn cluster(i: u32) -> WireCluster {
         let f = i as f32;
-        WireCluster { weight: 0.125, mean_m: [f * 1.5, -f], cov_m2: [0.5 + f, 0.01 * f, 0.7] }
+        WireCluster {
+            weight: 0.125,
+            mean_m: [f * 1.5, -f],
+            cov_m2: [0.5 + f, 0.01 * f, 0.7],
+        }
     }
 
     pub(crate) fn samples() -> Vec<Message> {
         let sensors = SensorBatch {
             stamp_ns: 500_000_000,
             accel: (0..25)
-                .map(|i| WireAccel { stamp_ns: i * 20_000_000, accel_mps2: [0.1 * i as f64, -0.2, 9.81] })
+                .map(|i| WireAccel {
+                    stamp_ns: i * 20_000_000,
+                    accel_mps2: [0.1 * i as f64, -0.2, 9.81],
+                })
                 .collect(),
-            mag: (0..25).map(|i| WireMag { stamp_ns: i * 20_000_000, mag_ut: [21.0, -3.5, 40.0 + i as f64] }).collect(),
+            mag: (0..25)
+                .map(|i| WireMag {
+                    stamp_ns: i * 20_000_000,
+                    mag_ut: [21.0, -3.5, 40.0 + i as f64],
+                })
+                .collect(),
             rfid: vec![
-                WireRfid { stamp_ns: 1, reader: 1, tag: 7, rss_dbm: [Some(-61.0), None] },
-                WireRfid { stamp_ns: 2, reader: 2, tag: 1_000_001, rss_dbm: [None, Some(-80.5)] },
-                WireRfid { stamp_ns: 3, reader: 1, tag: 3, rss_dbm: [Some(-55.25), Some(-57.0)] },
+                WireRfid {
+                    stamp_ns: 1,
+                    reader: 1,
+                    tag: 7,
+                    rss_dbm: [Some(-61.0), None],
+                },
+                WireRfid {
+                    stamp_ns: 2,
+                    reader: 2,
+                    tag: 1_000_001,
+                    rss_dbm: [None, Some(-80.5)],
+                },
+                WireRfid {
+                    stamp_ns: 3,
+                    reader: 1,
+                    tag: 3,
+                    rss_dbm: [Some(-55.25), Some(-57.0)],
+                },
             ],
         };
         vec![
@@ -365,7 +431,10 @@ mod tests {
                 rejected_samples: 5,
             }),
             Message::Control(Control::Hello { agent: 2, pid: 4242 }),
-            Message::Control(Control::Tick { stamp_ns: 1 << 40, tick: 300 }),
+            Message::Control(Control::Tick {
+                stamp_ns: 1 << 40,
+                tick: 300,
+            }),
             Message::Control(Control::Done { agent: 2, tick: 300 }),
             Message::Control(Control::Bye { agent: 2 }),
             Message::Control(Control::Shutdown),
@@ -383,7 +452,16 @@ mod tests {
             assert_eq!(encoded_len(&msg).unwrap(), bytes.len());
             let (h, back) = decode(&bytes).unwrap();
             assert_eq!(back, msg);
-            assert_eq!(h, Header { version: SCHEMA_VERSION, kind: msg.kind(), sender: 7, seq: 42, stamp_ns: 1_000 });
+            assert_eq!(
+                h,
+                Header {
+                    version: SCHEMA_VERSION,
+                    kind: msg.kind(),
+                    sender: 7,
+                    seq: 42,
+                    stamp_ns: 1_000
+                }
+            );
             assert_eq!(decode_expect(&bytes, msg.kind()).unwrap().1, msg);
         }
     }
@@ -408,13 +486,19 @@ mod tests {
         assert_eq!(decode(&[]), Err(CodecError::Truncated { len: 0 }));
         assert_eq!(decode(b"CL"), Err(CodecError::Truncated { len: 2 }));
         assert_eq!(decode(&good[..10]), Err(CodecError::Truncated { len: 10 }));
-        assert!(matches!(decode(&good[..good.len() - 1]), Err(CodecError::Truncated { .. })));
+        assert!(matches!(
+            decode(&good[..good.len() - 1]),
+            Err(CodecError::Truncated { .. })
+        ));
         assert!(matches!(decode(b"XLOC\x01\x00"), Err(CodecError::BadMagic { .. })));
         let mut v7 = good.clone();
         v7[4] = 7;
         let err = decode(&v7).unwrap_err();
         assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 1 });
-        assert_eq!(err.to_string(), "schema version 7 is not supported (this build speaks 1)");
+        assert_eq!(
+            err.to_string(),
+            "schema version 7 is not supported (this build speaks 1)"
+        );
         let mut k = good.clone();
         k[6] = 9;
         assert_eq!(decode(&k), Err(CodecError::UnknownKind(9)));
@@ -432,21 +516,40 @@ mod tests {
         let mut long = good[..HEADER_LEN].to_vec();
         long.extend_from_slice(&[0xfb, 3, 0]);
         long.extend_from_slice(&good[HEADER_LEN + 1..]);
-        assert_eq!(decode(&long), Err(CodecError::Malformed("non-canonical encoding".into())));
+        assert_eq!(
+            decode(&long),
+            Err(CodecError::Malformed("non-canonical encoding".into()))
+        );
         assert_eq!(
             decode_expect(&good, MessageKind::Control),
-            Err(CodecError::KindMismatch { expected: MessageKind::Control, got: MessageKind::Belief })
+            Err(CodecError::KindMismatch {
+                expected: MessageKind::Control,
+                got: MessageKind::Belief
+            })
         );
         let h = Header::for_message(&Message::Control(Control::Shutdown), 0, 0, 0);
         assert!(matches!(encode(&h, msg), Err(CodecError::KindMismatch { .. })));
-        let h = Header { version: 2, ..Header::for_message(msg, 0, 0, 0) };
-        assert!(matches!(encode(&h, msg), Err(CodecError::UnsupportedVersion { got: 2, .. })));
+        let h = Header {
+            version: 2,
+            ..Header::for_message(msg, 0, 0, 0)
+        };
+        assert!(matches!(
+            encode(&h, msg),
+            Err(CodecError::UnsupportedVersion { got: 2, .. })
+        ));
     }
 
     #[test]
     fn oversized_encode_and_length_claims() {
         let huge = Message::Belief(BeliefSummary {
-            clusters: vec![WireCluster { weight: 1.0, mean_m: [0.0; 2], cov_m2: [0.0; 3] }; 60_000],
+            clusters: vec![
+                WireCluster {
+                    weight: 1.0,
+                    mean_m: [0.0; 2],
+                    cov_m2: [0.0; 3]
+                };
+                60_000
+            ],
             ..Default::default()
         });
         let mut out = vec![1, 2, 3];
@@ -514,7 +617,11 @@ mod tests {
             match decode(&buf) {
                 Ok((h, msg)) => {
                     ok += 1;
-                    assert_eq!(encode(&h, &msg).unwrap(), buf, "accepted bytes must re-encode identically");
+                    assert_eq!(
+                        encode(&h, &msg).unwrap(),
+                        buf,
+                        "accepted bytes must re-encode identically"
+                    );
                 }
                 Err(_) => err += 1,
             }

@@ -21,9 +21,11 @@
 //! - Drops: services use safe overflow (a full subscriber buffer overwrites its oldest sample,
 //!   publishers never block). iceoryx2 does not report the overwrite, so each sample carries
 //!   its publisher's sequence number in the user header and the subscriber counts gaps per
-//!   publisher id (a gap is counted when the next sample from that publisher is received).
+//!   publisher id, when the next sample from that publisher is received. A publisher that did
+//!   not exist yet when the subscriber was created is counted from its sequence number 0; for
+//!   one that already existed, its first sample read only sets the baseline (so overwrites
+//!   before a subscriber's first read of an older publisher are not counted).
 
-use std::cell::RefCell;
 use std::rc::Rc;
 use std::time::{Duration, Instant};
 
@@ -37,8 +39,8 @@ use ::iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use ::iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use crate::{
-    BackendKind, GapCounter, MAX_DEPTH, Publisher, Subscriber, Topic, Transport, TransportError, WaitHandle,
-    WaitInner, check_depth, check_payload,
+    BackendKind, GapCounter, MAX_DEPTH, Publisher, Subscriber, Topic, Transport, TransportError, WaitHandle, WaitInner,
+    check_depth, check_payload,
 };
 
 /// The listener type [`crate::wait_any`] blocks on.
@@ -70,7 +72,10 @@ pub struct IceoryxOptions {
 impl IceoryxOptions {
     /// Options for a run of up to `max_agents` agents.
     pub fn new(max_agents: usize) -> Self {
-        Self { max_agents, node_name: None }
+        Self {
+            max_agents,
+            node_name: None,
+        }
     }
 }
 
@@ -94,7 +99,13 @@ impl Limits {
     /// The limits for a run of up to `max_agents` agents.
     pub fn for_agents(max_agents: usize) -> Self {
         let n = max_agents.max(1);
-        Self { max_publishers: n + 2, max_subscribers: n + 2, max_nodes: 2 * n + 4, max_buffer: MAX_DEPTH, history: 0 }
+        Self {
+            max_publishers: n + 2,
+            max_subscribers: n + 2,
+            max_nodes: 2 * n + 4,
+            max_buffer: MAX_DEPTH,
+            history: 0,
+        }
     }
 }
 
@@ -186,7 +197,10 @@ impl IceoryxTransport {
             return Err(TransportError::Config("iceoryx2: max_agents must be at least 1".into()));
         }
         let config = Config::default();
-        let name = options.node_name.clone().unwrap_or_else(|| format!("coloc-{}", std::process::id()));
+        let name = options
+            .node_name
+            .clone()
+            .unwrap_or_else(|| format!("coloc-{}", std::process::id()));
         let node_name = NodeName::new(&name).map_err(|e| err(format!("node name {name:?}: {e:?}")))?;
         let cleaned_at_start = cleanup_dead_nodes(&config)?;
         let node = NodeBuilder::new()
@@ -240,7 +254,13 @@ impl Transport for IceoryxTransport {
             .default_event_id(EventId::new(EVENT_DATA))
             .create()
             .map_err(|e| err(format!("notifier on {topic}: {e:?}")))?;
-        Ok(Box::new(IcePublisher { topic: topic.clone(), port, notifier, services, seq: 0 }))
+        Ok(Box::new(IcePublisher {
+            topic: topic.clone(),
+            port,
+            notifier,
+            services,
+            seq: 0,
+        }))
     }
 
     fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError> {
@@ -257,13 +277,21 @@ impl Transport for IceoryxTransport {
             .listener_builder()
             .create()
             .map_err(|e| err(format!("listener on {topic}: {e:?}")))?;
+        // Publishers listed after our port exists: any other one starts after us, so everything
+        // it sends reaches us and its losses count from sequence number 0.
+        let mut older = std::collections::HashSet::new();
+        services.pubsub.dynamic_config().list_publishers(|d| {
+            older.insert(d.publisher_id);
+            CallbackProgression::Continue
+        });
         Ok(Box::new(IceSubscriber {
             topic: topic.clone(),
             port,
+            older,
             listener,
             services,
             config: self.config.clone(),
-            gaps: RefCell::new(GapCounter::new()),
+            gaps: GapCounter::new(),
         }))
     }
 }
@@ -278,7 +306,10 @@ struct IcePublisher {
 
 impl std::fmt::Debug for IcePublisher {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("IcePublisher").field("topic", &self.topic).field("seq", &self.seq).finish()
+        f.debug_struct("IcePublisher")
+            .field("topic", &self.topic)
+            .field("seq", &self.seq)
+            .finish()
     }
 }
 
@@ -295,9 +326,13 @@ impl Publisher for IcePublisher {
             .map_err(|e| err(format!("loan of {} bytes on {}: {e:?}", bytes.len(), self.topic)))?;
         *sample.user_header_mut() = self.seq;
         let sample = sample.write_from_slice(bytes);
-        sample.send().map_err(|e| err(format!("send on {}: {e:?}", self.topic)))?;
+        sample
+            .send()
+            .map_err(|e| err(format!("send on {}: {e:?}", self.topic)))?;
         self.seq += 1;
-        self.notifier.notify().map_err(|e| err(format!("notify on {}: {e:?}", self.topic)))?;
+        self.notifier
+            .notify()
+            .map_err(|e| err(format!("notify on {}: {e:?}", self.topic)))?;
         Ok(())
     }
 
@@ -312,7 +347,8 @@ struct IceSubscriber {
     listener: IceListener,
     services: Services,
     config: Rc<Config>,
-    gaps: RefCell<GapCounter<PubId>>,
+    older: std::collections::HashSet<PubId>,
+    gaps: GapCounter<PubId>,
 }
 
 impl std::fmt::Debug for IceSubscriber {
@@ -329,7 +365,9 @@ impl Subscriber for IceSubscriber {
     fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
         match self.port.receive() {
             Ok(Some(sample)) => {
-                self.gaps.borrow_mut().observe(sample.header().publisher_id(), *sample.user_header());
+                let publisher = sample.header().publisher_id();
+                let from_start = !self.older.contains(&publisher);
+                self.gaps.observe(publisher, *sample.user_header(), from_start);
                 Ok(Some(sample.payload().to_vec()))
             }
             Ok(None) => Ok(None),
@@ -338,11 +376,13 @@ impl Subscriber for IceSubscriber {
     }
 
     fn has_pending(&self) -> Result<bool, TransportError> {
-        self.port.has_samples().map_err(|e| err(format!("has_samples on {}: {e:?}", self.topic)))
+        self.port
+            .has_samples()
+            .map_err(|e| err(format!("has_samples on {}: {e:?}", self.topic)))
     }
 
     fn dropped(&self) -> u64 {
-        self.gaps.borrow().lost()
+        self.gaps.lost()
     }
 
     fn publishers(&mut self) -> Result<usize, TransportError> {
@@ -356,7 +396,10 @@ impl Subscriber for IceSubscriber {
 }
 
 fn drain(listener: &IceListener) -> Result<(), TransportError> {
-    listener.try_wait(|_| {}).map(|_| ()).map_err(|e| err(format!("listener: {e:?}")))
+    listener
+        .try_wait(|_| {})
+        .map(|_| ())
+        .map_err(|e| err(format!("listener: {e:?}")))
 }
 
 /// Blocks on the listeners until `pending()` holds or `deadline` passes. Drains each
@@ -379,7 +422,8 @@ pub(crate) fn wait_listeners(
         }
         let remaining = (deadline - now).max(Duration::from_micros(1));
         if let [only] = listeners {
-            only.timed_wait(|_| {}, remaining).map_err(|e| err(format!("timed_wait: {e:?}")))?;
+            only.timed_wait(|_| {}, remaining)
+                .map_err(|e| err(format!("timed_wait: {e:?}")))?;
         } else {
             let waitset = WaitSetBuilder::new()
                 .signal_handling_mode(SignalHandlingMode::Disabled)
@@ -387,7 +431,11 @@ pub(crate) fn wait_listeners(
                 .map_err(|e| err(format!("waitset: {e:?}")))?;
             let mut guards = Vec::with_capacity(listeners.len());
             for l in listeners {
-                guards.push(waitset.attach_notification(*l).map_err(|e| err(format!("waitset attach: {e:?}")))?);
+                guards.push(
+                    waitset
+                        .attach_notification(*l)
+                        .map_err(|e| err(format!("waitset attach: {e:?}")))?,
+                );
             }
             waitset
                 .wait_and_process_once_with_timeout(|_| CallbackProgression::Stop, remaining)

@@ -149,7 +149,10 @@ pub enum TransportError {
 
 impl TransportError {
     pub(crate) fn backend(backend: BackendKind, what: impl Into<String>) -> Self {
-        Self::Backend { backend, what: what.into() }
+        Self::Backend {
+            backend,
+            what: what.into(),
+        }
     }
 }
 
@@ -256,7 +259,10 @@ pub fn wait_any(subs: &[&dyn Subscriber], timeout: Duration) -> Result<bool, Tra
     };
     match first.0 {
         WaitInner::Signal(signal) => {
-            if !handles.iter().all(|h| matches!(h.0, WaitInner::Signal(s) if Arc::ptr_eq(s, signal))) {
+            if !handles
+                .iter()
+                .all(|h| matches!(h.0, WaitInner::Signal(s) if Arc::ptr_eq(s, signal)))
+            {
                 return Err(TransportError::MixedWait);
             }
             loop {
@@ -315,7 +321,11 @@ pub fn wait_for_subscribers(publisher: &dyn Publisher, timeout: Duration) -> Res
 
 /// Setup helper: polls (every 2 ms) until `subscriber` sees at least `n` live publishers or
 /// `timeout` passes; returns the last count.
-pub fn wait_for_publishers(subscriber: &mut dyn Subscriber, n: usize, timeout: Duration) -> Result<usize, TransportError> {
+pub fn wait_for_publishers(
+    subscriber: &mut dyn Subscriber,
+    n: usize,
+    timeout: Duration,
+) -> Result<usize, TransportError> {
     let deadline = Instant::now() + timeout;
     loop {
         let count = subscriber.publishers()?;
@@ -328,7 +338,10 @@ pub fn wait_for_publishers(subscriber: &mut dyn Subscriber, n: usize, timeout: D
 
 pub(crate) fn check_payload(bytes: &[u8]) -> Result<(), TransportError> {
     if bytes.len() > MAX_PAYLOAD_BYTES {
-        return Err(TransportError::PayloadTooLarge { len: bytes.len(), max: MAX_PAYLOAD_BYTES });
+        return Err(TransportError::PayloadTooLarge {
+            len: bytes.len(),
+            max: MAX_PAYLOAD_BYTES,
+        });
     }
     Ok(())
 }
@@ -341,8 +354,10 @@ pub(crate) fn check_depth(depth: usize) -> Result<(), TransportError> {
 }
 
 /// Counts losses from per-publisher sequence numbers (iceoryx2 and zenoh): a jump from `n` to
-/// `n + k + 1` counts `k` lost messages. The first message seen from a publisher only sets the
-/// baseline (what was sent before the subscriber existed is not a loss).
+/// `n + k + 1` counts `k` lost messages. For the first message seen from a publisher,
+/// `from_start` says whether the publisher is known to have started after the subscriber (then
+/// messages `0..seq` were lost); otherwise it only sets the baseline (what was sent before the
+/// subscriber existed is not a loss).
 #[derive(Debug, Default)]
 pub(crate) struct GapCounter<K: std::hash::Hash + Eq> {
     last: std::collections::HashMap<K, u64>,
@@ -351,14 +366,18 @@ pub(crate) struct GapCounter<K: std::hash::Hash + Eq> {
 
 impl<K: std::hash::Hash + Eq> GapCounter<K> {
     pub(crate) fn new() -> Self {
-        Self { last: std::collections::HashMap::new(), lost: 0 }
+        Self {
+            last: std::collections::HashMap::new(),
+            lost: 0,
+        }
     }
 
-    pub(crate) fn observe(&mut self, publisher: K, seq: u64) {
-        if let Some(prev) = self.last.insert(publisher, seq)
-            && seq > prev
-        {
-            self.lost += seq - prev - 1;
+    pub(crate) fn observe(&mut self, publisher: K, seq: u64, from_start: bool) {
+        match self.last.insert(publisher, seq) {
+            Some(prev) if seq > prev => self.lost += seq - prev - 1,
+            Some(_) => {}
+            None if from_start => self.lost += seq,
+            None => {}
         }
     }
 

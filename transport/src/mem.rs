@@ -9,8 +9,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, Weak};
 
 use crate::{
-    BackendKind, Publisher, Signal, Subscriber, Topic, Transport, TransportError, WaitHandle, WaitInner,
-    check_depth, check_payload,
+    BackendKind, Publisher, Signal, Subscriber, Topic, Transport, TransportError, WaitHandle, WaitInner, check_depth,
+    check_payload,
 };
 
 #[derive(Debug, Default)]
@@ -63,15 +63,31 @@ impl Transport for MemTransport {
     fn publisher(&self, topic: &Topic) -> Result<Box<dyn Publisher>, TransportError> {
         let state = self.topic_state(topic);
         state.publishers.fetch_add(1, Ordering::SeqCst);
-        Ok(Box::new(MemPublisher { topic: topic.clone(), state, signal: self.bus.signal.clone() }))
+        Ok(Box::new(MemPublisher {
+            topic: topic.clone(),
+            state,
+            signal: self.bus.signal.clone(),
+        }))
     }
 
     fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError> {
         check_depth(depth)?;
         let state = self.topic_state(topic);
-        let sub = Arc::new(SubState { depth, queue: Mutex::new(Queue::default()) });
-        state.subscribers.lock().unwrap_or_else(|e| e.into_inner()).push(Arc::downgrade(&sub));
-        Ok(Box::new(MemSubscriber { topic: topic.clone(), topic_state: state, sub, signal: self.bus.signal.clone() }))
+        let sub = Arc::new(SubState {
+            depth,
+            queue: Mutex::new(Queue::default()),
+        });
+        state
+            .subscribers
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(Arc::downgrade(&sub));
+        Ok(Box::new(MemSubscriber {
+            topic: topic.clone(),
+            topic_state: state,
+            sub,
+            signal: self.bus.signal.clone(),
+        }))
     }
 }
 
@@ -131,11 +147,23 @@ impl Subscriber for MemSubscriber {
     }
 
     fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
-        Ok(self.sub.queue.lock().unwrap_or_else(|e| e.into_inner()).items.pop_front())
+        Ok(self
+            .sub
+            .queue
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .items
+            .pop_front())
     }
 
     fn has_pending(&self) -> Result<bool, TransportError> {
-        Ok(!self.sub.queue.lock().unwrap_or_else(|e| e.into_inner()).items.is_empty())
+        Ok(!self
+            .sub
+            .queue
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .items
+            .is_empty())
     }
 
     fn dropped(&self) -> u64 {

@@ -89,12 +89,19 @@ fn check_token(what: &'static str, token: &str) -> Result<(), TopicError> {
         return Err(TopicError::Empty { what });
     }
     if token.chars().count() > MAX_TOKEN_LEN {
-        return Err(TopicError::TooLong { what, token: token.to_string() });
+        return Err(TopicError::TooLong {
+            what,
+            token: token.to_string(),
+        });
     }
     for (i, c) in token.chars().enumerate() {
         let ok = c.is_ascii_alphanumeric() || c == '_' || c == '-' || (c == '.' && i > 0);
         if !ok {
-            return Err(TopicError::BadChar { what, token: token.to_string(), bad: c });
+            return Err(TopicError::BadChar {
+                what,
+                token: token.to_string(),
+                bad: c,
+            });
         }
     }
     Ok(())
@@ -146,7 +153,10 @@ impl Topic {
     }
 
     fn build(run: &str, scope: &str, stream: Stream) -> Self {
-        Self { key: format!("{ROOT}/{run}/{scope}/{}", stream.name()), stream }
+        Self {
+            key: format!("{ROOT}/{run}/{scope}/{}", stream.name()),
+            stream,
+        }
     }
 
     /// The zenoh key expression.
@@ -189,13 +199,25 @@ mod tests {
 
     #[test]
     fn keys() {
-        assert_eq!(Topic::agent("r1", "3", Stream::Belief).unwrap().key(), "coloc/r1/3/belief");
-        assert_eq!(Topic::agent_id("r1", 3, Stream::Sensors).unwrap().key(), "coloc/r1/3/sensors");
+        assert_eq!(
+            Topic::agent("r1", "3", Stream::Belief).unwrap().key(),
+            "coloc/r1/3/belief"
+        );
+        assert_eq!(
+            Topic::agent_id("r1", 3, Stream::Sensors).unwrap().key(),
+            "coloc/r1/3/sensors"
+        );
         assert_eq!(Topic::world_control("r1").unwrap().key(), "coloc/r1/world/control");
         let t = Topic::agent("paper-replica_1.2", "a-7", Stream::Estimate).unwrap();
         assert_eq!(t.iceoryx2_service_name(), t.key());
-        assert_eq!(t.liveliness_key(255), "coloc/paper-replica_1.2/a-7/estimate/publisher/00000000000000ff");
-        assert_eq!(t.liveliness_pattern(), "coloc/paper-replica_1.2/a-7/estimate/publisher/*");
+        assert_eq!(
+            t.liveliness_key(255),
+            "coloc/paper-replica_1.2/a-7/estimate/publisher/00000000000000ff"
+        );
+        assert_eq!(
+            t.liveliness_pattern(),
+            "coloc/paper-replica_1.2/a-7/estimate/publisher/*"
+        );
     }
 
     #[test]

@@ -106,19 +106,32 @@ pub fn build_config(options: &ZenohOptions) -> Result<::zenoh::Config, Transport
         if user_sets(&user, key) {
             return Ok(());
         }
-        config.insert_json5(key, &json).map_err(|e| TransportError::Config(format!("zenoh {key} = {json}: {e}")))
+        config
+            .insert_json5(key, &json)
+            .map_err(|e| TransportError::Config(format!("zenoh {key} = {json}: {e}")))
     };
     set("mode", "\"peer\"".into())?;
     set("scouting/multicast/enabled", "false".into())?;
     set("scouting/gossip/enabled", "true".into())?;
-    set("connect/retry/period_init_ms", "50".into())?;
-    set("connect/retry/period_max_ms", "1000".into())?;
-    for (key, given) in [("listen/endpoints", &options.listen), ("connect/endpoints", &options.connect)] {
+    set(
+        "connect/retry",
+        "{ period_init_ms: 50, period_max_ms: 1000, period_increase_factor: 2 }".into(),
+    )?;
+    for (key, given) in [
+        ("listen/endpoints", &options.listen),
+        ("connect/endpoints", &options.connect),
+    ] {
         if !given.is_empty() && user_sets(&user, key) {
-            return Err(TransportError::Config(format!("zenoh {key} is set both in the config file and as an option")));
+            return Err(TransportError::Config(format!(
+                "zenoh {key} is set both in the config file and as an option"
+            )));
         }
     }
-    let listen = if options.listen.is_empty() { vec!["tcp/127.0.0.1:0".to_string()] } else { options.listen.clone() };
+    let listen = if options.listen.is_empty() {
+        vec!["tcp/127.0.0.1:0".to_string()]
+    } else {
+        options.listen.clone()
+    };
     set("listen/endpoints", json_list(&listen))?;
     set("connect/endpoints", json_list(&options.connect))?;
     Ok(config)
@@ -182,7 +195,9 @@ impl ZenohTransport {
     /// Number of peers this session is connected to.
     pub fn peers(&self) -> usize {
         let session = self.inner.session.clone();
-        self.inner.runtime.block_on(async move { session.info().peers_zid().await.count() })
+        self.inner
+            .runtime
+            .block_on(async move { session.info().peers_zid().await.count() })
     }
 
     /// Polls (every 2 ms) until at least `n` peers are connected or `timeout` passes; returns
@@ -205,8 +220,11 @@ impl Transport for ZenohTransport {
     }
 
     fn publisher(&self, topic: &Topic) -> Result<Box<dyn Publisher>, TransportError> {
-        let congestion =
-            if topic.stream().must_arrive() { CongestionControl::Block } else { CongestionControl::Drop };
+        let congestion = if topic.stream().must_arrive() {
+            CongestionControl::Block
+        } else {
+            CongestionControl::Drop
+        };
         let n = self.inner.next_publisher.fetch_add(1, Ordering::Relaxed);
         let id = self.inner.zid_hash.wrapping_add(n.wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let session = self.inner.session.clone();
@@ -221,14 +239,24 @@ impl Transport for ZenohTransport {
                 Ok::<_, ::zenoh::Error>((publisher, token))
             })
             .map_err(|e| err(format!("publisher on {topic}: {e}")))?;
-        Ok(Box::new(ZPublisher { topic: topic.clone(), publisher, _token: token, id, seq: 0 }))
+        Ok(Box::new(ZPublisher {
+            topic: topic.clone(),
+            publisher,
+            _token: token,
+            id,
+            seq: 0,
+        }))
     }
 
     fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError> {
         check_depth(depth)?;
         let shared = Arc::new(Shared {
             depth,
-            state: Mutex::new(State { queue: VecDeque::new(), dropped: 0, gaps: GapCounter::new() }),
+            state: Mutex::new(State {
+                queue: VecDeque::new(),
+                dropped: 0,
+                gaps: GapCounter::new(),
+            }),
             alive: Mutex::new(HashSet::new()),
         });
         let session = self.inner.session.clone();
@@ -285,7 +313,10 @@ struct ZPublisher {
 
 impl std::fmt::Debug for ZPublisher {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("ZPublisher").field("topic", &self.topic).field("seq", &self.seq).finish()
+        f.debug_struct("ZPublisher")
+            .field("topic", &self.topic)
+            .field("seq", &self.seq)
+            .finish()
     }
 }
 
@@ -341,7 +372,7 @@ impl Shared {
                 att.get(0..8).and_then(|s| <[u8; 8]>::try_from(s).ok()),
                 att.get(8..16).and_then(|s| <[u8; 8]>::try_from(s).ok()),
             ) {
-                st.gaps.observe(u64::from_le_bytes(id), u64::from_le_bytes(seq));
+                st.gaps.observe(u64::from_le_bytes(id), u64::from_le_bytes(seq), false);
             }
         }
         if st.queue.len() >= self.depth {
@@ -372,11 +403,23 @@ impl Subscriber for ZSubscriber {
     }
 
     fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
-        Ok(self.shared.state.lock().unwrap_or_else(|e| e.into_inner()).queue.pop_front())
+        Ok(self
+            .shared
+            .state
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .queue
+            .pop_front())
     }
 
     fn has_pending(&self) -> Result<bool, TransportError> {
-        Ok(!self.shared.state.lock().unwrap_or_else(|e| e.into_inner()).queue.is_empty())
+        Ok(!self
+            .shared
+            .state
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .queue
+            .is_empty())
     }
 
     fn dropped(&self) -> u64 {

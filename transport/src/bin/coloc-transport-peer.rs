@@ -39,7 +39,10 @@ struct Args {
 }
 
 fn stream(s: &str) -> Result<Stream> {
-    Stream::ALL.into_iter().find(|k| k.name() == s).with_context(|| format!("unknown stream {s:?}"))
+    Stream::ALL
+        .into_iter()
+        .find(|k| k.name() == s)
+        .with_context(|| format!("unknown stream {s:?}"))
 }
 
 fn parse() -> Result<Args> {

@@ -1,0 +1,510 @@
+//! One conformance suite, run against every backend (`mem`, `iceoryx2`, `zenoh`), plus real
+//! cross-process cases for iceoryx2 and zenoh (the remote side is the crate's
+//! `coloc-transport-peer` binary). Loopback only.
+
+// Test code: helpers outside #[test] functions unwrap too.
+#![allow(clippy::unwrap_used)]
+
+use std::io::{BufRead, BufReader};
+use std::process::{Child, Command, Stdio};
+use std::sync::atomic::{AtomicU32, Ordering};
+use std::sync::mpsc;
+use std::time::{Duration, Instant};
+
+use coloc_transport::iceoryx2::{IceoryxOptions, IceoryxTransport};
+use coloc_transport::mem::MemTransport;
+use coloc_transport::zenoh::{ZenohOptions, ZenohTransport, loopback_endpoint};
+use coloc_transport::{
+    BackendKind, MAX_DEPTH, MAX_PAYLOAD_BYTES, Stream, Subscriber, Topic, Transport, TransportError, recv_timeout,
+    wait_any, wait_for_publishers, wait_for_subscribers,
+};
+
+const WAIT: Duration = Duration::from_secs(5);
+
+fn unique_run() -> String {
+    static N: AtomicU32 = AtomicU32::new(0);
+    format!("t{}-{}", std::process::id(), N.fetch_add(1, Ordering::Relaxed))
+}
+
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    l.local_addr().unwrap().port()
+}
+
+/// Something `Send` that opens the publishing side of a [`pair`] (on any thread).
+#[derive(Clone)]
+enum Side {
+    Mem(MemTransport),
+    Iceoryx2,
+    Zenoh(ZenohTransport),
+}
+
+impl Side {
+    fn open(&self) -> Box<dyn Transport> {
+        match self {
+            Side::Mem(m) => Box::new(m.clone()),
+            Side::Iceoryx2 => Box::new(IceoryxTransport::new(&IceoryxOptions::new(4)).unwrap()),
+            Side::Zenoh(z) => Box::new(z.clone()),
+        }
+    }
+}
+
+/// Two transports of one backend: `a` publishes, `b` subscribes (mem: one bus; iceoryx2: two
+/// nodes; zenoh: two sessions, `b` connected to `a` over TCP loopback).
+fn pair_side(kind: BackendKind) -> (Side, Box<dyn Transport>) {
+    match kind {
+        BackendKind::Mem => {
+            let bus = MemTransport::new();
+            (Side::Mem(bus.clone()), Box::new(bus))
+        }
+        BackendKind::Iceoryx2 => (
+            Side::Iceoryx2,
+            Box::new(IceoryxTransport::new(&IceoryxOptions::new(4)).unwrap()),
+        ),
+        BackendKind::Zenoh => {
+            let ep = loopback_endpoint(free_port());
+            let a = ZenohTransport::new(&ZenohOptions::endpoints(&[&ep], &[])).unwrap();
+            let b = ZenohTransport::new(&ZenohOptions::endpoints(&[], &[&ep])).unwrap();
+            assert_eq!(b.wait_for_peers(1, WAIT), 1, "zenoh peers did not connect");
+            (Side::Zenoh(a), Box::new(b))
+        }
+    }
+}
+
+fn pair(kind: BackendKind) -> (Box<dyn Transport>, Box<dyn Transport>) {
+    let (a, b) = pair_side(kind);
+    (a.open(), b)
+}
+
+fn msg(tag: u8, i: u32, len: usize) -> Vec<u8> {
+    let mut v: Vec<u8> = (0..len)
+        .map(|k| (k as u32).wrapping_mul(31).wrapping_add(i) as u8)
+        .collect();
+    if len >= 5 {
+        v[0] = tag;
+        v[1..5].copy_from_slice(&i.to_le_bytes());
+    }
+    v
+}
+
+fn index(m: &[u8]) -> (u8, u32) {
+    (m[0], u32::from_le_bytes(m[1..5].try_into().unwrap()))
+}
+
+fn recv(sub: &mut dyn Subscriber) -> Vec<u8> {
+    recv_timeout(sub, WAIT)
+        .unwrap()
+        .expect("message did not arrive in time")
+}
+
+fn wait_until(mut cond: impl FnMut() -> bool, timeout: Duration) -> bool {
+    let deadline = Instant::now() + timeout;
+    while Instant::now() < deadline {
+        if cond() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    cond()
+}
+
+macro_rules! for_all_backends {
+    ($($case:ident),* $(,)?) => {$(
+        mod $case {
+            use super::*;
+            #[test]
+            fn mem() {
+                super::$case(BackendKind::Mem)
+            }
+            #[test]
+            fn iceoryx2() {
+                super::$case(BackendKind::Iceoryx2)
+            }
+            #[test]
+            fn zenoh() {
+                super::$case(BackendKind::Zenoh)
+            }
+        }
+    )*};
+}
+
+for_all_backends!(
+    ordering_per_publisher,
+    late_subscriber,
+    large_payloads,
+    full_buffer,
+    vanished_publisher,
+    wait_any_many
+);
+
+/// Two publishers on one topic: each one's messages arrive complete and in order.
+fn ordering_per_publisher(kind: BackendKind) {
+    let (a, b) = pair(kind);
+    let topic = Topic::agent(&unique_run(), "1", Stream::Control).unwrap();
+    let mut sub = b.subscriber(&topic, MAX_DEPTH).unwrap();
+    let mut p1 = a.publisher(&topic).unwrap();
+    let mut p2 = a.publisher(&topic).unwrap();
+    assert!(wait_for_subscribers(p1.as_ref(), WAIT).unwrap());
+    assert!(wait_for_subscribers(p2.as_ref(), WAIT).unwrap());
+    for i in 0..15 {
+        p1.send(&msg(1, i, 16)).unwrap();
+        p2.send(&msg(2, i, 16)).unwrap();
+    }
+    let mut next = [0u32; 3];
+    for _ in 0..30 {
+        let (tag, i) = index(&recv(sub.as_mut()));
+        assert_eq!(i, next[tag as usize], "publisher {tag} out of order");
+        next[tag as usize] += 1;
+    }
+    assert_eq!(next, [0, 15, 15]);
+    assert_eq!(sub.try_recv().unwrap(), None);
+    assert_eq!(sub.dropped(), 0);
+}
+
+/// A subscriber gets only what is published after it exists: no history, on every backend.
+fn late_subscriber(kind: BackendKind) {
+    let (a, b) = pair(kind);
+    let topic = Topic::agent(&unique_run(), "2", Stream::Sensors).unwrap();
+    let mut publisher = a.publisher(&topic).unwrap();
+    for i in 0..5 {
+        publisher.send(&msg(0, i, 32)).unwrap();
+    }
+    let mut sub = b.subscriber(&topic, MAX_DEPTH).unwrap();
+    assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
+    for i in 5..10 {
+        publisher.send(&msg(0, i, 32)).unwrap();
+    }
+    for i in 5..10 {
+        assert_eq!(index(&recv(sub.as_mut())).1, i, "late subscriber got an early message");
+    }
+    assert!(!wait_any(&[sub.as_ref()], Duration::from_millis(100)).unwrap());
+    assert_eq!(sub.dropped(), 0);
+}
+
+/// 200 B, then 300 KiB (far beyond iceoryx2's first 4 KiB slice), then small again.
+fn large_payloads(kind: BackendKind) {
+    let (a, b) = pair(kind);
+    let topic = Topic::agent(&unique_run(), "3", Stream::Estimate).unwrap();
+    let mut sub = b.subscriber(&topic, 8).unwrap();
+    let mut publisher = a.publisher(&topic).unwrap();
+    assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
+    let sizes = [200, 300 * 1024, 200, 5000, 300 * 1024, 0, 900 * 1024];
+    for (i, &len) in sizes.iter().enumerate() {
+        let m = msg(9, i as u32, len);
+        publisher.send(&m).unwrap();
+        let got = recv(sub.as_mut());
+        assert_eq!(got.len(), len);
+        assert!(got == m, "payload {i} ({len} B) corrupted");
+    }
+    let too_big = vec![0u8; MAX_PAYLOAD_BYTES + 1];
+    assert!(matches!(
+        publisher.send(&too_big),
+        Err(TransportError::PayloadTooLarge { .. })
+    ));
+}
+
+/// Depth 4, ten messages, nobody reading: the six oldest are dropped and counted.
+fn full_buffer(kind: BackendKind) {
+    let (a, b) = pair(kind);
+    let topic = Topic::agent(&unique_run(), "4", Stream::Control).unwrap();
+    assert!(matches!(b.subscriber(&topic, 0), Err(TransportError::BadDepth { .. })));
+    assert!(matches!(
+        b.subscriber(&topic, MAX_DEPTH + 1),
+        Err(TransportError::BadDepth { .. })
+    ));
+    let mut sub = b.subscriber(&topic, 4).unwrap();
+    let mut publisher = a.publisher(&topic).unwrap();
+    assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
+    for i in 0..10 {
+        publisher.send(&msg(0, i, 24)).unwrap();
+    }
+    // mem and zenoh count a drop when it happens; iceoryx2 overwrites silently and the gap is
+    // counted when the next sample of that publisher is read.
+    if kind != BackendKind::Iceoryx2 {
+        assert!(
+            wait_until(|| sub.dropped() >= 6, WAIT),
+            "only {} drops counted",
+            sub.dropped()
+        );
+    }
+    let mut got = vec![];
+    while let Some(m) = sub.try_recv().unwrap() {
+        got.push(index(&m).1);
+    }
+    assert_eq!(got, vec![6, 7, 8, 9], "the newest messages are kept");
+    assert_eq!(sub.dropped(), 6);
+    // The queue works normally afterwards.
+    publisher.send(&msg(0, 10, 24)).unwrap();
+    assert_eq!(index(&recv(sub.as_mut())).1, 10);
+    assert_eq!(sub.dropped(), 6);
+}
+
+/// A publisher that goes away: no panic, no hang, the subscriber sees the publisher count drop.
+fn vanished_publisher(kind: BackendKind) {
+    let (a, b) = pair(kind);
+    let topic = Topic::agent(&unique_run(), "5", Stream::Belief).unwrap();
+    let mut sub = b.subscriber(&topic, 4).unwrap();
+    let mut publisher = a.publisher(&topic).unwrap();
+    assert_eq!(wait_for_publishers(sub.as_mut(), 1, WAIT).unwrap(), 1);
+    assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
+    publisher.send(&msg(0, 0, 8)).unwrap();
+    assert_eq!(index(&recv(sub.as_mut())).1, 0);
+    drop(publisher);
+    assert!(
+        wait_until(|| sub.publishers().unwrap() == 0, WAIT),
+        "publisher still counted"
+    );
+    let t = Instant::now();
+    assert!(!wait_any(&[sub.as_ref()], Duration::from_millis(150)).unwrap());
+    assert!(t.elapsed() < Duration::from_secs(2), "wait_any overran its timeout");
+    assert_eq!(sub.try_recv().unwrap(), None);
+}
+
+/// wait_any over several subscribers wakes for the one that got a message, and times out
+/// when none does.
+fn wait_any_many(kind: BackendKind) {
+    let (side, b) = pair_side(kind);
+    let run = unique_run();
+    let topics: Vec<Topic> = (0..3)
+        .map(|i| Topic::agent_id(&run, i, Stream::Belief).unwrap())
+        .collect();
+    let mut subs: Vec<Box<dyn Subscriber>> = topics.iter().map(|t| b.subscriber(t, 4).unwrap()).collect();
+    let t = Instant::now();
+    {
+        let refs: Vec<&dyn Subscriber> = subs.iter().map(|s| s.as_ref()).collect();
+        assert!(!wait_any(&refs, Duration::from_millis(100)).unwrap());
+    }
+    let waited = t.elapsed();
+    assert!(
+        waited >= Duration::from_millis(90) && waited < Duration::from_secs(2),
+        "timeout took {waited:?}"
+    );
+    // Another thread publishes on the third topic while this one blocks.
+    let (ready_tx, ready_rx) = mpsc::channel();
+    let topic = topics[2].clone();
+    let sender = std::thread::spawn(move || {
+        let a = side.open();
+        let mut publisher = a.publisher(&topic).unwrap();
+        assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
+        ready_tx.send(()).unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+        publisher.send(&msg(0, 7, 8)).unwrap();
+        // Keep the publisher (and its shared memory) alive until the message is read.
+        std::thread::sleep(Duration::from_millis(300));
+    });
+    ready_rx.recv_timeout(WAIT).unwrap();
+    let t = Instant::now();
+    let refs: Vec<&dyn Subscriber> = subs.iter().map(|s| s.as_ref()).collect();
+    assert!(wait_any(&refs, WAIT).unwrap());
+    assert!(
+        t.elapsed() >= Duration::from_millis(30),
+        "woke before the message was sent"
+    );
+    assert_eq!(subs[0].try_recv().unwrap(), None);
+    assert_eq!(index(&subs[2].try_recv().unwrap().unwrap()).1, 7);
+    sender.join().unwrap();
+}
+
+// ---------------------------------------------------------------------------------------------
+// Cross-process cases: the peer binary is the remote side.
+
+struct Peer {
+    child: Child,
+    lines: mpsc::Receiver<String>,
+}
+
+impl Peer {
+    fn spawn(args: &[String]) -> Self {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_coloc-transport-peer"))
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("spawn peer");
+        let stdout = child.stdout.take().unwrap();
+        let (tx, lines) = mpsc::channel();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                if tx.send(line).is_err() {
+                    break;
+                }
+            }
+        });
+        Self { child, lines }
+    }
+
+    fn expect(&mut self, line: &str) {
+        let deadline = Instant::now() + Duration::from_secs(20);
+        loop {
+            let left = deadline.saturating_duration_since(Instant::now());
+            match self.lines.recv_timeout(left) {
+                Ok(l) if l == line => return,
+                Ok(_) => continue,
+                Err(_) => panic!("peer did not print {line} (status {:?})", self.child.try_wait()),
+            }
+        }
+    }
+}
+
+impl Drop for Peer {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The parent's transport and the arguments that let a peer process reach it.
+fn parent(kind: BackendKind) -> (Box<dyn Transport>, Vec<String>) {
+    match kind {
+        BackendKind::Iceoryx2 => (
+            Box::new(IceoryxTransport::new(&IceoryxOptions::new(4)).unwrap()),
+            vec!["--backend".into(), "iceoryx2".into(), "--max-agents".into(), "4".into()],
+        ),
+        BackendKind::Zenoh => {
+            let ep = loopback_endpoint(free_port());
+            let t = ZenohTransport::new(&ZenohOptions::endpoints(&[&ep], &[])).unwrap();
+            (
+                Box::new(t),
+                vec!["--backend".into(), "zenoh".into(), "--connect".into(), ep],
+            )
+        }
+        BackendKind::Mem => unreachable!("mem does not cross processes"),
+    }
+}
+
+fn args(list: &[&str]) -> Vec<String> {
+    list.iter().map(|s| s.to_string()).collect()
+}
+
+/// Parent → peer → parent: every message comes back intact and in order, 200 B and 300 KiB
+/// alike, one at a time and in a burst.
+fn cross_process_echo(kind: BackendKind) {
+    let (t, mut peer_args) = parent(kind);
+    let run = unique_run();
+    let to_peer = Topic::agent(&run, "1", Stream::Belief).unwrap();
+    let from_peer = Topic::agent(&run, "1", Stream::Estimate).unwrap();
+    let mut sub = t.subscriber(&from_peer, MAX_DEPTH).unwrap();
+    let mut publisher = t.publisher(&to_peer).unwrap();
+    peer_args.extend(args(&[
+        "--run",
+        &run,
+        "--agent",
+        "1",
+        "--in-stream",
+        "belief",
+        "--out-stream",
+        "estimate",
+    ]));
+    let mut peer = Peer::spawn(&[vec!["echo".to_string()], peer_args].concat());
+    peer.expect("READY");
+    assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
+    for i in 0..30u32 {
+        let len = if i % 5 == 3 { 300 * 1024 } else { 200 };
+        let m = msg(1, i, len);
+        publisher.send(&m).unwrap();
+        assert!(recv(sub.as_mut()) == m, "echo {i} ({len} B) differs");
+    }
+    for i in 0..20u32 {
+        publisher.send(&msg(2, i, 200)).unwrap();
+    }
+    for i in 0..20u32 {
+        assert_eq!(index(&recv(sub.as_mut())), (2, i), "burst out of order");
+    }
+    assert_eq!(sub.dropped(), 0);
+    publisher.send(&[]).unwrap();
+    peer.expect("DONE");
+    let status = peer.child.wait().unwrap();
+    assert!(status.success(), "peer exited with {status}");
+}
+
+/// A publisher process that is killed: the subscriber neither panics nor hangs, sees the
+/// publisher count drop to zero, and a new publisher on the same topic works (iceoryx2: the
+/// dead node's resources are cleaned up).
+fn cross_process_killed_publisher(kind: BackendKind) {
+    let (t, mut peer_args) = parent(kind);
+    let run = unique_run();
+    let topic = Topic::agent(&run, "7", Stream::Sensors).unwrap();
+    let mut sub = t.subscriber(&topic, MAX_DEPTH).unwrap();
+    peer_args.extend(args(&[
+        "--run",
+        &run,
+        "--agent",
+        "7",
+        "--out-stream",
+        "sensors",
+        "--count",
+        "0",
+        "--interval-us",
+        "1000",
+    ]));
+    let mut peer = Peer::spawn(&[vec!["publish".to_string()], peer_args].concat());
+    peer.expect("READY");
+    let mut last = None;
+    for _ in 0..20 {
+        let m = recv(sub.as_mut());
+        let i = u64::from_le_bytes(m[..8].try_into().unwrap());
+        assert!(last.is_none_or(|l| i > l), "out of order");
+        last = Some(i);
+    }
+    assert_eq!(wait_for_publishers(sub.as_mut(), 1, WAIT).unwrap(), 1);
+    peer.child.kill().unwrap();
+    peer.child.wait().unwrap();
+    let t0 = Instant::now();
+    while sub.try_recv().unwrap().is_some() {}
+    // Nothing more arrives, and waiting returns on time.
+    assert!(!wait_any(&[sub.as_ref()], Duration::from_millis(200)).unwrap());
+    assert!(
+        wait_until(|| sub.publishers().unwrap() == 0, WAIT),
+        "killed publisher still counted"
+    );
+    assert!(t0.elapsed() < Duration::from_secs(6));
+    // A new run on the same topic starts and delivers.
+    let mut publisher = t.publisher(&topic).unwrap();
+    assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
+    publisher.send(&msg(3, 1, 16)).unwrap();
+    assert_eq!(index(&recv(sub.as_mut())), (3, 1));
+}
+
+mod cross_process {
+    use super::*;
+
+    #[test]
+    fn iceoryx2_echo() {
+        cross_process_echo(BackendKind::Iceoryx2)
+    }
+    #[test]
+    fn zenoh_echo() {
+        cross_process_echo(BackendKind::Zenoh)
+    }
+    #[test]
+    fn iceoryx2_killed_publisher() {
+        cross_process_killed_publisher(BackendKind::Iceoryx2)
+    }
+    #[test]
+    fn zenoh_killed_publisher() {
+        cross_process_killed_publisher(BackendKind::Zenoh)
+    }
+}
+
+#[test]
+fn iceoryx2_fresh_transport_after_a_crash_starts() {
+    // Start-up cleanup runs (it may find nothing; another test may have cleaned already).
+    let t = IceoryxTransport::new(&IceoryxOptions::new(4)).unwrap();
+    let _ = t.cleaned_at_start();
+    assert_eq!(t.limits().max_subscribers, 6);
+    assert!(IceoryxTransport::new(&IceoryxOptions::new(0)).is_err());
+}
+
+#[test]
+fn mixed_wait_is_an_error() {
+    let m = MemTransport::new();
+    let other = MemTransport::new();
+    let topic = Topic::agent(&unique_run(), "1", Stream::Belief).unwrap();
+    let s1 = m.subscriber(&topic, 1).unwrap();
+    let s2 = other.subscriber(&topic, 1).unwrap();
+    assert_eq!(
+        wait_any(&[s1.as_ref(), s2.as_ref()], Duration::ZERO),
+        Err(TransportError::MixedWait)
+    );
+}
