@@ -464,19 +464,36 @@ mod tests {
             "{ // field config\n  scouting: { multicast: { enabled: true } },\n  listen: { endpoints: [\"tcp/127.0.0.1:17447\"] },\n}\n",
         )
         .unwrap();
-        let options = ZenohOptions { config_file: Some(path.clone()), ..Default::default() };
+        let options = ZenohOptions {
+            config_file: Some(path.clone()),
+            ..Default::default()
+        };
         let c = build_config(&options).unwrap();
-        assert_eq!(get(&c, "scouting/multicast/enabled"), "true", "user's multicast setting kept");
+        assert_eq!(
+            get(&c, "scouting/multicast/enabled"),
+            "true",
+            "user's multicast setting kept"
+        );
         assert_eq!(get(&c, "listen/endpoints"), "[\"tcp/127.0.0.1:17447\"]");
         assert_eq!(get(&c, "scouting/gossip/enabled"), "true");
         assert_eq!(get(&c, "mode"), "\"peer\"");
         // Setting the same key twice is refused rather than silently resolved.
-        let both = ZenohOptions { listen: vec!["tcp/127.0.0.1:1".into()], ..options };
+        let both = ZenohOptions {
+            listen: vec!["tcp/127.0.0.1:1".into()],
+            ..options
+        };
         assert!(matches!(build_config(&both), Err(TransportError::Config(_))));
         std::fs::write(&path, "{ mode: ").unwrap();
-        let e = build_config(&ZenohOptions { config_file: Some(path.clone()), ..Default::default() }).unwrap_err();
+        let e = build_config(&ZenohOptions {
+            config_file: Some(path.clone()),
+            ..Default::default()
+        })
+        .unwrap_err();
         assert!(e.to_string().contains("field.json5"), "{e}");
-        let missing = ZenohOptions { config_file: Some(dir.join("nope.json5")), ..Default::default() };
+        let missing = ZenohOptions {
+            config_file: Some(dir.join("nope.json5")),
+            ..Default::default()
+        };
         assert!(build_config(&missing).unwrap_err().to_string().contains("nope.json5"));
         std::fs::remove_dir_all(&dir).unwrap();
     }
