@@ -28,6 +28,10 @@
 //! wait_for_subscribers(&dyn Publisher, timeout), wait_for_publishers(..)  (setup helpers)
 //! ```
 //!
+//! [`MessagePublisher`] / [`MessageSubscriber`] wrap these ports at the message level: encode
+//! with sender and sequence number on send, decode (skipping and counting bad bytes) on
+//! receive, count bytes.
+//!
 //! Semantics shared by every backend (checked by `tests/conformance.rs`):
 //!
 //! - **Order**: messages of one publisher arrive in send order.
@@ -53,6 +57,7 @@ pub mod codec;
 pub mod iceoryx2;
 pub mod mem;
 pub mod topics;
+pub mod typed;
 pub mod wire;
 pub mod zenoh;
 
@@ -61,6 +66,7 @@ use std::time::{Duration, Instant};
 
 pub use codec::{CodecError, Header, Message, MessageKind};
 pub use topics::{Stream, Topic, TopicError};
+pub use typed::{MessagePublisher, MessageSubscriber};
 
 /// Largest subscriber queue depth any backend accepts.
 pub const MAX_DEPTH: usize = 32;
@@ -115,6 +121,9 @@ pub enum TransportError {
     /// A bad topic token.
     #[error(transparent)]
     Topic(#[from] TopicError),
+    /// A message that does not encode (typed ports).
+    #[error(transparent)]
+    Codec(#[from] CodecError),
     /// The backend failed.
     #[error("{backend}: {what}")]
     Backend {
@@ -157,7 +166,7 @@ impl TransportError {
 }
 
 /// Creates publishers and subscribers of one backend.
-pub trait Transport {
+pub trait Transport: std::fmt::Debug {
     /// Which backend this is.
     fn kind(&self) -> BackendKind;
     /// A publisher on `topic`.
@@ -167,7 +176,7 @@ pub trait Transport {
 }
 
 /// Sends byte messages on one topic.
-pub trait Publisher {
+pub trait Publisher: std::fmt::Debug {
     /// The topic.
     fn topic(&self) -> &Topic;
     /// Sends one message to every current subscriber. Never blocks on a slow subscriber.
@@ -177,7 +186,7 @@ pub trait Publisher {
 }
 
 /// Receives byte messages of one topic.
-pub trait Subscriber {
+pub trait Subscriber: std::fmt::Debug {
     /// The topic.
     fn topic(&self) -> &Topic;
     /// The oldest unread message, if any; never blocks.

@@ -508,3 +508,15 @@ fn mixed_wait_is_an_error() {
         Err(TransportError::MixedWait)
     );
 }
+
+#[test]
+fn iceoryx2_mismatched_limits_are_a_clear_error() {
+    let topic = Topic::agent(&unique_run(), "1", Stream::Belief).unwrap();
+    let small = IceoryxTransport::new(&IceoryxOptions::new(2)).unwrap();
+    let _p = small.publisher(&topic).unwrap();
+    let big = IceoryxTransport::new(&IceoryxOptions::new(8)).unwrap();
+    let e = big.subscriber(&topic, 4).unwrap_err().to_string();
+    eprintln!("{e}");
+    assert!(e.contains("same iceoryx2 version and max_agents"), "{e}");
+    assert!(e.contains(topic.key()), "{e}");
+}

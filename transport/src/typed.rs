@@ -1,0 +1,166 @@
+//! Message-level ports over the byte-level ones: encode on send (filling the envelope's sender
+//! and sequence number), decode on receive, count bytes and rejected messages.
+
+use std::time::{Duration, Instant};
+
+use crate::codec::{self, CodecError, Header, Message};
+use crate::{Publisher, Subscriber, TransportError, wait_any};
+
+/// Sends [`Message`]s on one topic with consecutive sequence numbers (from 0).
+#[derive(Debug)]
+pub struct MessagePublisher {
+    inner: Box<dyn Publisher>,
+    sender: u32,
+    next_seq: u64,
+    buf: Vec<u8>,
+    bytes_sent: u64,
+    messages_sent: u64,
+}
+
+impl MessagePublisher {
+    /// Wraps `inner`; envelopes name `sender`.
+    pub fn new(inner: Box<dyn Publisher>, sender: u32) -> Self {
+        Self {
+            inner,
+            sender,
+            next_seq: 0,
+            buf: Vec::with_capacity(512),
+            bytes_sent: 0,
+            messages_sent: 0,
+        }
+    }
+
+    /// Encodes `msg` (envelope timestamp `stamp_ns`) and sends it; returns the encoded size.
+    pub fn send(&mut self, msg: &Message, stamp_ns: u64) -> Result<usize, TransportError> {
+        let header = Header::for_message(msg, self.sender, self.next_seq, stamp_ns);
+        self.buf.clear();
+        codec::encode_into(&header, msg, &mut self.buf)?;
+        self.inner.send(&self.buf)?;
+        self.next_seq += 1;
+        self.messages_sent += 1;
+        self.bytes_sent += self.buf.len() as u64;
+        Ok(self.buf.len())
+    }
+
+    /// Bytes sent so far (envelopes included).
+    pub fn bytes_sent(&self) -> u64 {
+        self.bytes_sent
+    }
+
+    /// Messages sent so far.
+    pub fn messages_sent(&self) -> u64 {
+        self.messages_sent
+    }
+
+    /// The byte-level publisher (for `has_subscribers`, `wait_for_subscribers`).
+    pub fn inner(&self) -> &dyn Publisher {
+        self.inner.as_ref()
+    }
+}
+
+/// Receives [`Message`]s on one topic. Messages that do not decode are skipped and counted
+/// ([`MessageSubscriber::rejected`], [`MessageSubscriber::last_error`]), never a panic.
+#[derive(Debug)]
+pub struct MessageSubscriber {
+    inner: Box<dyn Subscriber>,
+    rejected: u64,
+    last_error: Option<CodecError>,
+    bytes_received: u64,
+}
+
+impl MessageSubscriber {
+    /// Wraps `inner`.
+    pub fn new(inner: Box<dyn Subscriber>) -> Self {
+        Self {
+            inner,
+            rejected: 0,
+            last_error: None,
+            bytes_received: 0,
+        }
+    }
+
+    /// The next decodable message, if one is queued; never blocks.
+    pub fn try_recv(&mut self) -> Result<Option<(Header, Message)>, TransportError> {
+        while let Some(bytes) = self.inner.try_recv()? {
+            self.bytes_received += bytes.len() as u64;
+            match codec::decode(&bytes) {
+                Ok(m) => return Ok(Some(m)),
+                Err(e) => {
+                    self.rejected += 1;
+                    self.last_error = Some(e);
+                }
+            }
+        }
+        Ok(None)
+    }
+
+    /// The next decodable message, waiting up to `timeout`.
+    pub fn recv_timeout(&mut self, timeout: Duration) -> Result<Option<(Header, Message)>, TransportError> {
+        let deadline = Instant::now() + timeout;
+        loop {
+            if let Some(m) = self.try_recv()? {
+                return Ok(Some(m));
+            }
+            let now = Instant::now();
+            if now >= deadline || !wait_any(&[self.inner.as_ref()], deadline - now)? {
+                return self.try_recv();
+            }
+        }
+    }
+
+    /// Messages that arrived but did not decode.
+    pub fn rejected(&self) -> u64 {
+        self.rejected
+    }
+
+    /// Why the last rejected message did not decode.
+    pub fn last_error(&self) -> Option<&CodecError> {
+        self.last_error.as_ref()
+    }
+
+    /// Bytes received so far (rejected messages included).
+    pub fn bytes_received(&self) -> u64 {
+        self.bytes_received
+    }
+
+    /// The byte-level subscriber (for [`wait_any`], `dropped`, `publishers`).
+    pub fn inner(&self) -> &dyn Subscriber {
+        self.inner.as_ref()
+    }
+
+    /// The byte-level subscriber, mutably.
+    pub fn inner_mut(&mut self) -> &mut dyn Subscriber {
+        self.inner.as_mut()
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::mem::MemTransport;
+    use crate::wire::Control;
+    use crate::{Stream, Topic, Transport};
+
+    #[test]
+    fn typed_round_trip_and_rejects() {
+        let bus = MemTransport::new();
+        let topic = Topic::agent("typed", "1", Stream::Control).unwrap();
+        let mut sub = MessageSubscriber::new(bus.subscriber(&topic, 8).unwrap());
+        let mut raw = bus.publisher(&topic).unwrap();
+        let mut publisher = MessagePublisher::new(bus.publisher(&topic).unwrap(), 1);
+        let done = Message::Control(Control::Done { agent: 1, tick: 5 });
+        let n = publisher.send(&done, 77).unwrap();
+        raw.send(b"garbage").unwrap();
+        let n2 = publisher.send(&Message::Control(Control::Shutdown), 78).unwrap();
+        let (h, m) = sub.recv_timeout(Duration::from_secs(1)).unwrap().unwrap();
+        assert_eq!((h.sender, h.seq, h.stamp_ns, m), (1, 0, 77, done));
+        let (h, m) = sub.try_recv().unwrap().unwrap();
+        assert_eq!((h.seq, m), (1, Message::Control(Control::Shutdown)));
+        assert_eq!(sub.rejected(), 1);
+        assert!(matches!(sub.last_error(), Some(CodecError::BadMagic { .. })));
+        assert_eq!(publisher.messages_sent(), 2);
+        assert_eq!(publisher.bytes_sent(), (n + n2) as u64);
+        assert_eq!(sub.bytes_received(), (n + n2) as u64 + 7);
+        assert_eq!(sub.recv_timeout(Duration::from_millis(10)).unwrap(), None);
+    }
+}
