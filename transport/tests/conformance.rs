@@ -466,6 +466,51 @@ fn cross_process_killed_publisher(kind: BackendKind) {
     assert_eq!(index(&recv(sub.as_mut())), (3, 1));
 }
 
+/// A subscriber process that is killed: the publisher keeps sending without error or blocking,
+/// and stops seeing a subscriber (iceoryx2: once a dead-node cleanup ran, here by a new
+/// transport starting).
+fn cross_process_killed_subscriber(kind: BackendKind) {
+    let (t, mut peer_args) = parent(kind);
+    let run = unique_run();
+    let to_peer = Topic::agent(&run, "2", Stream::Sensors).unwrap();
+    let from_peer = Topic::agent(&run, "2", Stream::Estimate).unwrap();
+    let mut sub = t.subscriber(&from_peer, MAX_DEPTH).unwrap();
+    let mut publisher = t.publisher(&to_peer).unwrap();
+    peer_args.extend(args(&[
+        "--run",
+        &run,
+        "--agent",
+        "2",
+        "--in-stream",
+        "sensors",
+        "--out-stream",
+        "estimate",
+    ]));
+    let mut peer = Peer::spawn(&[vec!["echo".to_string()], peer_args].concat());
+    peer.expect("READY");
+    assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
+    publisher.send(&msg(0, 0, 64)).unwrap();
+    assert_eq!(index(&recv(sub.as_mut())).1, 0);
+    peer.child.kill().unwrap();
+    peer.child.wait().unwrap();
+    let t0 = Instant::now();
+    for i in 1..200 {
+        publisher.send(&msg(0, i, 64)).unwrap();
+    }
+    assert!(
+        t0.elapsed() < Duration::from_secs(2),
+        "sending to a dead subscriber blocked"
+    );
+    if kind == BackendKind::Iceoryx2 {
+        let _fresh = IceoryxTransport::new(&IceoryxOptions::new(4)).unwrap();
+    }
+    assert!(
+        wait_until(|| !publisher.has_subscribers().unwrap(), WAIT),
+        "dead subscriber still counted"
+    );
+    publisher.send(&msg(0, 200, 64)).unwrap();
+}
+
 mod cross_process {
     use super::*;
 
@@ -484,6 +529,14 @@ mod cross_process {
     #[test]
     fn zenoh_killed_publisher() {
         cross_process_killed_publisher(BackendKind::Zenoh)
+    }
+    #[test]
+    fn iceoryx2_killed_subscriber() {
+        cross_process_killed_subscriber(BackendKind::Iceoryx2)
+    }
+    #[test]
+    fn zenoh_killed_subscriber() {
+        cross_process_killed_subscriber(BackendKind::Zenoh)
     }
 }
 
