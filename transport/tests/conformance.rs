@@ -573,3 +573,22 @@ fn iceoryx2_mismatched_limits_are_a_clear_error() {
     assert!(e.contains("same iceoryx2 version and max_agents"), "{e}");
     assert!(e.contains(topic.key()), "{e}");
 }
+
+/// Processes that all connect to one well-known peer (the world) also reach each other:
+/// gossip tells each the others' loopback locators and they connect directly.
+#[test]
+fn zenoh_star_connections_become_a_mesh() {
+    let ep = loopback_endpoint(free_port());
+    let world = ZenohTransport::new(&ZenohOptions::endpoints(&[&ep], &[])).unwrap();
+    let a = ZenohTransport::new(&ZenohOptions::endpoints(&[], &[&ep])).unwrap();
+    let b = ZenohTransport::new(&ZenohOptions::endpoints(&[], &[&ep])).unwrap();
+    assert_eq!(world.wait_for_peers(2, WAIT), 2);
+    assert_eq!(a.wait_for_peers(2, WAIT), 2, "a did not meet b");
+    assert_eq!(b.wait_for_peers(2, WAIT), 2, "b did not meet a");
+    let topic = Topic::agent(&unique_run(), "1", Stream::Belief).unwrap();
+    let mut sub = b.subscriber(&topic, 4).unwrap();
+    let mut publisher = a.publisher(&topic).unwrap();
+    assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
+    publisher.send(&msg(0, 1, 16)).unwrap();
+    assert_eq!(index(&recv(sub.as_mut())).1, 1);
+}
