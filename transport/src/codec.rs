@@ -110,7 +110,7 @@ pub struct Header {
     pub version: u16,
     /// Kind of the payload.
     pub kind: MessageKind,
-    /// Sender id (agent id; the world uses its own id, see the topics module).
+    /// Sender id (agent id; the world uses [`crate::topics::WORLD_SENDER`]).
     pub sender: u32,
     /// Sequence number, per sender and stream.
     pub seq: u64,

@@ -13,6 +13,8 @@
 pub const ROOT: &str = "coloc";
 /// The reserved scope of the world's own topics.
 pub const WORLD: &str = "world";
+/// Envelope sender id the world uses (agents use their own id).
+pub const WORLD_SENDER: u32 = u32::MAX;
 /// Longest run or agent token.
 pub const MAX_TOKEN_LEN: usize = 64;
 
