@@ -4,7 +4,7 @@
 //!   `u64` user header (the publisher's sequence number), and an event service of the same name
 //!   whose notifier the publisher triggers after each send. Subscribers block on the event
 //!   listener (one subscriber) or a `WaitSet` of listeners (several): event-driven, no spinning.
-//! - Every service is opened or created by [`open_services`], the single place holding the
+//! - Every service is opened or created by one private function (`open_services`), the single place holding the
 //!   limits, all sized from [`IceoryxOptions::max_agents`] (iceoryx2 requires an opener's
 //!   settings to be compatible with the creator's, so every process of a run must pass the
 //!   same `max_agents`).
