@@ -37,7 +37,7 @@ pub struct JointFilter {
     rng: Stream,
     set: Option<ParticleSet>,
     last_estimate_m: Vec<Option<P2>>,
-    last_local_reseed_ns: Option<u64>,
+    last_local_reseed_ns: Vec<Option<u64>>,
 }
 
 impl JointFilter {
@@ -50,7 +50,7 @@ impl JointFilter {
             rng,
             set: None,
             last_estimate_m: vec![None; users],
-            last_local_reseed_ns: None,
+            last_local_reseed_ns: vec![None; users],
         }
     }
 
@@ -95,6 +95,15 @@ impl JointFilter {
             *pos = [next[0].clamp(bounds[0], bounds[2]), next[1].clamp(bounds[1], bounds[3])];
         }
         self.ensure_alive(step.stamp_ns, recoveries);
+    }
+
+    /// Where to re-seed user `u` locally, or `None` for a global re-seed: no estimate yet, or a
+    /// local re-seed failed again within the window. Records the local re-seed.
+    fn local_reseed_centre(&mut self, u: usize, stamp_ns: u64) -> Option<P2> {
+        let recent = self.last_local_reseed_ns[u].is_some_and(|t| stamp_ns.saturating_sub(t) < GLOBAL_RESEED_WINDOW_NS);
+        let centre = self.last_estimate_m[u].filter(|_| !recent)?;
+        self.last_local_reseed_ns[u] = Some(stamp_ns);
+        Some(centre)
     }
 
     /// The random-walk motion of the RSS-only variant, for every user, over `dt_s`.
@@ -145,31 +154,22 @@ impl JointFilter {
         self.ensure_alive(stamp_ns, recoveries);
     }
 
-    /// Normalizes the weights; when no particle is left alive, re-seeds and records why.
+    /// Normalizes the weights; when no particle is left alive (or NaN crept in), re-seeds every
+    /// user and records why.
     fn ensure_alive(&mut self, stamp_ns: u64, recoveries: &mut Vec<Recovery>) {
         let Some(set) = self.set.as_mut() else { return };
         if set.normalize() {
             return;
         }
-        let n = self.filter.particles;
+        let n = set.len();
         let bounds = self.map.bounds_m();
-        let recent_local = self
-            .last_local_reseed_ns
-            .is_some_and(|t| stamp_ns.saturating_sub(t) < GLOBAL_RESEED_WINDOW_NS);
-        let kind = if !recent_local && self.last_estimate_m.iter().any(Option::is_some) {
-            self.last_local_reseed_ns = Some(stamp_ns);
-            *set = ParticleSet::around(
-                n,
-                &self.last_estimate_m,
-                self.filter.recovery_sigma_m,
-                bounds,
-                &mut self.rng,
-            );
+        let centres: Vec<Option<P2>> = (0..self.users).map(|u| self.local_reseed_centre(u, stamp_ns)).collect();
+        let kind = if centres.iter().any(Option::is_some) {
             RecoveryKind::ReseedLocal
         } else {
-            *set = ParticleSet::uniform(n, self.users, bounds, &mut self.rng);
             RecoveryKind::ReseedGlobal
         };
+        self.set = Some(ParticleSet::around(n, &centres, self.filter.recovery_sigma_m, bounds, &mut self.rng));
         recoveries.push(Recovery { stamp_ns, kind });
     }
 

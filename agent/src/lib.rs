@@ -15,6 +15,7 @@ pub mod ids;
 pub mod joint;
 pub mod likelihood;
 pub mod motion;
+pub mod node;
 pub mod particles;
 pub mod path_loss;
 pub mod pdr;

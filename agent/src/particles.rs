@@ -109,24 +109,35 @@ impl ParticleSet {
     }
 
     /// Systematic resampling: one uniform draw, N evenly spaced pointers; low variance and O(N).
+    /// Whole tuples are copied, so the users' positions stay correlated as the weights made them.
     pub fn resample_systematic<R: Rng>(&mut self, weights: &[f64], rng: &mut R) {
-        let n = self.len();
-        let step = 1.0 / n as f64;
-        let mut u = rng.random::<f64>() * step;
-        let mut cum = weights[0];
-        let mut j = 0;
-        let mut pos = Vec::with_capacity(n * self.users);
-        for _ in 0..n {
-            while u > cum && j + 1 < n {
-                j += 1;
-                cum += weights[j];
-            }
-            pos.extend_from_slice(&self.pos_m[j * self.users..(j + 1) * self.users]);
-            u += step;
-        }
-        self.pos_m = pos;
+        let ancestors = systematic_ancestors(weights, rng);
+        let users = self.users;
+        self.pos_m = ancestors
+            .iter()
+            .flat_map(|&j| self.pos_m[j * users..(j + 1) * users].iter().copied())
+            .collect();
         self.log_w.iter_mut().for_each(|w| *w = 0.0);
     }
+}
+
+/// The ancestor of each of the N new particles under systematic resampling.
+fn systematic_ancestors<R: Rng>(weights: &[f64], rng: &mut R) -> Vec<usize> {
+    let n = weights.len();
+    let step = 1.0 / n as f64;
+    let mut u = rng.random::<f64>() * step;
+    let mut cum = weights.first().copied().unwrap_or(0.0);
+    let mut j = 0;
+    let mut out = Vec::with_capacity(n);
+    for _ in 0..n {
+        while u > cum && j + 1 < n {
+            j += 1;
+            cum += weights[j];
+        }
+        out.push(j);
+        u += step;
+    }
+    out
 }
 
 #[cfg(test)]

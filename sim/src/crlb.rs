@@ -1,11 +1,12 @@
 //! The posterior Cramér–Rao bound (Tichavský et al. 1998) along a true trajectory, with the
 //! filter's own motion noise and the Fisher information of the calibrated log-normal RSS model:
-//! `J_{k+1} = (Q_k + J_k⁻¹)⁻¹ + J_z(x_{k+1})`. Anchors only (the individual mode). It ignores
-//! walls, so a filter that uses the map can beat it.
+//! `J_{k+1} = (Q_k + J_k⁻¹)⁻¹ + J_z(x_{k+1})`: per user with anchors only (the individual mode),
+//! and over the stacked positions of all users with the peer-to-peer terms (the cooperative
+//! modes). It ignores walls, so a filter that uses the map can beat it.
 
 use coloc_agent::geometry::P2;
 use coloc_agent::path_loss::MIN_DIST_M;
-use nalgebra::Matrix2;
+use nalgebra::{DMatrix, Matrix2};
 
 /// `b = (10·n / (σ·ln 10))²`: the information per reading, per unit of `u uᵀ / d²`.
 pub fn rss_information_scale(exponent: f64, sigma_db: f64) -> f64 {
@@ -70,9 +71,92 @@ impl PosteriorCrb {
     }
 }
 
+/// The joint recursion over the stacked positions of `users` users (2·users × 2·users).
+#[derive(Debug, Clone)]
+pub struct JointCrb {
+    info: DMatrix<f64>,
+}
+
+impl JointCrb {
+    pub fn uniform_prior(users: usize, bounds_m: [f64; 4]) -> Self {
+        let single = PosteriorCrb::uniform_prior(bounds_m).info;
+        let mut info = DMatrix::zeros(2 * users, 2 * users);
+        for u in 0..users {
+            info.view_mut((2 * u, 2 * u), (2, 2)).copy_from(&single);
+        }
+        JointCrb { info }
+    }
+
+    /// `q[u]`: user u's motion noise over the step; users move independently.
+    pub fn predict(&mut self, q: &[Matrix2<f64>]) {
+        let Some(mut p) = self.info.clone().try_inverse() else { return };
+        for (u, qu) in q.iter().enumerate() {
+            let mut block = p.view_mut((2 * u, 2 * u), (2, 2));
+            block += qu;
+        }
+        if let Some(j) = p.try_inverse() {
+            self.info = j;
+        }
+    }
+
+    /// An anchor reading by user `u`.
+    pub fn update_anchor(&mut self, u: usize, j_z: &Matrix2<f64>) {
+        let mut block = self.info.view_mut((2 * u, 2 * u), (2, 2));
+        block += j_z;
+    }
+
+    /// A reading between users `k` and `l`: it informs their difference, so it adds to both
+    /// diagonal blocks and subtracts from the cross blocks.
+    pub fn update_pair(&mut self, k: usize, l: usize, j_z: &Matrix2<f64>) {
+        for (r, c, sign) in [(k, k, 1.0), (l, l, 1.0), (k, l, -1.0), (l, k, -1.0)] {
+            let mut block = self.info.view_mut((2 * r, 2 * c), (2, 2));
+            block += j_z * sign;
+        }
+    }
+
+    /// Every user's `sqrt(tr((J⁻¹)_uu))`, metres.
+    pub fn bounds_m(&self) -> Vec<f64> {
+        let users = self.info.nrows() / 2;
+        match self.info.clone().try_inverse() {
+            Some(p) => (0..users)
+                .map(|u| (p[(2 * u, 2 * u)] + p[(2 * u + 1, 2 * u + 1)]).max(0.0).sqrt())
+                .collect(),
+            None => vec![f64::INFINITY; users],
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn joint_bound_without_peer_readings_is_the_individual_one_and_peers_only_help() {
+        let b = rss_information_scale(2.2, 6.0);
+        let bounds = [0.0, 0.0, 40.0, 20.0];
+        let (a, b_pos) = ([5.0, 5.0], [[8.0, 6.0], [20.0, 12.0]]);
+        let mut single: Vec<PosteriorCrb> = (0..2).map(|_| PosteriorCrb::uniform_prior(bounds)).collect();
+        let mut joint = JointCrb::uniform_prior(2, bounds);
+        let q = step_noise(0.7, 0.3, 0.1, 0.15, 0.05);
+        for _ in 0..5 {
+            for (u, s) in single.iter_mut().enumerate() {
+                s.predict(&q);
+                s.update(&reading_information(b, b_pos[u], a));
+            }
+            joint.predict(&[q, q]);
+            for (u, p) in b_pos.iter().enumerate() {
+                joint.update_anchor(u, &reading_information(b, *p, a));
+            }
+        }
+        let alone: Vec<f64> = single.iter().map(PosteriorCrb::bound_m).collect();
+        let together = joint.bounds_m();
+        for u in 0..2 {
+            assert!((alone[u] - together[u]).abs() < 1e-9 * alone[u], "{alone:?} {together:?}");
+        }
+        joint.update_pair(0, 1, &reading_information(b, b_pos[0], b_pos[1]));
+        let with_peer = joint.bounds_m();
+        assert!(with_peer[0] < together[0] && with_peer[1] < together[1], "{with_peer:?}");
+    }
 
     #[test]
     fn information_of_one_reading_is_along_the_line_to_the_tag() {

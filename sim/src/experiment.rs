@@ -1,7 +1,7 @@
 //! `coloc-sim run` as a library call: calibrate, run every seed (in parallel), write the outputs.
 
 use crate::output::{self, PdrSummary, ResultEntry, Summary, Timing};
-use crate::runner::{SeedOutcome, calibrate, run_seed};
+use crate::runner::{Mode, RunSetup, SeedOutcome, calibrate, run_seed};
 use crate::scenario::Scenario;
 use anyhow::{Context, Result};
 use coloc_agent::Variant;
@@ -17,6 +17,7 @@ pub struct RunOptions {
     /// Worker threads over seeds; the results do not depend on it.
     pub jobs: usize,
     pub variants: Vec<Variant>,
+    pub modes: Vec<Mode>,
 }
 
 #[derive(Debug)]
@@ -25,34 +26,32 @@ pub struct RunReport {
     pub outcomes: Vec<SeedOutcome>,
 }
 
-/// (variant, user) pairs that `run` completes, for a progress bar.
-pub fn work_units(sc: &Scenario, opts: &RunOptions) -> u64 {
-    u64::from(opts.runs) * (opts.variants.len() * sc.users.len()) as u64
+/// (mode, variant) runs that `run` completes, for a progress bar.
+pub fn work_units(opts: &RunOptions) -> u64 {
+    u64::from(opts.runs) * (opts.variants.len() * opts.modes.len()) as u64
 }
 
 pub fn run(sc: &Scenario, opts: &RunOptions, progress: &(dyn Fn() + Sync)) -> Result<RunReport> {
     let started = Instant::now();
     let map = Arc::new(sc.floor_map().context("building the floor map")?);
-    let fit = calibrate(sc, &map).context("calibrating the path-loss model on the calibration walk")?;
+    let radio = calibrate(sc, &map).context("calibrating the path-loss models on the calibration walk")?;
+    let setup = RunSetup {
+        sc,
+        map,
+        radio,
+        variants: &opts.variants,
+        modes: &opts.modes,
+        summary_size: coloc_agent::node::summary_wire_bytes,
+    };
     let jobs = opts.jobs.clamp(1, opts.runs.max(1) as usize);
     let mut outcomes: Vec<SeedOutcome> = std::thread::scope(|s| {
         let workers: Vec<_> = (0..jobs)
             .map(|w| {
-                let map = &map;
+                let setup = &setup;
                 s.spawn(move || {
                     (0..opts.runs)
                         .filter(|r| *r as usize % jobs == w)
-                        .map(|r| {
-                            run_seed(
-                                sc,
-                                map,
-                                fit.model,
-                                &opts.variants,
-                                r,
-                                opts.seed + u64::from(r),
-                                progress,
-                            )
-                        })
+                        .map(|r| run_seed(setup, r, opts.seed + u64::from(r), progress))
                         .collect::<Vec<_>>()
                 })
             })
@@ -65,28 +64,30 @@ pub fn run(sc: &Scenario, opts: &RunOptions, progress: &(dyn Fn() + Sync)) -> Re
     .context("configuring the agents")?;
     outcomes.sort_by_key(|o| o.run);
 
-    let results: Vec<ResultEntry> = output::results(&outcomes, &opts.variants);
+    let results: Vec<ResultEntry> = output::results(&outcomes, &opts.modes, &opts.variants, sc.run.tick_s);
     let out = &opts.out;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let rows = outcomes
         .iter()
-        .flat_map(|o| o.variants.iter().flat_map(|v| v.rows.iter().copied()));
+        .flat_map(|o| o.outcomes.iter().flat_map(|v| v.rows.iter().copied()));
     let csv = out.join("errors.csv");
     std::fs::write(&csv, output::errors_csv(rows)).with_context(|| format!("writing {}", csv.display()))?;
-    output::write_plots(out, sc, &outcomes, &opts.variants)?;
+    output::write_plots(out, sc, &outcomes, &opts.modes, &opts.variants)?;
     let wall_s = started.elapsed().as_secs_f64();
     let simulated_s = f64::from(opts.runs) * sc.run.duration_s;
+    let (calibration, peer_calibration) = output::calibration_summaries(&radio);
     let summary = Summary {
         scenario: sc.name.clone(),
         seed: opts.seed,
         runs: opts.runs,
-        calibration: output::calibration_summary(&fit),
+        calibration,
+        peer_calibration,
         results,
         pdr: PdrSummary {
             steps_true: outcomes.iter().map(|o| o.steps_true).sum(),
             steps_detected: outcomes
                 .iter()
-                .filter_map(|o| o.variants.first())
+                .filter_map(|o| o.outcomes.first())
                 .map(|v| v.steps_detected)
                 .sum(),
         },

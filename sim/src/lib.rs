@@ -1,5 +1,6 @@
 //! coloc-sim: scenarios, the simulated world and phone sensors, runners, metrics and plots.
 
+pub mod centralized;
 pub mod crlb;
 pub mod datasets;
 pub mod eval;

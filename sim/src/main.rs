@@ -5,7 +5,7 @@ use clap::{Parser, Subcommand};
 use coloc_agent::Variant;
 use coloc_sim::experiment::{self, RunOptions, work_units};
 use coloc_sim::output;
-use coloc_sim::runner::calibrate;
+use coloc_sim::runner::{Mode, calibrate};
 use coloc_sim::scenario::{Scenario, ScenarioError};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
@@ -39,6 +39,9 @@ enum Command {
         /// Comma-separated subset of rss,pdr-raw,pdr,pdr-map.
         #[arg(long, value_delimiter = ',')]
         variants: Option<Vec<Variant>>,
+        /// Comma-separated subset of individual,centralized,decentralized.
+        #[arg(long, value_delimiter = ',')]
+        modes: Option<Vec<Mode>>,
     },
     /// Fit the path-loss model on the scenario's calibration walk and compare with the truth.
     Calibrate { scenario: PathBuf },
@@ -82,7 +85,8 @@ fn real_main() -> Result<()> {
             out,
             jobs,
             variants,
-        } => run(scenario, runs, seed, out, jobs, variants),
+            modes,
+        } => run(scenario, runs, seed, out, jobs, variants, modes),
         Command::Eval {
             dataset,
             path,
@@ -106,20 +110,22 @@ fn real_main() -> Result<()> {
         Command::Calibrate { scenario } => {
             let sc = Scenario::load(&scenario)?;
             let map = sc.floor_map().context("building the floor map")?;
-            let fit = calibrate(&sc, &map).context("fitting the path-loss model")?;
+            let fits = calibrate(&sc, &map).context("fitting the path-loss models")?;
             let r = &sc.radio;
             println!(
-                "calibration walk: {} s, seed {}, {} anchor readings",
-                sc.calibration.duration_s, sc.calibration.seed, fit.pairs
+                "calibration walk: {} s, seed {}, {} anchor readings, {} user-to-user readings",
+                sc.calibration.duration_s, sc.calibration.seed, fits.anchor.pairs, fits.peer.pairs
             );
-            println!(
-                "fitted  P0 = {:.2} dBm at 1 m, exponent = {:.3}, sigma = {:.2} dB",
-                fit.model.p0_dbm, fit.model.exponent, fit.model.sigma_db
-            );
-            println!(
-                "residuals: mean {:.3} dB, max |r| {:.2} dB",
-                fit.residual_mean_db, fit.residual_max_abs_db
-            );
+            for (link, fit) in [("anchor→user", &fits.anchor), ("user→user  ", &fits.peer)] {
+                println!(
+                    "{link} fitted P0 = {:.2} dBm at 1 m, exponent = {:.3}, sigma = {:.2} dB; residuals: mean {:.3} dB, max |r| {:.2} dB",
+                    fit.model.p0_dbm,
+                    fit.model.exponent,
+                    fit.model.sigma_db,
+                    fit.residual_mean_db,
+                    fit.residual_max_abs_db
+                );
+            }
             let tx: Vec<f64> = sc.anchors.iter().map(|a| a.tx_dbm).collect();
             let mean_tx = tx.iter().sum::<f64>() / tx.len().max(1) as f64;
             println!(
@@ -143,6 +149,7 @@ fn run(
     out: Option<PathBuf>,
     jobs: Option<usize>,
     variants: Option<Vec<Variant>>,
+    modes: Option<Vec<Mode>>,
 ) -> Result<()> {
     let sc = Scenario::load(&path)?;
     let opts = RunOptions {
@@ -151,6 +158,7 @@ fn run(
         out: out.unwrap_or_else(|| PathBuf::from("out").join(&sc.name)),
         jobs: jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get())),
         variants: variants.unwrap_or_else(|| Variant::ALL.to_vec()),
+        modes: modes.unwrap_or_else(|| Mode::ALL.to_vec()),
     };
     println!(
         "{}: {} users, {} anchors, {} s, {} runs from seed {}",
@@ -166,19 +174,20 @@ fn run(
     } else {
         ProgressDrawTarget::hidden()
     };
-    let bar = ProgressBar::with_draw_target(Some(work_units(&sc, &opts)), target);
+    let bar = ProgressBar::with_draw_target(Some(work_units(&opts)), target);
     bar.set_style(
-        ProgressStyle::with_template("{bar:40} {pos}/{len} user-runs  {elapsed} (eta {eta})")
+        ProgressStyle::with_template("{bar:40} {pos}/{len} mode-variant runs  {elapsed} (eta {eta})")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
     let report = experiment::run(&sc, &opts, &|| bar.inc(1))?;
     bar.finish_and_clear();
     let s = &report.summary;
-    let c = &s.calibration;
-    println!(
-        "calibrated path loss: P0 {:.1} dBm, exponent {:.2}, sigma {:.1} dB ({} pairs)",
-        c.p0_dbm, c.exponent, c.sigma_db, c.pairs
-    );
+    for (link, c) in [("anchor→user", &s.calibration), ("user→user", &s.peer_calibration)] {
+        println!(
+            "calibrated {link} path loss: P0 {:.1} dBm, exponent {:.2}, sigma {:.1} dB ({} pairs)",
+            c.p0_dbm, c.exponent, c.sigma_db, c.pairs
+        );
+    }
     print!("{}", output::table(&s.results));
     let t = &s.timing;
     println!(

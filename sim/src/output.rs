@@ -2,7 +2,7 @@
 
 use crate::metrics::error_stats;
 use crate::plots::{ErrorSeries, MapPlot, Track, write_error_cdf_svg, write_map_svg};
-use crate::runner::{ErrorRow, SeedOutcome};
+use crate::runner::{ErrorRow, Mode, ModeOutcome, RadioFits, SeedOutcome};
 use crate::scenario::Scenario;
 use coloc_agent::Variant;
 use coloc_agent::path_loss::PathLossFit;
@@ -16,6 +16,8 @@ pub struct Summary {
     pub seed: u64,
     pub runs: u32,
     pub calibration: CalibrationSummary,
+    /// The user→user model, fitted apart from the anchors' (bodies on both ends of the link).
+    pub peer_calibration: CalibrationSummary,
     pub results: Vec<ResultEntry>,
     pub pdr: PdrSummary,
     pub timing: Timing,
@@ -42,6 +44,20 @@ pub struct ResultEntry {
     pub crlb_m: f64,
     /// `rmse_m / crlb_m`.
     pub crlb_ratio: f64,
+    /// Fraction of estimates whose true position lies inside the filter's own 90 % credible
+    /// disk (around the estimate, from the particles): about 0.9 for a consistent filter.
+    pub coverage90: f64,
+    /// Time inside the filters per tick, all users together (milliseconds, wall clock on the
+    /// worker thread), and the particles they hold together.
+    pub cpu_ms_per_tick: f64,
+    pub particles_total: usize,
+    /// Decentralized only: summary bytes each agent sends per second, and per summary.
+    pub summary_bytes_per_agent_per_s: Option<f64>,
+    pub summary_bytes_mean: Option<f64>,
+    /// Peer readings fused (against a summary, or inside the joint particle).
+    pub peer_updates: usize,
+    /// Readings of worn tags that were not used (every one of them in `individual`).
+    pub unused_readings: usize,
     /// Each seed's own median: the spread across seeds.
     pub p50_m_per_run: Vec<f64>,
     pub recoveries: usize,
@@ -65,41 +81,63 @@ pub struct Timing {
     pub threads: usize,
 }
 
-pub fn results(outcomes: &[SeedOutcome], variants: &[Variant]) -> Vec<ResultEntry> {
-    variants
-        .iter()
-        .map(|&v| {
-            let per_run: Vec<&crate::runner::VariantOutcome> = outcomes
+pub fn results(outcomes: &[SeedOutcome], modes: &[Mode], variants: &[Variant], tick_s: f64) -> Vec<ResultEntry> {
+    let mut entries = Vec::new();
+    for &v in variants {
+        for &m in modes {
+            let per_run: Vec<&ModeOutcome> = outcomes
                 .iter()
-                .filter_map(|o| o.variants.iter().find(|x| x.variant == v))
+                .filter_map(|o| o.outcomes.iter().find(|x| x.variant == v && x.mode == m))
                 .collect();
-            let all: Vec<f64> = per_run.iter().flat_map(|o| o.rows.iter().map(|r| r.error_m)).collect();
-            let stats = error_stats(&all);
-            let ticks: usize = per_run.iter().map(|o| o.crlb_ticks).sum();
-            let crlb_m = per_run.iter().map(|o| o.crlb_sum_m).sum::<f64>() / ticks as f64;
-            let p50_m_per_run = per_run
-                .iter()
-                .map(|o| error_stats(&o.rows.iter().map(|r| r.error_m).collect::<Vec<_>>()).p50_m)
-                .collect();
-            ResultEntry {
-                mode: "individual",
-                variant: v.name(),
-                p50_m: stats.p50_m,
-                p90_m: stats.p90_m,
-                rmse_m: stats.rmse_m,
-                samples: stats.samples,
-                crlb_m,
-                crlb_ratio: stats.rmse_m / crlb_m,
-                p50_m_per_run,
-                recoveries: per_run.iter().map(|o| o.recoveries).sum(),
-                rejected_samples: per_run.iter().map(|o| o.rejected_samples).sum(),
-                non_finite_estimates: all.len() - stats.samples,
-            }
-        })
-        .collect()
+            entries.push(entry(m, v, &per_run, tick_s));
+        }
+    }
+    entries
 }
 
-pub fn calibration_summary(fit: &PathLossFit) -> CalibrationSummary {
+fn entry(mode: Mode, variant: Variant, per_run: &[&ModeOutcome], tick_s: f64) -> ResultEntry {
+    let rows = || per_run.iter().flat_map(|o| o.rows.iter());
+    let all: Vec<f64> = rows().map(|r| r.error_m).collect();
+    let stats = error_stats(&all);
+    let crlb_m = per_run.iter().map(|o| o.crlb_sum_m).sum::<f64>() / all.len() as f64;
+    let covered = rows().filter(|r| r.error_m <= r.credible90_m).count();
+    let p50_m_per_run = per_run
+        .iter()
+        .map(|o| error_stats(&o.rows.iter().map(|r| r.error_m).collect::<Vec<_>>()).p50_m)
+        .collect();
+    let sum = |f: fn(&ModeOutcome) -> usize| per_run.iter().map(|o| f(o)).sum::<usize>();
+    let ticks = sum(|o| o.ticks);
+    let sent = sum(|o| o.summaries_sent);
+    let bytes = sum(|o| o.summary_bytes) as f64;
+    ResultEntry {
+        mode: mode.name(),
+        variant: variant.name(),
+        p50_m: stats.p50_m,
+        p90_m: stats.p90_m,
+        rmse_m: stats.rmse_m,
+        samples: stats.samples,
+        crlb_m,
+        crlb_ratio: stats.rmse_m / crlb_m,
+        coverage90: covered as f64 / all.len() as f64,
+        cpu_ms_per_tick: 1e3 * per_run.iter().map(|o| o.filter_s).sum::<f64>() / ticks as f64,
+        particles_total: per_run.first().map_or(0, |o| o.particles_total),
+        // One summary per agent per tick it is present.
+        summary_bytes_per_agent_per_s: (mode == Mode::Decentralized).then(|| bytes / (sent as f64 * tick_s)),
+        summary_bytes_mean: (mode == Mode::Decentralized).then(|| bytes / sent as f64),
+        p50_m_per_run,
+        recoveries: sum(|o| o.recoveries),
+        rejected_samples: sum(|o| o.rejected_samples),
+        peer_updates: sum(|o| o.peer_updates),
+        unused_readings: sum(|o| o.unused_readings),
+        non_finite_estimates: all.len() - stats.samples,
+    }
+}
+
+pub fn calibration_summaries(fits: &RadioFits) -> (CalibrationSummary, CalibrationSummary) {
+    (calibration_summary(&fits.anchor), calibration_summary(&fits.peer))
+}
+
+fn calibration_summary(fit: &PathLossFit) -> CalibrationSummary {
     CalibrationSummary {
         p0_dbm: fit.model.p0_dbm,
         exponent: fit.model.exponent,
@@ -108,31 +146,73 @@ pub fn calibration_summary(fit: &PathLossFit) -> CalibrationSummary {
     }
 }
 
-/// The paper-style table.
+/// The paper-style table (median / 90th percentile per mode), then the details of every entry.
 pub fn table(entries: &[ResultEntry]) -> String {
     let mut s = String::new();
+    let mut modes: Vec<&str> = Vec::new();
+    let mut variants: Vec<&str> = Vec::new();
+    for e in entries {
+        if !modes.contains(&e.mode) {
+            modes.push(e.mode);
+        }
+        if !variants.contains(&e.variant) {
+            variants.push(e.variant);
+        }
+    }
+    let _ = write!(s, "{:<13}", "p50 / p90 [m]");
+    for m in &modes {
+        let _ = write!(s, " {m:>15}");
+    }
+    s.push('\n');
+    for v in &variants {
+        let _ = write!(s, "{v:<13}");
+        for m in &modes {
+            match entries.iter().find(|e| e.mode == *m && e.variant == *v) {
+                Some(e) => {
+                    let _ = write!(s, " {:>15}", format!("{:.2} / {:.2}", e.p50_m, e.p90_m));
+                }
+                None => {
+                    let _ = write!(s, " {:>15}", "-");
+                }
+            }
+        }
+        s.push('\n');
+    }
+    s.push('\n');
     let _ = writeln!(
         s,
-        "{:<12} {:<9} {:>8} {:>8} {:>8} {:>8} {:>9}",
-        "mode", "variant", "p50 [m]", "p90 [m]", "rmse [m]", "crlb [m]", "samples"
+        "{:<13} {:<9} {:>8} {:>8} {:>8} {:>8} {:>6} {:>6} {:>8} {:>9} {:>8}",
+        "mode", "variant", "p50 [m]", "p90 [m]", "rmse [m]", "crlb [m]", "ratio", "cov90", "ms/tick", "particles", "B/agent/s"
     );
     for e in entries {
+        let bytes = e.summary_bytes_per_agent_per_s.map_or("-".to_string(), |b| format!("{b:.0}"));
         let _ = writeln!(
             s,
-            "{:<12} {:<9} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>9}",
-            e.mode, e.variant, e.p50_m, e.p90_m, e.rmse_m, e.crlb_m, e.samples
+            "{:<13} {:<9} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>6.2} {:>6.3} {:>8.2} {:>9} {:>8}",
+            e.mode,
+            e.variant,
+            e.p50_m,
+            e.p90_m,
+            e.rmse_m,
+            e.crlb_m,
+            e.crlb_ratio,
+            e.coverage90,
+            e.cpu_ms_per_tick,
+            e.particles_total,
+            bytes
         );
     }
     s
 }
 
 pub fn errors_csv(rows: impl Iterator<Item = ErrorRow>) -> String {
-    let mut s = String::from("run,user,variant,t_s,true_x_m,true_y_m,est_x_m,est_y_m,error_m\n");
+    let mut s = String::from("run,mode,user,variant,t_s,true_x_m,true_y_m,est_x_m,est_y_m,error_m,credible90_m\n");
     for r in rows {
         let _ = writeln!(
             s,
-            "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}",
+            "{},{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}",
             r.run,
+            r.mode.name(),
             r.user.0,
             r.variant.name(),
             r.t_s,
@@ -140,40 +220,44 @@ pub fn errors_csv(rows: impl Iterator<Item = ErrorRow>) -> String {
             r.true_m[1],
             r.estimate_m[0],
             r.estimate_m[1],
-            r.error_m
+            r.error_m,
+            r.credible90_m
         );
     }
     s
 }
 
-/// The error CDF of every variant, and on the map the first run's tracks in the last variant run
-/// (`pdr-map` unless `--variants` says otherwise).
+/// Per variant, the error CDF of every mode (`cdf-<variant>.svg`), and on the map the first run's
+/// tracks of the last (mode, variant) run.
 pub fn write_plots(
     dir: &Path,
     sc: &Scenario,
     outcomes: &[SeedOutcome],
+    modes: &[Mode],
     variants: &[Variant],
 ) -> Result<(), crate::plots::PlotError> {
-    let errors: Vec<(String, Vec<f64>)> = variants
-        .iter()
-        .map(|&v| {
-            let e = outcomes
-                .iter()
-                .flat_map(|o| o.variants.iter().filter(|x| x.variant == v))
-                .flat_map(|o| o.rows.iter().map(|r| r.error_m))
-                .collect();
-            (v.name().to_string(), e)
-        })
-        .collect();
-    let series: Vec<ErrorSeries<'_>> = errors
-        .iter()
-        .map(|(l, e)| ErrorSeries { label: l, errors_m: e })
-        .collect();
-    write_error_cdf_svg(
-        &dir.join("cdf.svg"),
-        &format!("{}: individual error CDF", sc.name),
-        &series,
-    )?;
+    for &v in variants {
+        let errors: Vec<(&str, Vec<f64>)> = modes
+            .iter()
+            .map(|&m| {
+                let e = outcomes
+                    .iter()
+                    .flat_map(|o| o.outcomes.iter().filter(|x| x.variant == v && x.mode == m))
+                    .flat_map(|o| o.rows.iter().map(|r| r.error_m))
+                    .collect();
+                (m.name(), e)
+            })
+            .collect();
+        let series: Vec<ErrorSeries<'_>> = errors
+            .iter()
+            .map(|(l, e)| ErrorSeries { label: l, errors_m: e })
+            .collect();
+        write_error_cdf_svg(
+            &dir.join(format!("cdf-{}.svg", v.name())),
+            &format!("{}: error CDF, {}", sc.name, v.name()),
+            &series,
+        )?;
+    }
 
     let walls = sc.walls_m();
     let anchor_labels: Vec<String> = sc.anchors.iter().map(|a| format!("A{}", a.tag)).collect();
@@ -184,26 +268,20 @@ pub fn write_plots(
         .map(|(a, l)| (l.as_str(), a.position_m))
         .collect();
     let Some(first) = outcomes.first() else { return Ok(()) };
-    let Some(shown) = first.variants.last() else {
+    let Some(shown) = first.outcomes.last() else {
         return Ok(());
     };
+    let label = format!("{} {}", shown.mode.name(), shown.variant.name());
     let mut truth: Vec<(String, Vec<[f64; 2]>)> = Vec::new();
     let mut est: Vec<(String, Vec<[f64; 2]>)> = Vec::new();
     for u in &sc.users {
         let rows = shown.rows.iter().filter(|r| r.user.0 == u.id);
         truth.push((format!("user {} true", u.id), rows.clone().map(|r| r.true_m).collect()));
-        est.push((
-            format!("user {} {}", u.id, shown.variant.name()),
-            rows.map(|r| r.estimate_m).collect(),
-        ));
+        est.push((format!("user {} {label}", u.id), rows.map(|r| r.estimate_m).collect()));
     }
     let t: Vec<Track<'_>> = truth.iter().map(|(l, p)| Track { label: l, points_m: p }).collect();
     let e: Vec<Track<'_>> = est.iter().map(|(l, p)| Track { label: l, points_m: p }).collect();
-    let title = format!(
-        "{}: run 0, true (solid) and {} estimate (dashed)",
-        sc.name,
-        shown.variant.name()
-    );
+    let title = format!("{}: run 0, true (solid) and {label} estimate (dashed)", sc.name);
     write_map_svg(
         &dir.join("map.svg"),
         &MapPlot {

@@ -33,6 +33,10 @@ pub struct RunSection {
     pub seed: u64,
     /// Seeds `seed, seed + 1, …` when the command line does not say.
     pub runs: u32,
+    /// Joint particles of the centralized filter (default: `filter.particles`). Each holds every
+    /// user's position, so this many cost about as much CPU as one agent's filter per user.
+    #[serde(default)]
+    pub centralized_particles: Option<usize>,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -319,6 +323,9 @@ impl Scenario {
         }
         if self.run.runs == 0 {
             return Err(c.err(&run("runs"), "expected at least 1 run"));
+        }
+        if self.run.centralized_particles == Some(0) {
+            return Err(c.err(&run("centralized_particles"), "expected at least 1 particle"));
         }
         c.positive(&[Key("calibration"), Key("duration_s")], self.calibration.duration_s)?;
         let radio = |k| [Key("radio"), Key(k)];

@@ -1,8 +1,9 @@
 //! Same seed ⇒ byte-identical `errors.csv` and the same `summary.json` apart from `timing`,
-//! whatever the number of worker threads.
+//! whatever the number of worker threads, in all three modes.
 
 use coloc_agent::Variant;
 use coloc_sim::experiment::{RunOptions, run};
+use coloc_sim::runner::Mode;
 use coloc_sim::scenario::Scenario;
 use std::path::{Path, PathBuf};
 
@@ -12,13 +13,18 @@ fn out_dir(name: &str) -> PathBuf {
     d
 }
 
+/// The summary without what the clock measured: the timing block and each entry's CPU per tick.
 fn summary_without_timing(dir: &Path) -> serde_json::Value {
     let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json written");
     let mut v: serde_json::Value = serde_json::from_str(&text).expect("valid JSON");
-    v.as_object_mut()
-        .expect("an object")
-        .remove("timing")
-        .expect("has a timing block");
+    let o = v.as_object_mut().expect("an object");
+    o.remove("timing").expect("has a timing block");
+    for e in o["results"].as_array_mut().expect("results") {
+        e.as_object_mut()
+            .expect("an entry")
+            .remove("cpu_ms_per_tick")
+            .expect("has cpu_ms_per_tick");
+    }
     v
 }
 
@@ -34,6 +40,7 @@ fn same_seed_gives_identical_outputs() {
             out: d.clone(),
             jobs: 1 + i % 2,
             variants: Variant::ALL.to_vec(),
+            modes: Mode::ALL.to_vec(),
         };
         run(&sc, &opts, &|| {}).expect("run");
     }
@@ -45,7 +52,11 @@ fn same_seed_gives_identical_outputs() {
     );
     assert_eq!(summary_without_timing(&dirs[0]), summary_without_timing(&dirs[1]));
     assert_ne!(csv(&dirs[0]), csv(&dirs[2]), "another seed must give other errors");
-    for f in ["cdf.svg", "map.svg"] {
+    let text = String::from_utf8(csv(&dirs[0])).expect("UTF-8");
+    for mode in Mode::ALL {
+        assert!(text.contains(&format!(",{},", mode.name())), "{mode:?} rows in errors.csv");
+    }
+    for f in ["cdf-rss.svg", "cdf-pdr-map.svg", "map.svg"] {
         assert!(dirs[0].join(f).exists(), "{f} written");
     }
     for d in dirs {

@@ -1,57 +1,85 @@
-//! The paper's ordering and bands on `paper-replica` over 10 seeds (scenarios/README.md).
+//! The paper's table on `paper-replica` over 10 seeds (bands in scenarios/README.md): the
+//! individual ordering and bands, and what cooperation must deliver.
 
 use coloc_agent::Variant;
 use coloc_sim::experiment::{RunOptions, run};
+use coloc_sim::output::ResultEntry;
+use coloc_sim::runner::Mode;
 use coloc_sim::scenario::Scenario;
 use std::path::Path;
 
 #[test]
-fn individual_medians_follow_the_paper() {
+fn the_paper_table_in_three_modes() {
     let sc = Scenario::load(Path::new("../scenarios/paper-replica.toml")).expect("valid");
     let out = std::env::temp_dir().join(format!("coloc-paper-replica-{}", std::process::id()));
-    let jobs = std::thread::available_parallelism().map_or(1, |n| n.get());
     let opts = RunOptions {
         runs: 10,
         seed: 1,
         out: out.clone(),
-        jobs,
+        jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
         variants: Variant::ALL.to_vec(),
+        modes: Mode::ALL.to_vec(),
     };
     let report = run(&sc, &opts, &|| {}).expect("run");
     let _ = std::fs::remove_dir_all(&out);
-    let p50 = |v: Variant| {
+    let entry = |m: Mode, v: Variant| -> &ResultEntry {
         let e = report
             .summary
             .results
             .iter()
-            .find(|e| e.variant == v.name())
-            .expect("every variant reported");
-        assert_eq!(e.non_finite_estimates, 0, "{}: NaN estimates", e.variant);
-        assert_eq!(e.samples, 10 * 4 * 705, "{}: one estimate per user and tick", e.variant);
+            .find(|e| e.variant == v.name() && e.mode == m.name())
+            .expect("every mode and variant reported");
+        assert_eq!(e.non_finite_estimates, 0, "{} {}: NaN estimates", e.mode, e.variant);
+        assert_eq!(e.samples, 10 * 4 * 705, "{} {}: one estimate per user and tick", e.mode, e.variant);
         assert!(
             e.crlb_m.is_finite() && e.crlb_m > 0.0 && e.crlb_m < e.rmse_m,
-            "{}: bound {} vs rmse {}",
+            "{} {}: bound {} vs rmse {}",
+            e.mode,
             e.variant,
             e.crlb_m,
             e.rmse_m
         );
-        e.p50_m
+        e
     };
-    let [rss, raw, pdr, map] = Variant::ALL.map(p50);
-    eprintln!("p50: rss {rss:.2}, pdr-raw {raw:.2}, pdr {pdr:.2}, pdr-map {map:.2}");
+    let p50 = |m: Mode, v: Variant| entry(m, v).p50_m;
+
+    // Individual: the paper's ordering (the two PDR variants may tie) and bands.
+    let [rss, raw, pdr, map] = Variant::ALL.map(|v| p50(Mode::Individual, v));
+    eprintln!("individual p50: rss {rss:.2}, pdr-raw {raw:.2}, pdr {pdr:.2}, pdr-map {map:.2}");
     assert!(
-        rss > raw && raw > pdr && pdr > map,
-        "ordering rss > pdr-raw > pdr > pdr-map broken: {rss:.2} {raw:.2} {pdr:.2} {map:.2}"
+        rss > raw && rss > pdr && raw > map && pdr > map,
+        "ordering rss > pdr-raw, pdr > pdr-map broken: {rss:.2} {raw:.2} {pdr:.2} {map:.2}"
     );
     assert!((4.0..=8.0).contains(&rss), "rss median {rss:.2} m outside 4–8 m");
-    assert!(
-        (1.2..=2.5).contains(&map),
-        "pdr-map median {map:.2} m outside 1.2–2.5 m"
-    );
-    let pdr = &report.summary.pdr;
-    let ratio = pdr.steps_detected as f64 / pdr.steps_true as f64;
-    assert!(
-        (0.98..=1.02).contains(&ratio),
-        "step detection on the simulated walks: {ratio:.4}"
-    );
+    assert!((1.2..=2.5).contains(&map), "pdr-map median {map:.2} m outside 1.2–2.5 m");
+    let steps = &report.summary.pdr;
+    let ratio = steps.steps_detected as f64 / steps.steps_true as f64;
+    assert!((0.98..=1.02).contains(&ratio), "step detection on the simulated walks: {ratio:.4}");
+
+    // Decentralized: never worse than alone, consistent, within its byte budget.
+    for v in Variant::ALL {
+        let (alone, dec) = (entry(Mode::Individual, v), entry(Mode::Decentralized, v));
+        eprintln!(
+            "{}: decentralized p50 {:.2} vs individual {:.2}, coverage90 {:.3}",
+            v.name(),
+            dec.p50_m,
+            alone.p50_m,
+            dec.coverage90
+        );
+        assert!(dec.p50_m <= alone.p50_m, "{}: cooperation made the median worse", v.name());
+        assert!(
+            (0.80..=0.97).contains(&dec.coverage90),
+            "{}: decentralized coverage90 {:.3}",
+            v.name(),
+            dec.coverage90
+        );
+        let mean = dec.summary_bytes_mean.expect("decentralized reports bytes");
+        assert!(mean > 27.0 && mean <= 27.0 + 24.0 + 24.0 * 8.0, "{mean} bytes per summary");
+        assert!(dec.peer_updates > 0 && alone.peer_updates == 0 && alone.unused_readings > 0);
+    }
+    // The centralized filter at comparable CPU is reported, not required to win: see the README.
+    for v in Variant::ALL {
+        let c = entry(Mode::Centralized, v);
+        assert!(c.peer_updates > 0 && c.particles_total == sc.run.centralized_particles.unwrap_or(2000));
+    }
 }
