@@ -45,6 +45,15 @@ enum Command {
     },
     /// Fit the path-loss model on the scenario's calibration walk and compare with the truth.
     Calibrate { scenario: PathBuf },
+    /// Fit the path-loss model on a real static recording (uji-ble: the uji_ble_db folder;
+    /// ble-p2p: the ble_phone_to_phone_static folder); print the fits and write calibration.json.
+    CalibrateData {
+        kind: coloc_sim::datasets::calibration::CalibrationData,
+        path: PathBuf,
+        /// Output directory (default: out/calibrate-<kind>).
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
     /// Run the filters and plain baselines on a real recording (xyz10 or rtt-two-phones folder).
     Eval {
         dataset: coloc_sim::eval::Dataset,
@@ -105,6 +114,17 @@ fn real_main() -> Result<()> {
             print!("{}", coloc_sim::eval::table(&report.summary.rows));
             coloc_sim::eval::write_outputs(&out, &report)?;
             println!("{:.1} s wall; wrote {}", report.summary.wall_s, out.display());
+            Ok(())
+        }
+        Command::CalibrateData { kind, path, out } => {
+            use coloc_sim::datasets::calibration;
+            let report =
+                calibration::run(kind, &path).with_context(|| format!("calibrating from {}", path.display()))?;
+            print!("{}", calibration::table(&report));
+            let out = out.unwrap_or_else(|| PathBuf::from("out").join(format!("calibrate-{}", kind.name())));
+            let file =
+                calibration::write_report(&out, &report).with_context(|| format!("writing {}", out.display()))?;
+            println!("wrote {}", file.display());
             Ok(())
         }
         Command::Calibrate { scenario } => {

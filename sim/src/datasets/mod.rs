@@ -7,12 +7,15 @@
 //!   from its GeoJSON;
 //! - [`rtt_two_phones`]: the per-phone CSVs, the phone-to-phone log and the AP table, with the
 //!   time alignment of one walk's three streams;
-//! - [`baselines`]: the plain methods each table shows beside coloc's filters.
+//! - [`baselines`]: the plain methods each table shows beside coloc's filters;
+//! - [`calibration`]: the path-loss model fitted on static recordings (`uji_ble_db` beacons,
+//!   `ble_phone_to_phone_static` phone to phone), for `coloc-sim calibrate-data`.
 //!
 //! Every reader returns a [`ReadError`] naming the file and the 1-based line of a malformed line,
 //! and counts the lines it skipped by type ([`Skipped`]) instead of dropping them silently.
 
 pub mod baselines;
+pub mod calibration;
 pub mod getsensordata;
 pub mod rtt_two_phones;
 pub mod xyz10;
