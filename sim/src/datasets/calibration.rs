@@ -468,7 +468,8 @@ pub enum Binning {
 }
 
 pub fn fit_row(name: &str, pairs: &[(f64, f64)], binning: Binning) -> Result<FitRow, CalibrationError> {
-    let (far, near): (Vec<(f64, f64)>, Vec<(f64, f64)>) = pairs.iter().partition(|p| p.0 >= MIN_DIST_M);
+    let far: Vec<(f64, f64)> = pairs.iter().copied().filter(|p| p.0 >= MIN_DIST_M).collect();
+    let near = pairs.len() - far.len();
     let fit = fit_path_loss(&far).map_err(|source| CalibrationError::Fit {
         what: name.to_string(),
         source,
@@ -494,7 +495,7 @@ pub fn fit_row(name: &str, pairs: &[(f64, f64)], binning: Binning) -> Result<Fit
         name: name.to_string(),
         model: fit.model,
         pairs: fit.pairs,
-        near_field_pairs: near.len(),
+        near_field_pairs: near,
         residual_mean_db: fit.residual_mean_db,
         residual_max_abs_db: fit.residual_max_abs_db,
         by_distance: groups
