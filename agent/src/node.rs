@@ -1,6 +1,24 @@
-//! The agent as a node on a network: conversions between the filter's types and the wire types
-//! of `coloc-transport`. The only part of this crate that knows about the transport; the filter
-//! core never sees it.
+//! The agent as a node on a network. The only part of this crate that knows about the
+//! transport; the filter core never sees it.
+//!
+//! - Conversions between the filter's types and the wire types of `coloc-transport` (this file).
+//! - [`spec`]: [`AgentSpec`], everything an agent process needs to build its filter, as JSON.
+//! - [`inbox`]: how peer summaries are delivered to the filter (the lockstep rule, `--loss`,
+//!   `--delay-ms`), shared by the in-process runner and the agent process so both fuse exactly
+//!   the same summaries.
+//! - [`runtime`]: the agent's event loop over a transport (lockstep with a world, or
+//!   free-running in the field).
+//! - [`cli`]: the `coloc-agent` command line (used by the `coloc-agent` binary and by
+//!   `coloc-sim agent`).
+
+pub mod cli;
+pub mod inbox;
+pub mod runtime;
+pub mod spec;
+
+pub use inbox::{Delivery, Inbox};
+pub use runtime::{NodeError, NodeOptions, NodeReport, run_node};
+pub use spec::{AgentSpec, SpecError};
 
 use crate::agent::{AccelSample, AgentInput, AgentOutput, MagSample, RfidReading};
 use crate::belief::{BeliefSummary, SummaryCluster};
@@ -48,8 +66,11 @@ pub fn summary_wire_bytes(s: &BeliefSummary) -> usize {
     encoded_len(&Message::Belief(belief_to_wire(s))).unwrap_or(0)
 }
 
-pub fn sensors_to_wire(input: &AgentInput) -> wire::SensorBatch {
+/// The batch a world sends for tick `tick` (an active user's samples).
+pub fn sensors_to_wire(tick: u64, input: &AgentInput) -> wire::SensorBatch {
     wire::SensorBatch {
+        tick,
+        active: true,
         stamp_ns: input.stamp_ns,
         accel: input
             .accel
@@ -113,15 +134,22 @@ pub fn sensors_from_wire(b: &wire::SensorBatch, peers: Vec<BeliefSummary>) -> Ag
     }
 }
 
-pub fn estimate_to_wire(user: UserId, o: &AgentOutput) -> wire::Estimate {
+/// The estimate an agent publishes for one step; `summary_bytes` is the size of the belief
+/// envelope it published for that step (0: none), `filter_ns` the time the step took.
+pub fn estimate_to_wire(user: UserId, o: &AgentOutput, summary_bytes: usize, filter_ns: u64) -> wire::Estimate {
     wire::Estimate {
         agent: user.0,
         stamp_ns: o.stamp_ns,
         position_m: o.estimate_m,
+        credible90_m: o.credible90_m,
         clusters: belief_to_wire(&o.summary).clusters,
         steps: o.steps,
         recoveries: o.recoveries.len() as u32,
         rejected_samples: o.rejected_samples,
+        peer_updates: o.peer_updates,
+        unused_readings: o.unused_readings,
+        summary_bytes: u32::try_from(summary_bytes).unwrap_or(u32::MAX),
+        filter_ns,
     }
 }
 
@@ -141,7 +169,8 @@ mod tests {
             })
             .collect();
         for k in [1, 4, 8] {
-            let s = BeliefSummary::from_clusters(UserId(4_000_000), u64::MAX, u64::MAX, &clusters, k);
+            let whole = ([150.0, -98.7], [[40.0, 0.0], [0.0, 2.0]]);
+            let s = BeliefSummary::from_belief(UserId(4_000_000), u64::MAX, u64::MAX, &clusters, whole, k);
             assert_eq!(s.clusters.len(), k);
             // The budget: the envelope header, the ids and stamps, then 24 bytes per cluster.
             let budget = coloc_transport::codec::HEADER_LEN + 5 + 2 * 9 + 1 + 24 * k;

@@ -1,6 +1,7 @@
 //! `coloc-sim run` as a library call: calibrate, run every seed (in parallel), write the outputs.
 
-use crate::output::{self, PdrSummary, ResultEntry, Summary, Timing};
+use crate::multiprocess::Exec;
+use crate::output::{self, ExecSummary, PdrSummary, ResultEntry, Summary, Timing};
 use crate::runner::{Mode, RunSetup, SeedOutcome, calibrate, run_seed};
 use crate::scenario::Scenario;
 use anyhow::{Context, Result};
@@ -31,8 +32,19 @@ pub fn work_units(opts: &RunOptions) -> u64 {
     u64::from(opts.runs) * (opts.variants.len() * opts.modes.len()) as u64
 }
 
+/// Runs with every agent in this process (no transport).
 pub fn run(sc: &Scenario, opts: &RunOptions, progress: &(dyn Fn() + Sync)) -> Result<RunReport> {
+    run_with(sc, opts, &Exec::default(), progress)
+}
+
+/// Runs with the agents of the individual and decentralized modes where `exec` says (in this
+/// process, as threads over `mem`, or as processes over iceoryx2 or zenoh).
+pub fn run_with(sc: &Scenario, opts: &RunOptions, exec: &Exec, progress: &(dyn Fn() + Sync)) -> Result<RunReport> {
     let started = Instant::now();
+    let mut exec = exec.clone();
+    let users: Vec<u32> = sc.users.iter().map(|u| u.id).collect();
+    exec.prepare(&users)?;
+    let exec = &exec;
     let map = Arc::new(sc.floor_map().context("building the floor map")?);
     let radio = calibrate(sc, &map).context("calibrating the path-loss models on the calibration walk")?;
     let setup = RunSetup {
@@ -42,6 +54,7 @@ pub fn run(sc: &Scenario, opts: &RunOptions, progress: &(dyn Fn() + Sync)) -> Re
         variants: &opts.variants,
         modes: &opts.modes,
         summary_size: coloc_agent::node::summary_wire_bytes,
+        exec,
     };
     let jobs = opts.jobs.clamp(1, opts.runs.max(1) as usize);
     let mut outcomes: Vec<SeedOutcome> = std::thread::scope(|s| {
@@ -61,10 +74,10 @@ pub fn run(sc: &Scenario, opts: &RunOptions, progress: &(dyn Fn() + Sync)) -> Re
             .flat_map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
             .collect::<Result<Vec<_>, _>>()
     })
-    .context("configuring the agents")?;
+    .with_context(|| format!("running the agents ({})", exec.transport))?;
     outcomes.sort_by_key(|o| o.run);
 
-    let results: Vec<ResultEntry> = output::results(&outcomes, &opts.modes, &opts.variants, sc.run.tick_s);
+    let results: Vec<ResultEntry> = output::results(&outcomes, &opts.modes, &opts.variants, sc);
     let out = &opts.out;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let rows = outcomes
@@ -80,6 +93,8 @@ pub fn run(sc: &Scenario, opts: &RunOptions, progress: &(dyn Fn() + Sync)) -> Re
         scenario: sc.name.clone(),
         seed: opts.seed,
         runs: opts.runs,
+        transport: exec.transport.name(),
+        exec: ExecSummary::new(exec, sc.run.tick_s),
         calibration,
         peer_calibration,
         results,

@@ -6,6 +6,7 @@ pub mod datasets;
 pub mod eval;
 pub mod experiment;
 pub mod metrics;
+pub mod multiprocess;
 pub mod output;
 pub mod plots;
 pub mod runner;

@@ -4,6 +4,7 @@ use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use coloc_agent::Variant;
 use coloc_sim::experiment::{self, RunOptions, work_units};
+use coloc_sim::multiprocess::{AgentProgram, Exec, Kill, Perturb, TransportChoice};
 use coloc_sim::output;
 use coloc_sim::runner::{Mode, calibrate};
 use coloc_sim::scenario::{Scenario, ScenarioError};
@@ -11,6 +12,7 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
 #[derive(Parser, Debug)]
 #[command(name = "coloc-sim", version, about = "Cooperative indoor localization simulator")]
@@ -42,7 +44,13 @@ enum Command {
         /// Comma-separated subset of individual,centralized,decentralized.
         #[arg(long, value_delimiter = ',')]
         modes: Option<Vec<Mode>>,
+        #[command(flatten)]
+        agents: AgentRunArgs,
     },
+    /// The coloc-agent program (what `run` starts per user when no newer standalone
+    /// coloc-agent binary sits next to this executable); same options as coloc-agent.
+    #[command(hide = true)]
+    Agent(coloc_agent::node::cli::AgentArgs),
     /// Fit the path-loss model on the scenario's calibration walk and compare with the truth.
     Calibrate { scenario: PathBuf },
     /// Fit the path-loss model on a real static recording (uji-ble: the uji_ble_db folder;
@@ -95,7 +103,9 @@ fn real_main() -> Result<()> {
             jobs,
             variants,
             modes,
-        } => run(scenario, runs, seed, out, jobs, variants, modes),
+            agents,
+        } => run(scenario, runs, seed, out, jobs, variants, modes, agents),
+        Command::Agent(args) => std::process::exit(i32::from(coloc_agent::node::cli::status(&args))),
         Command::Eval {
             dataset,
             path,
@@ -162,6 +172,65 @@ fn real_main() -> Result<()> {
     }
 }
 
+/// Where and how `run` executes the agents of the individual and decentralized modes.
+#[derive(clap::Args, Debug)]
+struct AgentRunArgs {
+    /// iceoryx2 or zenoh: one coloc-agent process per user; mem: the same agent loop on one
+    /// thread per user; in-process: no transport. Results are identical for the same seed.
+    #[arg(long, default_value = "iceoryx2")]
+    transport: TransportChoice,
+    /// The agent program (default: coloc-agent next to this executable if it is at least as
+    /// new, else this executable's own copy, `coloc-sim agent`).
+    #[arg(long)]
+    agent_bin: Option<PathBuf>,
+    /// Drop each peer summary with this probability (seeded, on delivery).
+    #[arg(long, default_value_t = 0.0)]
+    loss: f64,
+    /// Delay summary delivery by this long; in lockstep, by ceil(D / tick) whole ticks.
+    #[arg(long, default_value_t = 0.0)]
+    delay_ms: f64,
+    /// Kill agent AGENT's process at T simulated seconds (repeatable), e.g. 2@60.
+    #[arg(long)]
+    kill: Vec<Kill>,
+    /// Restart a killed agent S simulated seconds after its kill.
+    #[arg(long)]
+    restart_after: Option<f64>,
+    /// World: mark an agent lost when its tick is not done after this long (a killed process
+    /// is noticed at once).
+    #[arg(long, default_value_t = 15.0)]
+    barrier_timeout_s: f64,
+    /// Agents: mark a peer lost when its summary is this late.
+    #[arg(long, default_value_t = 5.0)]
+    peer_timeout_s: f64,
+}
+
+impl AgentRunArgs {
+    fn exec(self) -> Result<Exec> {
+        let secs = |name: &str, v: f64| {
+            Duration::try_from_secs_f64(v).with_context(|| format!("--{name} must be a non-negative number, got {v}"))
+        };
+        let program = match self.agent_bin {
+            Some(p) => Some(AgentProgram::binary(p)),
+            None if self.transport.uses_processes() => Some(AgentProgram::for_simulator()?),
+            None => None,
+        };
+        Ok(Exec {
+            transport: self.transport,
+            program,
+            perturb: Perturb {
+                loss: self.loss,
+                delay_ms: self.delay_ms,
+            },
+            kills: self.kill,
+            restart_after_s: self.restart_after,
+            barrier_timeout: secs("barrier-timeout-s", self.barrier_timeout_s)?,
+            peer_timeout: secs("peer-timeout-s", self.peer_timeout_s)?,
+            ..Exec::default()
+        })
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
 fn run(
     path: PathBuf,
     runs: Option<u32>,
@@ -170,8 +239,10 @@ fn run(
     jobs: Option<usize>,
     variants: Option<Vec<Variant>>,
     modes: Option<Vec<Mode>>,
+    agents: AgentRunArgs,
 ) -> Result<()> {
     let sc = Scenario::load(&path)?;
+    let exec = agents.exec()?;
     let opts = RunOptions {
         runs: runs.unwrap_or(sc.run.runs).max(1),
         seed: seed.unwrap_or(sc.run.seed),
@@ -181,13 +252,18 @@ fn run(
         modes: modes.unwrap_or_else(|| Mode::ALL.to_vec()),
     };
     println!(
-        "{}: {} users, {} anchors, {} s, {} runs from seed {}",
+        "{}: {} users, {} anchors, {} s, {} runs from seed {}; agents: {}",
         sc.name,
         sc.users.len(),
         sc.anchors.len(),
         sc.run.duration_s,
         opts.runs,
-        opts.seed
+        opts.seed,
+        match &exec.program {
+            Some(p) if exec.transport.uses_processes() => format!("{} processes ({})", exec.transport, p.describe()),
+            _ if exec.transport == TransportChoice::Mem => "threads over mem".to_string(),
+            _ => "in-process".to_string(),
+        }
     );
     let target = if std::io::stdout().is_terminal() {
         ProgressDrawTarget::stderr()
@@ -199,7 +275,7 @@ fn run(
         ProgressStyle::with_template("{bar:40} {pos}/{len} mode-variant runs  {elapsed} (eta {eta})")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
-    let report = experiment::run(&sc, &opts, &|| bar.inc(1))?;
+    let report = experiment::run_with(&sc, &opts, &exec, &|| bar.inc(1))?;
     bar.finish_and_clear();
     let s = &report.summary;
     for (link, c) in [("anchor→user", &s.calibration), ("user→user", &s.peer_calibration)] {

@@ -1,6 +1,7 @@
 //! What a run leaves in `--out DIR`: `summary.json`, `errors.csv`, `cdf.svg`, `map.svg`.
 
 use crate::metrics::error_stats;
+use crate::multiprocess::{Exec, Kill, Outage};
 use crate::plots::{ErrorSeries, MapPlot, Track, write_error_cdf_svg, write_map_svg};
 use crate::runner::{ErrorRow, Mode, ModeOutcome, RadioFits, SeedOutcome};
 use crate::scenario::Scenario;
@@ -15,12 +16,86 @@ pub struct Summary {
     pub scenario: String,
     pub seed: u64,
     pub runs: u32,
+    /// Where the individual and decentralized agents ran: `in-process`, `mem` (threads),
+    /// `iceoryx2` or `zenoh` (processes). The centralized filter always runs in-process.
+    pub transport: &'static str,
+    /// The agent program, perturbations and faults.
+    pub exec: ExecSummary,
     pub calibration: CalibrationSummary,
     /// The user→user model, fitted apart from the anchors' (bodies on both ends of the link).
     pub peer_calibration: CalibrationSummary,
     pub results: Vec<ResultEntry>,
     pub pdr: PdrSummary,
     pub timing: Timing,
+}
+
+#[derive(Debug, Serialize)]
+pub struct ExecSummary {
+    /// The program started per agent (process transports).
+    pub agent_program: Option<String>,
+    /// `--loss`: probability that a peer summary is dropped.
+    pub loss: f64,
+    /// `--delay-ms`, and what it is in lockstep: whole ticks of extra delay.
+    pub delay_ms: f64,
+    pub delay_ticks: u32,
+    /// `--kill`, `--restart-after`.
+    pub kills: Vec<Kill>,
+    pub restart_after_s: Option<f64>,
+}
+
+impl ExecSummary {
+    pub fn new(exec: &Exec, tick_s: f64) -> Self {
+        ExecSummary {
+            agent_program: exec
+                .transport
+                .uses_processes()
+                .then(|| exec.program.as_ref().map(|p| p.describe()))
+                .flatten(),
+            loss: exec.perturb.loss,
+            delay_ms: exec.perturb.delay_ms,
+            delay_ticks: exec.perturb.delay_ticks(tick_s),
+            kills: exec.kills.clone(),
+            restart_after_s: exec.restart_after_s,
+        }
+    }
+}
+
+/// Bytes per agent per second of simulated time, by message kind (envelopes included).
+#[derive(Debug, Serialize, Default, Clone, Copy)]
+pub struct KindBytes {
+    /// World → agent sensor batches.
+    pub sensors: f64,
+    /// Agent → peers belief summaries (and start-up pings).
+    pub belief: f64,
+    /// Agent → world estimates.
+    pub estimate: f64,
+    /// Agent → world control (Hello, Done per tick, Bye).
+    pub control: f64,
+}
+
+/// What the transport did, over all runs of one (mode, variant).
+#[derive(Debug, Serialize)]
+pub struct TransportEntry {
+    /// Wall time of these runs (start-up to shutdown), summed.
+    pub wall_s: f64,
+    /// Mean over the agents whose counts are complete (not killed).
+    pub bytes_per_agent_per_s: KindBytes,
+    /// Agents the world marked lost at a barrier timeout (0 in a healthy run).
+    pub barrier_timeouts: usize,
+    /// Times an agent marked a peer lost.
+    pub peers_marked_lost: u64,
+    /// Messages the transport reported lost; messages rejected (bad bytes, wrong kind).
+    pub transport_dropped: u64,
+    pub rejected_messages: u64,
+    /// Every outage (killed or failed agent), with the run it happened in.
+    pub outages: Vec<OutageEntry>,
+}
+
+#[derive(Debug, Serialize)]
+pub struct OutageEntry {
+    pub run: u32,
+    #[serde(flatten)]
+    pub outage: Outage,
 }
 
 #[derive(Debug, Serialize)]
@@ -58,6 +133,10 @@ pub struct ResultEntry {
     pub peer_updates: usize,
     /// Readings of worn tags that were not used (every one of them in `individual`).
     pub unused_readings: usize,
+    /// Peer summaries dropped by `--loss` on delivery (over all receivers).
+    pub summaries_lost: u64,
+    /// Agents over a transport: traffic, timeouts, outages (`null` in-process).
+    pub transport: Option<TransportEntry>,
     /// Each seed's own median: the spread across seeds.
     pub p50_m_per_run: Vec<f64>,
     pub recoveries: usize,
@@ -81,7 +160,7 @@ pub struct Timing {
     pub threads: usize,
 }
 
-pub fn results(outcomes: &[SeedOutcome], modes: &[Mode], variants: &[Variant], tick_s: f64) -> Vec<ResultEntry> {
+pub fn results(outcomes: &[SeedOutcome], modes: &[Mode], variants: &[Variant], sc: &Scenario) -> Vec<ResultEntry> {
     let mut entries = Vec::new();
     for &v in variants {
         for &m in modes {
@@ -89,13 +168,61 @@ pub fn results(outcomes: &[SeedOutcome], modes: &[Mode], variants: &[Variant], t
                 .iter()
                 .filter_map(|o| o.outcomes.iter().find(|x| x.variant == v && x.mode == m))
                 .collect();
-            entries.push(entry(m, v, &per_run, tick_s));
+            let runs: Vec<u32> = outcomes
+                .iter()
+                .filter(|o| o.outcomes.iter().any(|x| x.variant == v && x.mode == m))
+                .map(|o| o.run)
+                .collect();
+            entries.push(entry(m, v, &per_run, &runs, sc));
         }
     }
     entries
 }
 
-fn entry(mode: Mode, variant: Variant, per_run: &[&ModeOutcome], tick_s: f64) -> ResultEntry {
+fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> Option<TransportEntry> {
+    let mut any = false;
+    let mut e = TransportEntry {
+        wall_s: 0.0,
+        bytes_per_agent_per_s: KindBytes::default(),
+        barrier_timeouts: 0,
+        peers_marked_lost: 0,
+        transport_dropped: 0,
+        rejected_messages: 0,
+        outages: Vec::new(),
+    };
+    let mut agents = 0usize;
+    for (o, &run) in per_run.iter().zip(runs) {
+        let Some(t) = &o.transport else { continue };
+        any = true;
+        e.wall_s += t.wall_s;
+        e.barrier_timeouts += t.barrier_timeouts;
+        e.peers_marked_lost += t.peers_marked_lost;
+        e.transport_dropped += t.transport_dropped;
+        e.rejected_messages += t.rejected_messages;
+        for b in t.bytes.iter().filter(|b| b.complete) {
+            agents += 1;
+            let k = &mut e.bytes_per_agent_per_s;
+            k.sensors += b.sensors as f64;
+            k.belief += b.belief as f64;
+            k.estimate += b.estimate as f64;
+            k.control += b.control as f64;
+        }
+        e.outages.extend(t.outages.iter().map(|outage| OutageEntry {
+            run,
+            outage: outage.clone(),
+        }));
+    }
+    let scale = 1.0 / (agents.max(1) as f64 * duration_s);
+    let k = &mut e.bytes_per_agent_per_s;
+    k.sensors *= scale;
+    k.belief *= scale;
+    k.estimate *= scale;
+    k.control *= scale;
+    any.then_some(e)
+}
+
+fn entry(mode: Mode, variant: Variant, per_run: &[&ModeOutcome], runs: &[u32], sc: &Scenario) -> ResultEntry {
+    let tick_s = sc.run.tick_s;
     let rows = || per_run.iter().flat_map(|o| o.rows.iter());
     let all: Vec<f64> = rows().map(|r| r.error_m).collect();
     let stats = error_stats(&all);
@@ -129,6 +256,8 @@ fn entry(mode: Mode, variant: Variant, per_run: &[&ModeOutcome], tick_s: f64) ->
         rejected_samples: sum(|o| o.rejected_samples),
         peer_updates: sum(|o| o.peer_updates),
         unused_readings: sum(|o| o.unused_readings),
+        summaries_lost: per_run.iter().map(|o| o.summaries_lost).sum(),
+        transport: transport_entry(per_run, runs, sc.run.duration_s),
         non_finite_estimates: all.len() - stats.samples,
     }
 }

@@ -7,7 +7,9 @@ use crate::centralized::{CentralConfig, CentralFilter};
 use crate::crlb::{JointCrb, PosteriorCrb, reading_information, rss_information_scale, step_noise};
 use crate::scenario::Scenario;
 use crate::world::{UserRecording, Walk, World, simulate, stamp_ns};
+use crate::multiprocess::{self, Exec, TransportOutcome};
 use coloc_agent::agent::{AgentInput, ConfigError, Cooperation, FilterConfig, RfidReading};
+use coloc_agent::node::{Delivery, Inbox};
 use coloc_agent::floor_map::FloorMap;
 use coloc_agent::geometry::{P2, dist_m};
 use coloc_agent::path_loss::{FitError, PathLossFit, fit_path_loss};
@@ -181,10 +183,14 @@ pub struct ModeOutcome {
     pub peer_updates: usize,
     /// Readings of worn tags no filter could use (individual mode: all of them).
     pub unused_readings: usize,
+    /// Peer summaries dropped on delivery by `--loss` (summed over the receivers).
+    pub summaries_lost: u64,
+    /// What the transport carried and what went wrong (agents over a transport only).
+    pub transport: Option<TransportOutcome>,
 }
 
 impl ModeOutcome {
-    fn new(mode: Mode, variant: Variant) -> Self {
+    pub(crate) fn new(mode: Mode, variant: Variant) -> Self {
         ModeOutcome {
             mode,
             variant,
@@ -200,10 +206,12 @@ impl ModeOutcome {
             summary_bytes: 0,
             peer_updates: 0,
             unused_readings: 0,
+            summaries_lost: 0,
+            transport: None,
         }
     }
 
-    fn score(&mut self, run: u32, rec: &UserRecording, t_s: f64, estimate_m: P2, credible90_m: f64, crlb_m: f64) {
+    pub(crate) fn score(&mut self, run: u32, rec: &UserRecording, t_s: f64, estimate_m: P2, credible90_m: f64, crlb_m: f64) {
         let true_m = rec.walk.position_m(t_s);
         self.crlb_sum_m += crlb_m;
         self.rows.push(ErrorRow {
@@ -238,11 +246,14 @@ pub struct RunSetup<'a> {
     pub modes: &'a [Mode],
     /// Bytes of one encoded summary on the wire.
     pub summary_size: fn(&BeliefSummary) -> usize,
+    /// Where the agents of the individual and decentralized modes run (the centralized filter
+    /// always runs in-process), and how summaries are perturbed.
+    pub exec: &'a Exec,
 }
 
 /// The common tick grid: tick k ends at `k · tick_s`; a user takes part from the first tick that
 /// ends after their start. Returns, per tick, its end and each user's window start (`None`: absent).
-fn tick_grid(sc: &Scenario, world: &World) -> Vec<(f64, Vec<Option<u64>>)> {
+pub(crate) fn tick_grid(sc: &Scenario, world: &World) -> Vec<(f64, Vec<Option<u64>>)> {
     let ticks = (sc.run.duration_s / sc.run.tick_s + 1e-9).floor() as u64;
     (1..=ticks)
         .map(|k| {
@@ -258,7 +269,7 @@ fn tick_grid(sc: &Scenario, world: &World) -> Vec<(f64, Vec<Option<u64>>)> {
         .collect()
 }
 
-fn input_for(rec: &UserRecording, prev_ns: u64, now_ns: u64, peers: Vec<BeliefSummary>) -> AgentInput {
+pub(crate) fn input_for(rec: &UserRecording, prev_ns: u64, now_ns: u64, peers: Vec<BeliefSummary>) -> AgentInput {
     AgentInput {
         stamp_ns: now_ns,
         accel: window(&rec.accel, |s| s.stamp_ns, prev_ns, now_ns).to_vec(),
@@ -275,7 +286,7 @@ pub fn run_seed(
     run: u32,
     seed: u64,
     progress: &(dyn Fn() + Sync),
-) -> Result<SeedOutcome, ConfigError> {
+) -> Result<SeedOutcome, RunError> {
     let sc = setup.sc;
     let world = simulate(sc, &setup.map, seed, sc.run.duration_s);
     let grid = tick_grid(sc, &world);
@@ -293,7 +304,11 @@ pub fn run_seed(
             .unwrap_or_default();
             let out = match mode {
                 Mode::Centralized => run_centralized(setup, &world, &grid, bound, variant, run, seed)?,
-                _ => run_agents(setup, &world, &grid, bound, mode, variant, run, seed)?,
+                _ if setup.exec.transport.is_in_process() => {
+                    run_agents(setup, &world, &grid, bound, mode, variant, run, seed)?
+                }
+                _ => multiprocess::run_lockstep(setup, &world, &grid, bound, mode, variant, run, seed)
+                    .map_err(|e| RunError::Transport(format!("{e:#}")))?,
             };
             outcomes.push(out);
             progress();
@@ -307,9 +322,71 @@ pub fn run_seed(
     })
 }
 
-/// The individual agents, or the decentralized ones: each publishes its summary after every tick
-/// and its peers fuse it during the next one (a one-tick delivery delay, as in lockstep over a
+/// Why a seed could not be run.
+#[derive(Debug, thiserror::Error)]
+pub enum RunError {
+    /// The filter configuration is invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// The multi-process run failed (agents, transport).
+    #[error("{0}")]
+    Transport(String),
+}
+
+/// The configuration of every user's agent in `mode` (cooperating with all the other users in
+/// `decentralized`).
+pub(crate) fn agent_configs(
+    setup: &RunSetup<'_>,
+    world: &World,
+    mode: Mode,
+    variant: Variant,
+    seed: u64,
+) -> Vec<AgentConfig> {
+    let sc = setup.sc;
+    let cooperate = mode == Mode::Decentralized;
+    world
+        .users
+        .iter()
+        .map(|rec| AgentConfig {
+            user: rec.user,
+            variant,
+            filter: sc.filter.clone(),
+            path_loss: setup.radio.anchor.model,
+            anchors: anchors(sc),
+            map: Arc::clone(&setup.map),
+            magnetic_north_map_rad: sc.floor.magnetic_north_rad,
+            seed,
+            cooperation: cooperate.then(|| Cooperation {
+                path_loss: setup.radio.peer.model,
+                peer_tags: world
+                    .users
+                    .iter()
+                    .filter(|p| p.user != rec.user)
+                    .map(|p| (p.tag, p.user))
+                    .collect(),
+            }),
+        })
+        .collect()
+}
+
+/// How summaries are delivered in a run of `seed` (the same rule in-process and over a
 /// transport).
+pub(crate) fn delivery(setup: &RunSetup<'_>, seed: u64) -> Delivery {
+    let p = &setup.exec.perturb;
+    let tick_ns = stamp_ns(setup.sc.run.tick_s);
+    Delivery {
+        loss: p.loss,
+        loss_seed: seed,
+        delay_ticks: p.delay_ticks(setup.sc.run.tick_s),
+        tick_ns,
+        delay_ms: p.delay_ms,
+    }
+}
+
+/// The individual agents, or the decentralized ones, in this process: each publishes its
+/// summary after every tick and its peers fuse it during the next one (a one-tick delivery
+/// delay, as in lockstep over a transport), through the same [`Inbox`] rule as the agent
+/// processes.
 #[allow(clippy::too_many_arguments)]
 fn run_agents(
     setup: &RunSetup<'_>,
@@ -323,46 +400,32 @@ fn run_agents(
 ) -> Result<ModeOutcome, ConfigError> {
     let sc = setup.sc;
     let cooperate = mode == Mode::Decentralized;
-    let mut agents = world
-        .users
-        .iter()
-        .map(|rec| {
-            Agent::new(AgentConfig {
-                user: rec.user,
-                variant,
-                filter: sc.filter.clone(),
-                path_loss: setup.radio.anchor.model,
-                anchors: anchors(sc),
-                map: Arc::clone(&setup.map),
-                magnetic_north_map_rad: sc.floor.magnetic_north_rad,
-                seed,
-                cooperation: cooperate.then(|| Cooperation {
-                    path_loss: setup.radio.peer.model,
-                    peer_tags: world
-                        .users
-                        .iter()
-                        .filter(|p| p.user != rec.user)
-                        .map(|p| (p.tag, p.user))
-                        .collect(),
-                }),
-            })
-        })
+    let mut agents = agent_configs(setup, world, mode, variant, seed)
+        .into_iter()
+        .map(Agent::new)
         .collect::<Result<Vec<_>, _>>()?;
     let mut out = ModeOutcome::new(mode, variant);
     out.particles_total = sc.filter.particles * agents.len();
-    let mut mailbox: Vec<Option<BeliefSummary>> = vec![None; agents.len()];
+    let users: Vec<UserId> = world.users.iter().map(|u| u.user).collect();
+    let delivery = delivery(setup, seed);
+    let mut inboxes: Vec<Inbox> = users
+        .iter()
+        .map(|&me| {
+            let peers: Vec<UserId> = users.iter().copied().filter(|u| *u != me).collect();
+            Inbox::new(me, &peers, delivery)
+        })
+        .collect();
     for (k, (t_s, windows)) in grid.iter().enumerate() {
         let now_ns = stamp_ns(*t_s);
         let mut sent: Vec<Option<BeliefSummary>> = vec![None; agents.len()];
         for (i, agent) in agents.iter_mut().enumerate() {
             let Some(prev_ns) = windows[i] else { continue };
             let rec = &world.users[i];
-            let peers = mailbox
-                .iter()
-                .enumerate()
-                .filter(|(j, _)| *j != i)
-                .filter_map(|(_, s)| s.clone())
-                .collect();
+            let peers = if cooperate {
+                inboxes[i].deliver(now_ns)
+            } else {
+                Vec::new()
+            };
             let input = input_for(rec, prev_ns, now_ns, peers);
             let started = Instant::now();
             let o = agent.step(&input);
@@ -380,12 +443,16 @@ fn run_agents(
             }
         }
         out.ticks += 1;
-        for (slot, s) in mailbox.iter_mut().zip(sent) {
-            if s.is_some() {
-                *slot = s;
+        for (j, s) in sent.into_iter().enumerate() {
+            let Some(s) = s else { continue };
+            for (i, inbox) in inboxes.iter_mut().enumerate() {
+                if i != j {
+                    inbox.receive(s.clone());
+                }
             }
         }
     }
+    out.summaries_lost = inboxes.iter().map(Inbox::lost).sum();
     Ok(out)
 }
 

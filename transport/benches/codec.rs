@@ -24,6 +24,8 @@ fn cluster(i: u32) -> WireCluster {
 fn messages() -> Vec<(&'static str, Message)> {
     let t0 = 1_700_000_000_000_000_000u64;
     let sensors = SensorBatch {
+        tick: 7,
+        active: true,
         stamp_ns: t0 + 500_000_000,
         accel: (0..25)
             .map(|i| WireAccel {
@@ -63,10 +65,15 @@ fn messages() -> Vec<(&'static str, Message)> {
                 agent: 3,
                 stamp_ns: t0,
                 position_m: [12.25, 4.5],
+                credible90_m: 3.5,
                 clusters: (0..3).map(cluster).collect(),
-                steps: 812,
-                recoveries: 1,
+                steps: 1,
+                recoveries: 0,
                 rejected_samples: 0,
+                peer_updates: 2,
+                unused_readings: 0,
+                summary_bytes: 233,
+                filter_ns: 812_000,
             }),
         ),
         (

@@ -363,7 +363,7 @@ pub fn decode_expect(bytes: &[u8], expected: MessageKind) -> Result<(Header, Mes
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::wire::{WireAccel, WireCluster, WireMag, WireRfid};
+    use crate::wire::{NodeStats, WireAccel, WireCluster, WireMag, WireRfid};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -378,6 +378,8 @@ mod tests {
 
     pub(crate) fn samples() -> Vec<Message> {
         let sensors = SensorBatch {
+            tick: 1,
+            active: true,
             stamp_ns: 500_000_000,
             accel: (0..25)
                 .map(|i| WireAccel {
@@ -425,10 +427,15 @@ mod tests {
                 agent: 1,
                 stamp_ns: 123,
                 position_m: [12.5, -3.25],
+                credible90_m: 4.5,
                 clusters: (0..3).map(cluster).collect(),
                 steps: 1000,
                 recoveries: 2,
                 rejected_samples: 5,
+                peer_updates: 3,
+                unused_readings: 1,
+                summary_bytes: 233,
+                filter_ns: 1_234_567,
             }),
             Message::Control(Control::Hello { agent: 2, pid: 4242 }),
             Message::Control(Control::Tick {
@@ -436,7 +443,19 @@ mod tests {
                 tick: 300,
             }),
             Message::Control(Control::Done { agent: 2, tick: 300 }),
-            Message::Control(Control::Bye { agent: 2 }),
+            Message::Control(Control::Bye {
+                agent: 2,
+                stats: NodeStats {
+                    belief_bytes: 1 << 33,
+                    estimate_bytes: 77,
+                    control_bytes: 5,
+                    steps: 720,
+                    rejected_messages: 1,
+                    transport_dropped: 2,
+                    summaries_lost: 3,
+                    peers_marked_lost: 4,
+                },
+            }),
             Message::Control(Control::Shutdown),
         ]
     }

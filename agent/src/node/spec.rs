@@ -1,0 +1,368 @@
+//! [`AgentSpec`]: everything an agent process needs to build its filter ([`AgentConfig`]),
+//! as a JSON file. The simulator writes one per agent; in the field it is written by hand.
+//!
+//! ```json
+//! {
+//!   "user": 1,
+//!   "variant": "pdr-map",
+//!   "filter": { "particles": 2000 },
+//!   "path_loss": { "p0_dbm": -42.4, "exponent": 2.46, "sigma_db": 7.2 },
+//!   "anchors": [ { "tag": 1, "position_m": [5.0, 15.5] } ],
+//!   "map": { "walls_m": [ [[0.0, 14.0], [4.0, 14.0]] ], "bounds_m": [0.0, 0.0, 50.0, 32.0], "cell_m": 2.0 },
+//!   "magnetic_north_map_rad": 1.3,
+//!   "seed": 1,
+//!   "cooperation": {
+//!     "path_loss": { "p0_dbm": -50.1, "exponent": 2.3, "sigma_db": 8.0 },
+//!     "peers": [ { "user": 2, "tag": 102 } ]
+//!   }
+//! }
+//! ```
+//!
+//! `filter` keys left out take their defaults ([`FilterConfig::default`]); `cooperation`
+//! absent (or `null`) = the individual filter; `delivery` (simulation only, see
+//! [`crate::node::Delivery`]) absent = summaries delivered as received. Unknown keys are errors.
+//! Floats survive the JSON round trip exactly (shortest round-trip formatting), so a simulated
+//! agent process builds bit-for-bit the configuration the in-process runner uses.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use serde::{Deserialize, Serialize};
+use thiserror::Error;
+
+use crate::agent::{Agent, AgentConfig, ConfigError, Cooperation, FilterConfig, Variant};
+use crate::floor_map::{FloorMap, MapError};
+use crate::geometry::P2;
+use crate::ids::{TagId, UserId};
+use crate::node::inbox::Delivery;
+use crate::path_loss::PathLossModel;
+
+/// A fixed anchor tag.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AnchorSpec {
+    /// Tag id.
+    pub tag: u32,
+    /// Position in the map frame, m.
+    pub position_m: P2,
+}
+
+/// The floor map.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MapSpec {
+    /// Every wall as a segment, m.
+    #[serde(default)]
+    pub walls_m: Vec<[P2; 2]>,
+    /// `[x_min, y_min, x_max, y_max]` of the walkable area, m.
+    pub bounds_m: [f64; 4],
+    /// Cell of the wall grid (an index only: it does not change results), m.
+    #[serde(default = "default_cell_m")]
+    pub cell_m: f64,
+}
+
+fn default_cell_m() -> f64 {
+    2.0
+}
+
+/// A peer: its user id and the tag it wears.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PeerSpec {
+    /// The peer's user (agent) id.
+    pub user: u32,
+    /// The tag it wears.
+    pub tag: u32,
+}
+
+/// Cooperation: the user→user radio model and the peers.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CooperationSpec {
+    /// The calibrated user→user path-loss model.
+    pub path_loss: PathLossModel,
+    /// The peers whose summaries this agent fuses (and subscribes to).
+    pub peers: Vec<PeerSpec>,
+}
+
+/// Everything an agent process needs. See the module docs for the JSON form.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AgentSpec {
+    /// This agent's user id (also its topic token).
+    pub user: u32,
+    /// Which filter variant.
+    pub variant: Variant,
+    /// The filter's tuning (missing keys: defaults).
+    #[serde(default)]
+    pub filter: FilterConfig,
+    /// The calibrated anchor→user path-loss model.
+    pub path_loss: PathLossModel,
+    /// The anchors.
+    pub anchors: Vec<AnchorSpec>,
+    /// The floor map.
+    pub map: MapSpec,
+    /// Where magnetic north points in the map frame (radians, counter-clockwise from +x).
+    pub magnetic_north_map_rad: f64,
+    /// Seed of the filter's random stream.
+    pub seed: u64,
+    /// `None`: the individual filter.
+    #[serde(default)]
+    pub cooperation: Option<CooperationSpec>,
+    /// How peer summaries are delivered (simulation perturbations); default: as received.
+    #[serde(default)]
+    pub delivery: Delivery,
+}
+
+/// Why a spec could not be read or used.
+#[derive(Debug, Error)]
+pub enum SpecError {
+    /// The file could not be read or written.
+    #[error("{path}: {source}")]
+    Io {
+        /// The file.
+        path: String,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// Not valid JSON for a spec (the message names line, column and key).
+    #[error("{path}: {message}")]
+    Json {
+        /// The file (or `<string>`).
+        path: String,
+        /// serde_json's message.
+        message: String,
+    },
+    /// The map is unusable.
+    #[error("map: {0}")]
+    Map(#[from] MapError),
+    /// The filter configuration is invalid.
+    #[error(transparent)]
+    Config(#[from] ConfigError),
+    /// Something else is inconsistent.
+    #[error("{0}")]
+    Invalid(String),
+}
+
+impl AgentSpec {
+    /// The spec of an existing configuration (`cell_m`: the wall grid cell its map was built
+    /// with).
+    pub fn from_config(cfg: &AgentConfig, cell_m: f64, delivery: Delivery) -> Self {
+        AgentSpec {
+            user: cfg.user.0,
+            variant: cfg.variant,
+            filter: cfg.filter.clone(),
+            path_loss: cfg.path_loss,
+            anchors: cfg
+                .anchors
+                .iter()
+                .map(|(t, p)| AnchorSpec {
+                    tag: t.0,
+                    position_m: *p,
+                })
+                .collect(),
+            map: MapSpec {
+                walls_m: cfg.map.walls_m().to_vec(),
+                bounds_m: cfg.map.bounds_m(),
+                cell_m,
+            },
+            magnetic_north_map_rad: cfg.magnetic_north_map_rad,
+            seed: cfg.seed,
+            cooperation: cfg.cooperation.as_ref().map(|c| CooperationSpec {
+                path_loss: c.path_loss,
+                peers: c
+                    .peer_tags
+                    .iter()
+                    .map(|(t, u)| PeerSpec { user: u.0, tag: t.0 })
+                    .collect(),
+            }),
+            delivery,
+        }
+    }
+
+    /// Builds the filter's configuration (the map included).
+    pub fn to_config(&self) -> Result<AgentConfig, SpecError> {
+        self.check()?;
+        let map = FloorMap::new(self.map.walls_m.clone(), self.map.bounds_m, self.map.cell_m)?;
+        Ok(AgentConfig {
+            user: UserId(self.user),
+            variant: self.variant,
+            filter: self.filter.clone(),
+            path_loss: self.path_loss,
+            anchors: self
+                .anchors
+                .iter()
+                .map(|a| (TagId(a.tag), a.position_m))
+                .collect(),
+            map: Arc::new(map),
+            magnetic_north_map_rad: self.magnetic_north_map_rad,
+            seed: self.seed,
+            cooperation: self.cooperation.as_ref().map(|c| Cooperation {
+                path_loss: c.path_loss,
+                peer_tags: c.peers.iter().map(|p| (TagId(p.tag), UserId(p.user))).collect(),
+            }),
+        })
+    }
+
+    /// Builds the agent itself.
+    pub fn build_agent(&self) -> Result<Agent, SpecError> {
+        Ok(Agent::new(self.to_config()?)?)
+    }
+
+    /// The peers' user ids (empty without cooperation).
+    pub fn peer_ids(&self) -> Vec<u32> {
+        self.cooperation
+            .as_ref()
+            .map(|c| c.peers.iter().map(|p| p.user).collect())
+            .unwrap_or_default()
+    }
+
+    fn check(&self) -> Result<(), SpecError> {
+        let finite = |key: &str, v: f64| {
+            if v.is_finite() {
+                Ok(())
+            } else {
+                Err(SpecError::Invalid(format!("{key} must be finite, got {v}")))
+            }
+        };
+        finite("magnetic_north_map_rad", self.magnetic_north_map_rad)?;
+        for (i, a) in self.anchors.iter().enumerate() {
+            finite(&format!("anchors[{i}].position_m"), a.position_m[0])?;
+            finite(&format!("anchors[{i}].position_m"), a.position_m[1])?;
+        }
+        if let Some(c) = &self.cooperation {
+            for (i, p) in c.peers.iter().enumerate() {
+                if p.user == self.user {
+                    return Err(SpecError::Invalid(format!(
+                        "cooperation.peers[{i}] is this agent itself (user {})",
+                        p.user
+                    )));
+                }
+                if c.peers[..i].iter().any(|q| q.user == p.user) {
+                    return Err(SpecError::Invalid(format!(
+                        "cooperation.peers[{i}]: user {} listed twice",
+                        p.user
+                    )));
+                }
+            }
+        }
+        self.delivery.check().map_err(SpecError::Invalid)
+    }
+
+    /// Parses a spec; `origin` names the source in errors.
+    pub fn from_json(origin: &str, text: &str) -> Result<Self, SpecError> {
+        let spec: AgentSpec = serde_json::from_str(text).map_err(|e| SpecError::Json {
+            path: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        spec.check()?;
+        Ok(spec)
+    }
+
+    /// Reads a spec file.
+    pub fn load(path: &Path) -> Result<Self, SpecError> {
+        let text = std::fs::read_to_string(path).map_err(|source| SpecError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_json(&path.display().to_string(), &text)
+    }
+
+    /// The JSON form (pretty-printed).
+    pub fn to_json(&self) -> String {
+        // A spec holds only plain numbers, strings and lists: serialization cannot fail, and a
+        // non-finite float becomes `null`, which `from_json` rejects.
+        serde_json::to_string_pretty(self).unwrap_or_default()
+    }
+
+    /// Writes the spec to `path`.
+    pub fn write(&self, path: &Path) -> Result<(), SpecError> {
+        std::fs::write(path, self.to_json() + "\n").map_err(|source| SpecError::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> AgentSpec {
+        AgentSpec {
+            user: 1,
+            variant: Variant::PdrMap,
+            filter: FilterConfig {
+                particles: 300,
+                ..FilterConfig::default()
+            },
+            path_loss: PathLossModel {
+                p0_dbm: -42.123_456_789_012_34,
+                exponent: 2.460_000_000_000_001,
+                sigma_db: 7.2,
+            },
+            anchors: vec![AnchorSpec {
+                tag: 1,
+                position_m: [5.0, 15.5],
+            }],
+            map: MapSpec {
+                walls_m: vec![[[0.0, 14.0], [4.0, 14.0]]],
+                bounds_m: [0.0, 0.0, 50.0, 32.0],
+                cell_m: 2.0,
+            },
+            magnetic_north_map_rad: 1.3,
+            seed: 9,
+            cooperation: Some(CooperationSpec {
+                path_loss: PathLossModel {
+                    p0_dbm: -50.1,
+                    exponent: 2.3,
+                    sigma_db: 8.0,
+                },
+                peers: vec![PeerSpec { user: 2, tag: 102 }],
+            }),
+            delivery: Delivery::default(),
+        }
+    }
+
+    #[test]
+    fn json_round_trip_is_exact_and_builds_the_same_config() {
+        let s = spec();
+        let back = AgentSpec::from_json("test", &s.to_json()).expect("parses");
+        assert_eq!(back, s);
+        let cfg = back.to_config().expect("config");
+        assert_eq!(cfg.path_loss, s.path_loss);
+        assert_eq!(AgentSpec::from_config(&cfg, 2.0, Delivery::default()), s);
+        assert!(back.build_agent().is_ok());
+    }
+
+    #[test]
+    fn a_hand_written_spec_with_defaults() {
+        let text = r#"{ "user": 3, "variant": "pdr", "path_loss": { "p0_dbm": -40, "exponent": 2, "sigma_db": 4 },
+            "anchors": [], "map": { "bounds_m": [0, 0, 10, 10] }, "magnetic_north_map_rad": 0, "seed": 1 }"#;
+        let s = AgentSpec::from_json("hand.json", text).expect("parses");
+        assert_eq!(s.filter, FilterConfig::default());
+        assert_eq!(s.map.cell_m, 2.0);
+        assert!(s.cooperation.is_none());
+        assert!(s.peer_ids().is_empty());
+    }
+
+    #[test]
+    fn errors_name_the_problem() {
+        let e = AgentSpec::from_json("bad.json", r#"{ "user": 1, "colour": 2 }"#)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("bad.json") && e.contains("colour"), "{e}");
+        let mut s = spec();
+        s.cooperation.as_mut().expect("coop").peers.push(PeerSpec { user: 1, tag: 101 });
+        let e = AgentSpec::from_json("self.json", &s.to_json()).unwrap_err().to_string();
+        assert!(e.contains("itself"), "{e}");
+        let mut s = spec();
+        s.map.bounds_m = [0.0, 0.0, -1.0, 1.0];
+        assert!(matches!(s.to_config(), Err(SpecError::Map(_))));
+        let mut s = spec();
+        s.filter.particles = 0;
+        assert!(matches!(s.build_agent(), Err(SpecError::Config(_))));
+        let e = AgentSpec::load(Path::new("/nonexistent/spec.json")).unwrap_err().to_string();
+        assert!(e.contains("/nonexistent/spec.json"), "{e}");
+    }
+}

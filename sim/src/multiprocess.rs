@@ -1,0 +1,991 @@
+//! The multi-process simulator: the world in this process drives one agent per user over a
+//! transport, in lockstep.
+//!
+//! - `--transport iceoryx2` (the default of `coloc-sim run`) or `zenoh`: one `coloc-agent`
+//!   process per user ([`AgentProgram`]); `mem`: the same agent loop
+//!   ([`coloc_agent::node::run_node`]) on one thread per user, over the in-process bus;
+//!   `in-process`: no transport at all ([`crate::runner`]'s own loop). The centralized filter
+//!   always runs in this process.
+//! - **Protocol** (see `coloc_agent::node::runtime` for the agent's side): the world creates
+//!   its ports, starts the agents, waits for every agent's `Hello` (sent once the agent has
+//!   heard every peer), then per tick k sends every live agent its batch (`active: false`
+//!   before the user's start), and waits until each has sent `Done{k}` and, if active, its
+//!   estimate for k. The agents' own barrier (each waits for its peers' summaries of tick
+//!   k − 1) makes the results byte-identical to the in-process runner for every transport.
+//! - **Faults**: `--kill AGENT@T` SIGKILLs the agent's process before the first tick starting
+//!   at or after T s; the world notices at that tick's barrier (the process exited, or
+//!   `barrier_timeout` passed) and marks the agent lost: it gets no more batches and its
+//!   outage is recorded ([`Outage`]). Its peers notice at their own barrier (publisher gone,
+//!   or `peer_timeout`) and stop waiting for it; their filters drop its last summary once it
+//!   is older than `filter.peer_max_age_s`. `--restart-after S` starts a new process S
+//!   simulated seconds after the kill, with `--rejoin`: it says `Hello` once it hears its live
+//!   peers, gets batches from the next tick on, and starts a fresh filter.
+//! - **Perturbations** (`--loss P`, `--delay-ms D`): applied on delivery by the receiving
+//!   agent's [`coloc_agent::node::Inbox`], identically in-process. In lockstep a delay becomes
+//!   whole ticks: `ceil(D / tick)` extra ticks (the summary of tick k − 1 − that many is fused
+//!   at tick k).
+//! - **No agent outlives the world**: the agents are held by a guard that SIGKILLs and reaps
+//!   them when dropped (normal end, error, panic). On Ctrl-C the terminal signals the whole
+//!   process group, agents included. If the world is killed alone (SIGKILL), every agent
+//!   leaves within about a second: its loop checks that the world's control topic still has
+//!   a publisher (and gives up after 30 s of silence in any case). iceoryx2 resources of dead
+//!   processes are removed when a transport starts and again when a run ends.
+//! - **Run ids**: `c<pid>-r<run>-<mode>-<variant>`, so concurrent seeds (`--jobs`) and
+//!   concurrent simulators never share a topic.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::str::FromStr;
+use std::time::{Duration, Instant};
+
+use anyhow::{Context, Result, anyhow, bail, ensure};
+use coloc_agent::node::runtime::NodeReport;
+use coloc_agent::node::{AgentSpec, NodeError, NodeOptions, run_node, sensors_to_wire};
+use coloc_agent::{Agent, Variant};
+use coloc_transport::codec::Message;
+use coloc_transport::iceoryx2::{IceoryxOptions, IceoryxTransport};
+use coloc_transport::mem::MemTransport;
+use coloc_transport::topics::WORLD_SENDER;
+use coloc_transport::wire::{self, Control, NodeStats};
+use coloc_transport::zenoh::{ZenohOptions, ZenohTransport, loopback_endpoint};
+use coloc_transport::{
+    MAX_DEPTH, MessagePublisher, MessageSubscriber, Stream, Subscriber, Topic, Transport, wait_any,
+    wait_for_subscribers,
+};
+use serde::Serialize;
+
+use crate::runner::{Mode, ModeOutcome, RunSetup, agent_configs, delivery, input_for};
+use crate::world::{World, stamp_ns};
+
+/// The wall grid cell of the agents' floor map (the same as [`crate::scenario::Scenario::floor_map`]).
+const MAP_CELL_M: f64 = 2.0;
+
+/// Where the agents run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum TransportChoice {
+    /// In this process, no transport ([`crate::runner`]'s loop).
+    InProcess,
+    /// One thread per agent over the in-process bus.
+    Mem,
+    /// One process per agent over iceoryx2 shared memory.
+    Iceoryx2,
+    /// One process per agent over zenoh (TCP loopback).
+    Zenoh,
+}
+
+impl TransportChoice {
+    /// Every choice.
+    pub const ALL: [TransportChoice; 4] = [Self::InProcess, Self::Mem, Self::Iceoryx2, Self::Zenoh];
+
+    /// `in-process`, `mem`, `iceoryx2` or `zenoh`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::InProcess => "in-process",
+            Self::Mem => "mem",
+            Self::Iceoryx2 => "iceoryx2",
+            Self::Zenoh => "zenoh",
+        }
+    }
+
+    /// No transport at all.
+    pub fn is_in_process(self) -> bool {
+        self == Self::InProcess
+    }
+
+    /// Agents are processes.
+    pub fn uses_processes(self) -> bool {
+        matches!(self, Self::Iceoryx2 | Self::Zenoh)
+    }
+}
+
+impl std::fmt::Display for TransportChoice {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for TransportChoice {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        Self::ALL
+            .into_iter()
+            .find(|t| t.name() == s)
+            .ok_or_else(|| format!("unknown transport `{s}` (expected in-process, mem, iceoryx2 or zenoh)"))
+    }
+}
+
+/// Perturbations of summary delivery.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Perturb {
+    /// Probability that a peer summary is dropped, in [0, 1).
+    pub loss: f64,
+    /// Delivery delay, ms (lockstep: rounded up to whole ticks).
+    pub delay_ms: f64,
+}
+
+impl Perturb {
+    /// The lockstep delay in ticks: `ceil(delay_ms / tick)`, 0 without a delay.
+    pub fn delay_ticks(&self, tick_s: f64) -> u32 {
+        if self.delay_ms <= 0.0 {
+            return 0;
+        }
+        ((self.delay_ms * 1e-3 / tick_s) - 1e-9).ceil().max(1.0) as u32
+    }
+}
+
+/// `--kill AGENT@T`: SIGKILL user `user`'s agent at `at_s` simulated seconds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct Kill {
+    /// The user (agent) id.
+    pub user: u32,
+    /// When, simulated seconds.
+    pub at_s: f64,
+}
+
+impl FromStr for Kill {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        let bad = || format!("expected AGENT@SECONDS (e.g. 2@60), got `{s}`");
+        let (user, at) = s.split_once('@').ok_or_else(bad)?;
+        let user = user.trim().parse().map_err(|_| bad())?;
+        let at_s: f64 = at.trim().parse().map_err(|_| bad())?;
+        if !(at_s.is_finite() && at_s >= 0.0) {
+            return Err(bad());
+        }
+        Ok(Kill { user, at_s })
+    }
+}
+
+/// The program started for each agent: `path [args…] --spec … --transport … --run … --lockstep`.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct AgentProgram {
+    /// The executable.
+    pub path: PathBuf,
+    /// Arguments before the agent's own (e.g. `agent` for `coloc-sim agent`).
+    pub args: Vec<String>,
+    /// `argv[0]` to show (e.g. `coloc-agent`), when it differs from the path.
+    pub arg0: Option<String>,
+}
+
+impl AgentProgram {
+    /// The `coloc-agent` binary at `path`.
+    pub fn binary(path: PathBuf) -> Self {
+        AgentProgram {
+            path,
+            args: Vec::new(),
+            arg0: None,
+        }
+    }
+
+    /// `coloc-agent` in the current executable's directory, or its parent when that is a
+    /// `deps` directory (test binaries): where cargo puts the binaries of one build.
+    pub fn next_to_current_exe() -> Result<Self> {
+        let exe = std::env::current_exe().context("locating the current executable")?;
+        let dir = exe.parent().context("the current executable has no directory")?;
+        let name = format!("coloc-agent{}", std::env::consts::EXE_SUFFIX);
+        let mut candidates = vec![dir.join(&name)];
+        if dir.file_name().is_some_and(|n| n == "deps")
+            && let Some(parent) = dir.parent()
+        {
+            candidates.push(parent.join(&name));
+        }
+        candidates
+            .iter()
+            .find(|p| p.is_file())
+            .map(|p| Self::binary(p.clone()))
+            .ok_or_else(|| {
+                anyhow!(
+                    "the coloc-agent program was not found next to {} (looked for {}); build it with `cargo build -p coloc-agent` (add --release for a release build), or use --transport in-process",
+                    exe.display(),
+                    candidates.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
+                )
+            })
+    }
+
+    /// What `coloc-sim run` starts: the standalone `coloc-agent` next to the running
+    /// executable when it is at least as new as it (built by the same `cargo build`), else
+    /// the running executable's own copy of the program (`coloc-sim agent`, shown as
+    /// `coloc-agent`). `cargo run -p coloc-sim` builds only coloc-sim, so this way the
+    /// simulator never starts a stale agent and never needs a second build.
+    pub fn for_simulator() -> Result<Self> {
+        let exe = std::env::current_exe().context("locating the current executable")?;
+        let sibling = exe.with_file_name(format!("coloc-agent{}", std::env::consts::EXE_SUFFIX));
+        let modified = |p: &Path| std::fs::metadata(p).and_then(|m| m.modified()).ok();
+        if let (Some(agent), Some(sim)) = (modified(&sibling), modified(&exe))
+            && agent >= sim
+        {
+            return Ok(Self::binary(sibling));
+        }
+        Ok(AgentProgram {
+            path: exe,
+            args: vec!["agent".to_string()],
+            arg0: Some("coloc-agent".to_string()),
+        })
+    }
+
+    fn command(&self) -> Command {
+        let mut c = Command::new(&self.path);
+        #[cfg(unix)]
+        if let Some(a) = &self.arg0 {
+            use std::os::unix::process::CommandExt;
+            c.arg0(a);
+        }
+        c.args(&self.args);
+        c
+    }
+
+    /// How it shows in `summary.json`.
+    pub fn describe(&self) -> String {
+        let mut s = self.path.display().to_string();
+        for a in &self.args {
+            s.push(' ');
+            s.push_str(a);
+        }
+        s
+    }
+}
+
+/// How the agents of a run are executed.
+#[derive(Debug, Clone)]
+pub struct Exec {
+    /// Where the agents run.
+    pub transport: TransportChoice,
+    /// The agent program (process transports); `None`: [`AgentProgram::next_to_current_exe`].
+    pub program: Option<AgentProgram>,
+    /// Perturbations of summary delivery.
+    pub perturb: Perturb,
+    /// Agents to kill.
+    pub kills: Vec<Kill>,
+    /// Restart a killed agent this many simulated seconds after its kill.
+    pub restart_after_s: Option<f64>,
+    /// Agent side: wait this long for a peer's summary before marking the peer lost.
+    pub peer_timeout: Duration,
+    /// World side: wait this long for an agent's `Done` before marking it lost (a killed
+    /// process is noticed at once).
+    pub barrier_timeout: Duration,
+    /// How long agents may take to start and say `Hello`.
+    pub startup_timeout: Duration,
+    /// First chunk of every run id (default `c<pid>`).
+    pub run_prefix: String,
+}
+
+impl Default for Exec {
+    fn default() -> Self {
+        Exec {
+            transport: TransportChoice::InProcess,
+            program: None,
+            perturb: Perturb::default(),
+            kills: Vec::new(),
+            restart_after_s: None,
+            peer_timeout: Duration::from_secs(5),
+            barrier_timeout: Duration::from_secs(15),
+            startup_timeout: Duration::from_secs(60),
+            run_prefix: format!("c{}", std::process::id()),
+        }
+    }
+}
+
+impl Exec {
+    /// Agents over `transport`, everything else default.
+    pub fn with_transport(transport: TransportChoice) -> Self {
+        Exec {
+            transport,
+            ..Exec::default()
+        }
+    }
+
+    /// Checks the options against the scenario's users; resolves the agent program.
+    pub fn prepare(&mut self, users: &[u32]) -> Result<()> {
+        let p = &self.perturb;
+        ensure!(
+            p.loss.is_finite() && (0.0..1.0).contains(&p.loss),
+            "--loss must be in [0, 1), got {}",
+            p.loss
+        );
+        ensure!(
+            p.delay_ms.is_finite() && p.delay_ms >= 0.0,
+            "--delay-ms must be ≥ 0, got {}",
+            p.delay_ms
+        );
+        if !self.kills.is_empty() || self.restart_after_s.is_some() {
+            ensure!(
+                self.transport.uses_processes(),
+                "--kill and --restart-after need agent processes: use --transport iceoryx2 or zenoh"
+            );
+        }
+        if let Some(s) = self.restart_after_s {
+            ensure!(s.is_finite() && s > 0.0, "--restart-after must be positive, got {s}");
+            ensure!(!self.kills.is_empty(), "--restart-after needs --kill");
+        }
+        for k in &self.kills {
+            ensure!(
+                users.contains(&k.user),
+                "--kill {}@{}: the scenario has no user {} (users: {users:?})",
+                k.user,
+                k.at_s,
+                k.user
+            );
+        }
+        if self.transport.uses_processes() && self.program.is_none() {
+            self.program = Some(AgentProgram::next_to_current_exe()?);
+        }
+        Ok(())
+    }
+}
+
+/// An agent's outage.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Outage {
+    /// The user.
+    pub user: u32,
+    /// When the world killed it (`--kill`), simulated s; `null`: it failed by itself.
+    pub killed_at_s: Option<f64>,
+    /// End of the tick at whose barrier the world marked it lost, simulated s.
+    pub lost_at_s: f64,
+    /// `process exited` or `barrier timeout`.
+    pub detected_by: &'static str,
+    /// When a new process was started, simulated s.
+    pub restarted_at_s: Option<f64>,
+    /// End of the first tick the new process stepped, simulated s.
+    pub rejoined_at_s: Option<f64>,
+    /// Ticks of the user's walk without an estimate.
+    pub ticks_without_estimate: usize,
+}
+
+/// Bytes one agent's traffic took, by message kind (envelopes included).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AgentBytes {
+    /// The user.
+    pub user: u32,
+    /// Sensor batches the world sent it.
+    pub sensors: u64,
+    /// Belief summaries (and start-up pings) it sent.
+    pub belief: u64,
+    /// Estimates it sent.
+    pub estimate: u64,
+    /// Control messages it sent.
+    pub control: u64,
+    /// False when a process of this agent was killed: its counts are lost with it, so
+    /// belief/estimate/control cover only the processes that said `Bye`.
+    pub complete: bool,
+}
+
+/// What the transport of one (seed, mode, variant) run carried and what went wrong.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TransportOutcome {
+    /// The transport.
+    pub transport: &'static str,
+    /// The run id (topic namespace).
+    pub run_id: String,
+    /// Wall time of the run: start-up, ticks and shutdown, s.
+    pub wall_s: f64,
+    /// Per agent.
+    pub bytes: Vec<AgentBytes>,
+    /// Agents the world marked lost because their `Done` did not come in time.
+    pub barrier_timeouts: usize,
+    /// Times an agent marked a peer lost (from the agents' `Bye`).
+    pub peers_marked_lost: u64,
+    /// Peer summaries dropped by `--loss` (from the agents' `Bye`).
+    pub summaries_lost: u64,
+    /// Messages the transport reported lost (agents' and world's subscriptions).
+    pub transport_dropped: u64,
+    /// Messages that did not decode or were unexpected.
+    pub rejected_messages: u64,
+    /// Agents that were killed or failed.
+    pub outages: Vec<Outage>,
+}
+
+/// The world's own transport (kept concrete for iceoryx2's cleanup).
+enum WorldTransport {
+    Mem(MemTransport),
+    Iceoryx2(IceoryxTransport),
+    Zenoh(ZenohTransport, String),
+}
+
+impl WorldTransport {
+    fn open(choice: TransportChoice, max_agents: usize) -> Result<Self> {
+        Ok(match choice {
+            TransportChoice::InProcess => bail!("the in-process runner has no transport"),
+            TransportChoice::Mem => WorldTransport::Mem(MemTransport::new()),
+            TransportChoice::Iceoryx2 => WorldTransport::Iceoryx2(
+                IceoryxTransport::new(&IceoryxOptions {
+                    max_agents,
+                    node_name: Some(format!("coloc-world-{}", std::process::id())),
+                })
+                .context("opening the iceoryx2 transport")?,
+            ),
+            TransportChoice::Zenoh => {
+                let port = std::net::TcpListener::bind("127.0.0.1:0")
+                    .and_then(|l| l.local_addr())
+                    .context("finding a free loopback port for zenoh")?
+                    .port();
+                let ep = loopback_endpoint(port);
+                let z = ZenohTransport::new(&ZenohOptions::endpoints(&[&ep], &[]))
+                    .with_context(|| format!("opening a zenoh session listening on {ep}"))?;
+                WorldTransport::Zenoh(z, ep)
+            }
+        })
+    }
+
+    fn as_dyn(&self) -> &dyn Transport {
+        match self {
+            WorldTransport::Mem(m) => m,
+            WorldTransport::Iceoryx2(i) => i,
+            WorldTransport::Zenoh(z, _) => z,
+        }
+    }
+}
+
+enum Handle {
+    Process(Child),
+    Thread(std::thread::JoinHandle<Result<NodeReport, NodeError>>),
+}
+
+impl Handle {
+    /// Whether it still runs (a thread or process that ended is reaped).
+    fn alive(&mut self) -> bool {
+        match self {
+            Handle::Process(c) => matches!(c.try_wait(), Ok(None)),
+            Handle::Thread(t) => !t.is_finished(),
+        }
+    }
+
+    fn status(&mut self) -> String {
+        match self {
+            Handle::Process(c) => match c.try_wait() {
+                Ok(Some(s)) => s.to_string(),
+                Ok(None) => "still running".into(),
+                Err(e) => e.to_string(),
+            },
+            Handle::Thread(t) if t.is_finished() => "thread ended".into(),
+            Handle::Thread(_) => "thread running".into(),
+        }
+    }
+
+    fn kill(&mut self) {
+        if let Handle::Process(c) = self {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// The agents of one run; kills and reaps every process still running when dropped.
+struct Fleet {
+    handles: Vec<Option<Handle>>,
+    spec_dir: Option<PathBuf>,
+}
+
+impl Fleet {
+    /// Waits up to `timeout` for every handle to end; kills the processes that did not.
+    fn finish(&mut self, timeout: Duration) {
+        let deadline = Instant::now() + timeout;
+        loop {
+            let running = self.handles.iter_mut().flatten().map(|h| h.alive()).filter(|a| *a).count();
+            if running == 0 || Instant::now() >= deadline {
+                break;
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        for h in self.handles.iter_mut() {
+            match h.take() {
+                Some(Handle::Process(mut c)) => {
+                    let _ = c.kill();
+                    let _ = c.wait();
+                }
+                Some(Handle::Thread(t)) if t.is_finished() => {
+                    if let Ok(Err(e)) = t.join() {
+                        eprintln!("warning: agent thread ended with an error: {e}");
+                    }
+                }
+                // A thread still running leaves by itself once the world's ports are gone.
+                Some(Handle::Thread(_)) | None => {}
+            }
+        }
+    }
+}
+
+impl Drop for Fleet {
+    fn drop(&mut self) {
+        for h in self.handles.iter_mut().flatten() {
+            h.kill();
+        }
+        if let Some(d) = &self.spec_dir {
+            let _ = std::fs::remove_dir_all(d);
+        }
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum State {
+    Starting,
+    Active,
+    Lost,
+    Rejoining,
+}
+
+struct Slot {
+    user: u32,
+    spec_path: Option<PathBuf>,
+    state: State,
+    sensors: MessagePublisher,
+    estimates: MessageSubscriber,
+    control: MessageSubscriber,
+    hello: bool,
+    done: Option<u64>,
+    estimate: Option<wire::Estimate>,
+    stats: NodeStats,
+    byes: usize,
+    killed_at_s: Option<f64>,
+    restarted: bool,
+    outage: Option<usize>,
+}
+
+fn agent_args(
+    c: &mut Command,
+    spec: &Path,
+    exec: &Exec,
+    run_id: &str,
+    wt: &WorldTransport,
+    n: usize,
+    rejoin: bool,
+) {
+    c.arg("--spec").arg(spec).arg("--run").arg(run_id).arg("--lockstep");
+    match wt {
+        WorldTransport::Iceoryx2(_) => {
+            c.args(["--transport", "iceoryx2", "--max-agents"]).arg(n.to_string());
+        }
+        WorldTransport::Zenoh(_, ep) => {
+            c.args(["--transport", "zenoh", "--zenoh-connect"]).arg(ep);
+        }
+        WorldTransport::Mem(_) => {}
+    }
+    c.arg("--peer-timeout-s")
+        .arg(exec.peer_timeout.as_secs_f64().to_string())
+        .arg("--startup-timeout-s")
+        .arg(exec.startup_timeout.as_secs_f64().to_string());
+    if rejoin {
+        c.arg("--rejoin");
+    }
+    c.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::inherit());
+}
+
+fn node_options(exec: &Exec, run_id: &str, rejoin: bool) -> NodeOptions {
+    NodeOptions {
+        peer_timeout: exec.peer_timeout,
+        startup_timeout: exec.startup_timeout,
+        rejoin,
+        ..NodeOptions::lockstep(run_id)
+    }
+}
+
+struct Spawner<'a> {
+    exec: &'a Exec,
+    run_id: &'a str,
+    wt: &'a WorldTransport,
+    n: usize,
+}
+
+impl Spawner<'_> {
+    fn spawn(&self, spec: &AgentSpec, spec_path: Option<&Path>, rejoin: bool) -> Result<Handle> {
+        match self.wt {
+            WorldTransport::Mem(bus) => {
+                let bus = bus.clone();
+                let spec = spec.clone();
+                let opts = node_options(self.exec, self.run_id, rejoin);
+                let t = std::thread::Builder::new()
+                    .name(format!("agent-{}", spec.user))
+                    .spawn(move || run_node(&spec, &bus, &opts))
+                    .context("starting an agent thread")?;
+                Ok(Handle::Thread(t))
+            }
+            _ => {
+                let program = self
+                    .exec
+                    .program
+                    .as_ref()
+                    .context("no agent program (Exec::prepare resolves it)")?;
+                let path = spec_path.context("agent processes need a spec file")?;
+                let mut c = program.command();
+                agent_args(&mut c, path, self.exec, self.run_id, self.wt, self.n, rejoin);
+                let child = c
+                    .spawn()
+                    .with_context(|| format!("starting the agent program {}", program.path.display()))?;
+                Ok(Handle::Process(child))
+            }
+        }
+    }
+}
+
+/// Drains an agent's control and estimate topics.
+fn pump(slot: &mut Slot, now_ns: u64) -> Result<()> {
+    while let Some((_, m)) = slot.control.try_recv()? {
+        match m {
+            Message::Control(Control::Hello { agent, .. }) if agent == slot.user => slot.hello = true,
+            Message::Control(Control::Done { agent, tick }) if agent == slot.user => {
+                slot.done = Some(slot.done.map_or(tick, |d| d.max(tick)));
+            }
+            Message::Control(Control::Bye { agent, stats }) if agent == slot.user => {
+                let s = &mut slot.stats;
+                s.belief_bytes += stats.belief_bytes;
+                s.estimate_bytes += stats.estimate_bytes;
+                s.control_bytes += stats.control_bytes;
+                s.steps += stats.steps;
+                s.rejected_messages += stats.rejected_messages;
+                s.transport_dropped += stats.transport_dropped;
+                s.summaries_lost += stats.summaries_lost;
+                s.peers_marked_lost += stats.peers_marked_lost;
+                slot.byes += 1;
+            }
+            _ => {}
+        }
+    }
+    while let Some((_, m)) = slot.estimates.try_recv()? {
+        if let Message::Estimate(e) = m
+            && e.agent == slot.user
+            && e.stamp_ns == now_ns
+        {
+            slot.estimate = Some(e);
+        }
+    }
+    Ok(())
+}
+
+fn wait_slots(slots: &[Slot], timeout: Duration) -> Result<()> {
+    let subs: Vec<&dyn Subscriber> = slots
+        .iter()
+        .flat_map(|s| [s.control.inner(), s.estimates.inner()])
+        .collect();
+    wait_any(&subs, timeout)?;
+    Ok(())
+}
+
+/// One (seed, mode, variant) of the individual or decentralized agents over a transport.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_lockstep(
+    setup: &RunSetup<'_>,
+    world: &World,
+    grid: &[(f64, Vec<Option<u64>>)],
+    bound: &[Vec<f64>],
+    mode: Mode,
+    variant: Variant,
+    run: u32,
+    seed: u64,
+) -> Result<ModeOutcome> {
+    let started = Instant::now();
+    let exec = setup.exec;
+    let sc = setup.sc;
+    let run_id = format!("{}-r{run}-{}-{}", exec.run_prefix, mode.name(), variant.name());
+    coloc_transport::topics::check_run(&run_id).with_context(|| format!("run id {run_id:?}"))?;
+    let configs = agent_configs(setup, world, mode, variant, seed);
+    for c in &configs {
+        Agent::new(c.clone()).context("configuring the agents")?;
+    }
+    let delivery = delivery(setup, seed);
+    let specs: Vec<AgentSpec> = configs
+        .iter()
+        .map(|c| AgentSpec::from_config(c, MAP_CELL_M, delivery))
+        .collect();
+    let n = specs.len();
+    let wt = WorldTransport::open(exec.transport, n)?;
+    let t = wt.as_dyn();
+
+    let mut fleet = Fleet {
+        handles: (0..n).map(|_| None).collect(),
+        spec_dir: None,
+    };
+    if exec.transport.uses_processes() {
+        let dir = std::env::temp_dir().join(format!("coloc-{run_id}"));
+        std::fs::create_dir_all(&dir).with_context(|| format!("creating {}", dir.display()))?;
+        fleet.spec_dir = Some(dir);
+    }
+    let mut world_control = MessagePublisher::new(t.publisher(&Topic::world_control(&run_id)?)?, WORLD_SENDER);
+    let mut slots = Vec::with_capacity(n);
+    for spec in &specs {
+        let u = spec.user;
+        let spec_path = match &fleet.spec_dir {
+            Some(d) => {
+                let p = d.join(format!("agent-{u}.json"));
+                spec.write(&p)?;
+                Some(p)
+            }
+            None => None,
+        };
+        slots.push(Slot {
+            user: u,
+            spec_path,
+            state: State::Starting,
+            sensors: MessagePublisher::new(t.publisher(&Topic::agent_id(&run_id, u, Stream::Sensors)?)?, WORLD_SENDER),
+            estimates: MessageSubscriber::new(t.subscriber(&Topic::agent_id(&run_id, u, Stream::Estimate)?, MAX_DEPTH)?),
+            control: MessageSubscriber::new(t.subscriber(&Topic::agent_id(&run_id, u, Stream::Control)?, MAX_DEPTH)?),
+            hello: false,
+            done: None,
+            estimate: None,
+            stats: NodeStats::default(),
+            byes: 0,
+            killed_at_s: None,
+            restarted: false,
+            outage: None,
+        });
+    }
+    let spawner = Spawner {
+        exec,
+        run_id: &run_id,
+        wt: &wt,
+        n,
+    };
+    for (i, spec) in specs.iter().enumerate() {
+        fleet.handles[i] = Some(spawner.spawn(spec, slots[i].spec_path.as_deref(), false)?);
+    }
+
+    // Start-up: every agent says Hello (once it hears all its peers).
+    let deadline = Instant::now() + exec.startup_timeout;
+    loop {
+        for s in &mut slots {
+            pump(s, 0)?;
+        }
+        if slots.iter().all(|s| s.hello) {
+            break;
+        }
+        for (s, h) in slots.iter().zip(fleet.handles.iter_mut()) {
+            if let Some(h) = h
+                && !s.hello
+                && !h.alive()
+            {
+                bail!(
+                    "agent {} ended during start-up ({}); its error is printed above",
+                    s.user,
+                    h.status()
+                );
+            }
+        }
+        if Instant::now() >= deadline {
+            let missing: Vec<u32> = slots.iter().filter(|s| !s.hello).map(|s| s.user).collect();
+            bail!(
+                "agents {missing:?} did not start within {:.0} s on {} (run {run_id})",
+                exec.startup_timeout.as_secs_f64(),
+                exec.transport
+            );
+        }
+        wait_slots(&slots, Duration::from_millis(50))?;
+    }
+    for s in &mut slots {
+        ensure!(
+            wait_for_subscribers(s.sensors.inner(), exec.startup_timeout)?,
+            "agent {} did not subscribe to its sensors topic",
+            s.user
+        );
+        s.state = State::Active;
+    }
+
+    let cooperate = mode == Mode::Decentralized;
+    let mut out = ModeOutcome::new(mode, variant);
+    out.particles_total = sc.filter.particles * n;
+    let mut outages: Vec<Outage> = Vec::new();
+    let mut barrier_timeouts = 0;
+    for (k, (t_s, windows)) in grid.iter().enumerate() {
+        let tick = k as u64;
+        let now_ns = stamp_ns(*t_s);
+        let start_s = t_s - sc.run.tick_s;
+        // Faults due before this tick.
+        for (i, s) in slots.iter_mut().enumerate() {
+            let due_kill = exec
+                .kills
+                .iter()
+                .any(|kl| kl.user == s.user && s.killed_at_s.is_none() && start_s + 1e-9 >= kl.at_s);
+            if due_kill && let Some(h) = fleet.handles[i].as_mut() {
+                h.kill();
+                s.killed_at_s = Some(start_s);
+            }
+            if let (Some(after), Some(killed), State::Lost) = (exec.restart_after_s, s.killed_at_s, s.state)
+                && !s.restarted
+                && start_s + 1e-9 >= killed + after
+            {
+                s.hello = false;
+                s.restarted = true;
+                s.state = State::Rejoining;
+                fleet.handles[i] = Some(spawner.spawn(&specs[i], s.spec_path.as_deref(), true)?);
+                if let Some(o) = s.outage {
+                    outages[o].restarted_at_s = Some(start_s);
+                }
+            }
+            pump(s, now_ns)?;
+            if s.state == State::Rejoining && s.hello {
+                s.state = State::Active;
+                if let Some(o) = s.outage {
+                    outages[o].rejoined_at_s = Some(*t_s);
+                }
+            }
+        }
+        // This tick's batches.
+        for (i, s) in slots.iter_mut().enumerate() {
+            if s.state != State::Active {
+                continue;
+            }
+            s.estimate = None;
+            let batch = match windows[i] {
+                Some(prev_ns) => sensors_to_wire(tick, &input_for(&world.users[i], prev_ns, now_ns, Vec::new())),
+                None => wire::SensorBatch {
+                    tick,
+                    active: false,
+                    stamp_ns: now_ns,
+                    ..wire::SensorBatch::default()
+                },
+            };
+            s.sensors.send(&Message::Sensors(batch), now_ns)?;
+        }
+        // The barrier: Done (and the estimate) from every live agent.
+        let tick_started = Instant::now();
+        let mut next_check = tick_started;
+        loop {
+            let mut waiting = false;
+            for (i, s) in slots.iter_mut().enumerate() {
+                if s.state != State::Active {
+                    continue;
+                }
+                pump(s, now_ns)?;
+                let complete = s.done.is_some_and(|d| d >= tick) && (windows[i].is_none() || s.estimate.is_some());
+                waiting |= !complete;
+            }
+            if !waiting {
+                break;
+            }
+            let now = Instant::now();
+            let timed_out = now.duration_since(tick_started) >= exec.barrier_timeout;
+            if now >= next_check || timed_out {
+                next_check = now + Duration::from_millis(20);
+                for (i, s) in slots.iter_mut().enumerate() {
+                    if s.state != State::Active {
+                        continue;
+                    }
+                    let complete = s.done.is_some_and(|d| d >= tick) && (windows[i].is_none() || s.estimate.is_some());
+                    if complete {
+                        continue;
+                    }
+                    let exited = fleet.handles[i].as_mut().is_none_or(|h| !h.alive());
+                    if exited || timed_out {
+                        let detected_by = if exited { "process exited" } else { "barrier timeout" };
+                        if !exited {
+                            barrier_timeouts += 1;
+                            eprintln!(
+                                "warning: run {run_id}: agent {} sent nothing for tick {tick} within {:.1} s: marked lost",
+                                s.user,
+                                exec.barrier_timeout.as_secs_f64()
+                            );
+                        } else if s.killed_at_s.is_none() {
+                            let status = fleet.handles[i].as_mut().map_or("gone".into(), Handle::status);
+                            eprintln!("warning: run {run_id}: agent {} ended ({status}): marked lost", s.user);
+                        }
+                        if let Some(h) = fleet.handles[i].as_mut() {
+                            h.kill();
+                        }
+                        s.state = State::Lost;
+                        s.estimate = None;
+                        s.outage = Some(outages.len());
+                        outages.push(Outage {
+                            user: s.user,
+                            killed_at_s: s.killed_at_s,
+                            lost_at_s: *t_s,
+                            detected_by,
+                            restarted_at_s: None,
+                            rejoined_at_s: None,
+                            ticks_without_estimate: 0,
+                        });
+                    }
+                }
+                continue;
+            }
+            wait_slots(&slots, next_check.saturating_duration_since(now).max(Duration::from_millis(1)))?;
+        }
+        // Score, in user order, like the in-process runner.
+        for (i, s) in slots.iter_mut().enumerate() {
+            if windows[i].is_none() {
+                continue;
+            }
+            let Some(e) = s.estimate.take() else {
+                if let Some(o) = s.outage {
+                    outages[o].ticks_without_estimate += 1;
+                }
+                continue;
+            };
+            out.recoveries += e.recoveries as usize;
+            out.steps_detected += e.steps as usize;
+            out.rejected_samples += e.rejected_samples as usize;
+            out.peer_updates += e.peer_updates as usize;
+            out.unused_readings += e.unused_readings as usize;
+            out.filter_s += e.filter_ns as f64 * 1e-9;
+            if cooperate && e.summary_bytes > 0 {
+                out.summaries_sent += 1;
+                out.summary_bytes += e.summary_bytes as usize;
+            }
+            out.score(run, &world.users[i], *t_s, e.position_m, e.credible90_m, bound[i][k]);
+        }
+        out.ticks += 1;
+    }
+
+    // Shutdown: every agent still running says Bye and exits.
+    world_control.send(&Message::Control(Control::Shutdown), 0)?;
+    let expected: Vec<usize> = (0..n)
+        .filter(|&i| matches!(slots[i].state, State::Active | State::Rejoining))
+        .collect();
+    let byes_before: Vec<usize> = slots.iter().map(|s| s.byes).collect();
+    let deadline = Instant::now() + Duration::from_secs(5);
+    while Instant::now() < deadline && expected.iter().any(|&i| slots[i].byes == byes_before[i]) {
+        for s in &mut slots {
+            pump(s, 0)?;
+        }
+        wait_slots(&slots, Duration::from_millis(20))?;
+    }
+    fleet.finish(Duration::from_secs(5));
+    let mut world_dropped = 0;
+    for s in &mut slots {
+        pump(s, 0)?;
+        world_dropped += s.control.inner().dropped() + s.estimates.inner().dropped();
+    }
+    let missing_byes: Vec<u32> = expected
+        .iter()
+        .filter(|&&i| slots[i].byes == byes_before[i])
+        .map(|&i| slots[i].user)
+        .collect();
+    if !missing_byes.is_empty() {
+        eprintln!("warning: run {run_id}: no Bye from agents {missing_byes:?} (their byte counts are missing)");
+    }
+    drop(world_control);
+    let bytes = slots
+        .iter()
+        .map(|s| AgentBytes {
+            user: s.user,
+            sensors: s.sensors.bytes_sent(),
+            belief: s.stats.belief_bytes,
+            estimate: s.stats.estimate_bytes,
+            control: s.stats.control_bytes,
+            complete: s.killed_at_s.is_none() && !missing_byes.contains(&s.user),
+        })
+        .collect();
+    let stats = |f: fn(&NodeStats) -> u64| slots.iter().map(|s| f(&s.stats)).sum::<u64>();
+    out.summaries_lost = stats(|s| s.summaries_lost);
+    out.transport = Some(TransportOutcome {
+        transport: exec.transport.name(),
+        run_id: run_id.clone(),
+        wall_s: started.elapsed().as_secs_f64(),
+        bytes,
+        barrier_timeouts,
+        peers_marked_lost: stats(|s| u64::from(s.peers_marked_lost)),
+        summaries_lost: out.summaries_lost,
+        transport_dropped: stats(|s| s.transport_dropped) + world_dropped,
+        rejected_messages: stats(|s| s.rejected_messages)
+            + slots
+                .iter()
+                .map(|s| s.control.rejected() + s.estimates.rejected())
+                .sum::<u64>(),
+        outages,
+    });
+    drop(slots);
+    if let WorldTransport::Iceoryx2(ice) = &wt {
+        // Killed agents leave stale shared memory behind: remove it now rather than at the next
+        // start.
+        ice.cleanup_dead_nodes().context("cleaning up iceoryx2 resources of dead agents")?;
+    }
+    drop(fleet);
+    Ok(out)
+}
