@@ -94,14 +94,27 @@ pub struct FilterConfig {
     pub step_detector: StepDetectorConfig,
     /// K: the clusters a belief summary carries (its size budget).
     pub summary_max_clusters: usize,
-    /// The double-counting rule: a peer reading's log-likelihood is multiplied by this weight ω
-    /// (1 = counted in full). A peer's belief already holds what it learnt from us, so counting
-    /// its information in full would count ours twice.
-    pub peer_information_weight: f64,
+    /// How peer readings are weighed against double counting (see [`DoubleCounting`]).
+    pub double_counting: DoubleCounting,
     /// How fast a peer's position uncertainty grows with its summary's age.
     pub peer_drift_sigma_m_per_sqrt_s: f64,
     /// Summaries older than this are ignored (the peer is considered gone).
     pub peer_max_age_s: f64,
+}
+
+/// The double-counting rule. A peer's summary already holds what that peer learnt from us and
+/// from the other peers, and peers around one user share its ambiguities (the same anchors, the
+/// same walls): their summaries are not independent evidence, and counting each in full makes a
+/// group over-confident together.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum DoubleCounting {
+    /// Each peer reading's log-likelihood is multiplied by `1 / n`, n the peers with a fresh
+    /// summary: all peers together count as one independent source, as covariance intersection
+    /// would weigh estimates whose correlation is unknown.
+    SplitAmongPeers,
+    /// Every peer reading counts in full (no rule; for comparison).
+    None,
 }
 
 impl Default for FilterConfig {
@@ -122,7 +135,7 @@ impl Default for FilterConfig {
             compass_min_samples: 24,
             step_detector: StepDetectorConfig::default(),
             summary_max_clusters: 8,
-            peer_information_weight: 0.5,
+            double_counting: DoubleCounting::SplitAmongPeers,
             peer_drift_sigma_m_per_sqrt_s: 1.0,
             peer_max_age_s: 5.0,
         }
@@ -172,7 +185,7 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
     let positive = |v: f64| v.is_finite() && v > 0.0;
     let non_negative = |v: f64| v.is_finite() && v >= 0.0;
     let d = &f.step_detector;
-    let checks: [(&'static str, f64, bool, &'static str); 19] = [
+    let checks: [(&'static str, f64, bool, &'static str); 18] = [
         ("particles", f.particles as f64, f.particles > 0, "at least 1"),
         ("max_clusters", f.max_clusters as f64, f.max_clusters > 0, "at least 1"),
         (
@@ -180,12 +193,6 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
             f.summary_max_clusters as f64,
             (1..=MAX_SUMMARY_CLUSTERS).contains(&f.summary_max_clusters),
             "between 1 and 32",
-        ),
-        (
-            "peer_information_weight",
-            f.peer_information_weight,
-            f.peer_information_weight > 0.0 && f.peer_information_weight <= 1.0,
-            "in (0, 1]",
         ),
         (
             "peer_drift_sigma_m_per_sqrt_s",
@@ -436,7 +443,12 @@ impl Agent {
             estimate_m: [0.0, 0.0],
             credible90_m: f64::INFINITY,
             clusters: Vec::new(),
-            summary: BeliefSummary::from_clusters(self.cfg.user, self.seq, input.stamp_ns, &[], 0),
+            summary: BeliefSummary {
+                user: self.cfg.user,
+                seq: self.seq,
+                stamp_ns: input.stamp_ns,
+                clusters: Vec::new(),
+            },
             steps: 0,
             rss_updates: 0,
             peer_updates: 0,
@@ -484,11 +496,12 @@ impl Agent {
                 out.estimate_m = best.mean_m;
             }
             out.credible90_m = b.credible90_m;
-            out.summary = BeliefSummary::from_clusters(
+            out.summary = BeliefSummary::from_belief(
                 self.cfg.user,
                 self.seq,
                 input.stamp_ns,
                 &b.clusters,
+                (b.mean_m, b.cov_m2),
                 self.cfg.filter.summary_max_clusters,
             );
             out.clusters = b.clusters;
@@ -517,13 +530,11 @@ impl Agent {
             return;
         }
         let f = &self.cfg.filter;
+        let age_s = |s: &BeliefSummary| r.stamp_ns.saturating_sub(s.stamp_ns) as f64 * 1e-9;
+        let fresh = |s: &&BeliefSummary| !s.clusters.is_empty() && age_s(s) <= f.peer_max_age_s;
         let summary = self.cfg.cooperation.as_ref().and_then(|c| {
             let (_, peer) = c.peer_tags.iter().find(|(t, _)| *t == r.tag)?;
-            peers.iter().find(|s| {
-                s.user == *peer
-                    && !s.clusters.is_empty()
-                    && r.stamp_ns.saturating_sub(s.stamp_ns) as f64 * 1e-9 <= f.peer_max_age_s
-            })
+            peers.iter().filter(fresh).find(|s| s.user == *peer)
         });
         let (Some(summary), Some(l)) = (summary, self.peer_rss) else {
             // A worn tag whose wearer we know nothing recent about, or cooperation off.
@@ -532,9 +543,12 @@ impl Agent {
         };
         let spread = PeerSpread {
             drift_sigma_m_per_sqrt_s: f.peer_drift_sigma_m_per_sqrt_s,
-            age_s: r.stamp_ns.saturating_sub(summary.stamp_ns) as f64 * 1e-9,
+            age_s: age_s(summary),
         };
-        let omega = f.peer_information_weight;
+        let omega = match f.double_counting {
+            DoubleCounting::SplitAmongPeers => 1.0 / peers.iter().filter(fresh).count().max(1) as f64,
+            DoubleCounting::None => 1.0,
+        };
         self.filter.weight(
             0,
             |p| omega * l.ln_peer(rss, p, summary, spread),
@@ -555,8 +569,12 @@ mod tests {
         let cfg = AgentConfig {
             user: UserId(1),
             variant,
+            // Narrow motion noise: these tests are about the mechanics, not the tuning.
             filter: FilterConfig {
                 particles: 300,
+                step_length_sigma_m: 0.1,
+                heading_sigma_rad: 0.15,
+                step_jitter_sigma_m: 0.05,
                 ..FilterConfig::default()
             },
             path_loss: PathLossModel {
@@ -683,6 +701,55 @@ mod tests {
             (0..10).map(|k| a.step(&tick(k, true))).collect::<Vec<_>>()
         };
         assert_eq!(run(), run());
+    }
+
+    #[test]
+    fn readings_of_a_peer_pull_the_belief_towards_it_and_without_a_summary_are_counted() {
+        use crate::belief::SummaryCluster;
+        let mut a = agent(Variant::Rss, vec![], [0.0, 0.0, 40.0, 40.0]);
+        a.cfg.anchors.clear();
+        let model = PathLossModel {
+            p0_dbm: -50.0,
+            exponent: 2.0,
+            sigma_db: 3.0,
+        };
+        a.cfg.cooperation = Some(Cooperation {
+            path_loss: model,
+            peer_tags: vec![(TagId(102), UserId(2))],
+        });
+        a.peer_rss = Some(RssLikelihood::new(model, a.cfg.filter.rss_outlier_prob));
+        let peer_at = [30.0, 30.0];
+        let mut total = (0, 0);
+        for k in 1..=40u64 {
+            let stamp_ns = k * 500_000_000;
+            let summary = BeliefSummary {
+                user: UserId(2),
+                seq: k - 1,
+                stamp_ns: stamp_ns - 500_000_000,
+                clusters: vec![SummaryCluster {
+                    weight: 1.0,
+                    mean_m: [30.0, 30.0],
+                    cov_m2: [0.5, 0.0, 0.5],
+                }],
+            };
+            // The peer is heard as if 2 m away; the first ten ticks it has sent nothing yet.
+            let o = a.step(&AgentInput {
+                stamp_ns,
+                rfid: vec![RfidReading {
+                    stamp_ns,
+                    tag: TagId(102),
+                    rss_dbm: [Some(model.expected_rss_dbm(2.0)); 2],
+                }],
+                peers: if k > 10 { vec![summary] } else { Vec::new() },
+                ..AgentInput::default()
+            });
+            total = (total.0 + o.peer_updates, total.1 + o.unused_readings);
+            if k == 40 {
+                assert!(dist_m(o.estimate_m, peer_at) < 6.0, "{:?}", o.estimate_m);
+                assert!(o.credible90_m < 10.0, "{}", o.credible90_m);
+            }
+        }
+        assert_eq!(total, (30, 10));
     }
 
     #[test]

@@ -26,6 +26,9 @@ pub struct UserBelief {
     /// The radius around the estimate (the heaviest cluster's mean) holding 90 % of the weight:
     /// the filter's own 90 % credible disk.
     pub credible90_m: f64,
+    /// Mean and covariance of the whole belief (every particle, not only the clusters').
+    pub mean_m: P2,
+    pub cov_m2: [[f64; 2]; 2],
 }
 
 #[derive(Debug)]
@@ -169,7 +172,13 @@ impl JointFilter {
         } else {
             RecoveryKind::ReseedGlobal
         };
-        self.set = Some(ParticleSet::around(n, &centres, self.filter.recovery_sigma_m, bounds, &mut self.rng));
+        self.set = Some(ParticleSet::around(
+            n,
+            &centres,
+            self.filter.recovery_sigma_m,
+            bounds,
+            &mut self.rng,
+        ));
         recoveries.push(Recovery { stamp_ns, kind });
     }
 
@@ -198,7 +207,13 @@ impl JointFilter {
             if let Some(best) = clusters.first() {
                 self.last_estimate_m[u] = Some(best.mean_m);
             }
-            beliefs.push(UserBelief { clusters, credible90_m });
+            let (mean_m, cov_m2) = moments(positions, &weights);
+            beliefs.push(UserBelief {
+                clusters,
+                credible90_m,
+                mean_m,
+                cov_m2,
+            });
         }
         let resampled = ParticleSet::ess(&weights) < f.resample_ess_fraction * set.len() as f64;
         if resampled {
@@ -206,6 +221,23 @@ impl JointFilter {
         }
         (beliefs, resampled)
     }
+}
+
+/// Weighted mean and covariance (normalized weights).
+fn moments(positions: &[P2], weights: &[f64]) -> (P2, [[f64; 2]; 2]) {
+    let (mut sx, mut sy) = (0.0, 0.0);
+    for (p, w) in positions.iter().zip(weights) {
+        sx += w * p[0];
+        sy += w * p[1];
+    }
+    let (mut sxx, mut sxy, mut syy) = (0.0, 0.0, 0.0);
+    for (p, w) in positions.iter().zip(weights) {
+        let (dx, dy) = (p[0] - sx, p[1] - sy);
+        sxx += w * dx * dx;
+        sxy += w * dx * dy;
+        syy += w * dy * dy;
+    }
+    ([sx, sy], [[sxx, sxy], [sxy, syy]])
 }
 
 /// The smallest radius around `centre_m` holding `mass` of the (normalized) weight.

@@ -21,7 +21,7 @@ pub mod path_loss;
 pub mod pdr;
 pub mod rng;
 
-pub use agent::{Agent, AgentConfig, AgentInput, AgentOutput, Cooperation, FilterConfig, Variant};
+pub use agent::{Agent, AgentConfig, AgentInput, AgentOutput, Cooperation, DoubleCounting, FilterConfig, Variant};
 pub use belief::{BeliefSummary, SummaryCluster};
 pub use clustering::Cluster;
 pub use floor_map::FloorMap;

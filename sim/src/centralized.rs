@@ -98,6 +98,8 @@ impl CentralFilter {
                     belief: UserBelief {
                         clusters: Vec::new(),
                         credible90_m: f64::INFINITY,
+                        mean_m: [0.0, 0.0],
+                        cov_m2: [[0.0; 2]; 2],
                     },
                     steps: 0,
                     rss_updates: 0,

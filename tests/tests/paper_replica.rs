@@ -30,7 +30,13 @@ fn the_paper_table_in_three_modes() {
             .find(|e| e.variant == v.name() && e.mode == m.name())
             .expect("every mode and variant reported");
         assert_eq!(e.non_finite_estimates, 0, "{} {}: NaN estimates", e.mode, e.variant);
-        assert_eq!(e.samples, 10 * 4 * 705, "{} {}: one estimate per user and tick", e.mode, e.variant);
+        assert_eq!(
+            e.samples,
+            10 * 4 * 705,
+            "{} {}: one estimate per user and tick",
+            e.mode,
+            e.variant
+        );
         assert!(
             e.crlb_m.is_finite() && e.crlb_m > 0.0 && e.crlb_m < e.rmse_m,
             "{} {}: bound {} vs rmse {}",
@@ -51,10 +57,16 @@ fn the_paper_table_in_three_modes() {
         "ordering rss > pdr-raw, pdr > pdr-map broken: {rss:.2} {raw:.2} {pdr:.2} {map:.2}"
     );
     assert!((4.0..=8.0).contains(&rss), "rss median {rss:.2} m outside 4–8 m");
-    assert!((1.2..=2.5).contains(&map), "pdr-map median {map:.2} m outside 1.2–2.5 m");
+    assert!(
+        (1.2..=2.5).contains(&map),
+        "pdr-map median {map:.2} m outside 1.2–2.5 m"
+    );
     let steps = &report.summary.pdr;
     let ratio = steps.steps_detected as f64 / steps.steps_true as f64;
-    assert!((0.98..=1.02).contains(&ratio), "step detection on the simulated walks: {ratio:.4}");
+    assert!(
+        (0.98..=1.02).contains(&ratio),
+        "step detection on the simulated walks: {ratio:.4}"
+    );
 
     // Decentralized: never worse than alone, consistent, within its byte budget.
     for v in Variant::ALL {
@@ -66,7 +78,11 @@ fn the_paper_table_in_three_modes() {
             alone.p50_m,
             dec.coverage90
         );
-        assert!(dec.p50_m <= alone.p50_m, "{}: cooperation made the median worse", v.name());
+        assert!(
+            dec.p50_m <= alone.p50_m,
+            "{}: cooperation made the median worse",
+            v.name()
+        );
         assert!(
             (0.80..=0.97).contains(&dec.coverage90),
             "{}: decentralized coverage90 {:.3}",
@@ -74,7 +90,11 @@ fn the_paper_table_in_three_modes() {
             dec.coverage90
         );
         let mean = dec.summary_bytes_mean.expect("decentralized reports bytes");
-        assert!(mean > 27.0 && mean <= 27.0 + 24.0 + 24.0 * 8.0, "{mean} bytes per summary");
+        // The envelope, ids and stamps, then 24 bytes per cluster, at most 8 clusters.
+        assert!(
+            mean > 27.0 + 24.0 && mean <= 27.0 + 24.0 + 24.0 * 8.0,
+            "{mean} bytes per summary"
+        );
         assert!(dec.peer_updates > 0 && alone.peer_updates == 0 && alone.unused_readings > 0);
     }
     // The centralized filter at comparable CPU is reported, not required to win: see the README.

@@ -1,0 +1,72 @@
+//! `sparse-anchors` over 10 seeds: 2 anchors, 6 users walking as a group, where the peers carry
+//! most of the information (bands in scenarios/README.md).
+
+use coloc_agent::Variant;
+use coloc_sim::experiment::{RunOptions, run};
+use coloc_sim::output::ResultEntry;
+use coloc_sim::runner::Mode;
+use coloc_sim::scenario::Scenario;
+use std::path::Path;
+
+#[test]
+fn decentralized_cooperation_on_sparse_anchors() {
+    let sc = Scenario::load(Path::new("../scenarios/sparse-anchors.toml")).expect("valid");
+    let out = std::env::temp_dir().join(format!("coloc-sparse-anchors-{}", std::process::id()));
+    let opts = RunOptions {
+        runs: 10,
+        seed: 1,
+        out: out.clone(),
+        jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
+        variants: Variant::ALL.to_vec(),
+        modes: vec![Mode::Individual, Mode::Decentralized],
+    };
+    let report = run(&sc, &opts, &|| {}).expect("run");
+    let _ = std::fs::remove_dir_all(&out);
+    let entry = |m: Mode, v: Variant| -> &ResultEntry {
+        report
+            .summary
+            .results
+            .iter()
+            .find(|e| e.variant == v.name() && e.mode == m.name())
+            .expect("every mode and variant reported")
+    };
+    for v in Variant::ALL {
+        let (alone, dec) = (entry(Mode::Individual, v), entry(Mode::Decentralized, v));
+        eprintln!(
+            "{}: p50 {:.2} vs {:.2}, p90 {:.2} vs {:.2}, coverage90 {:.3}, bound {:.2} vs {:.2}",
+            v.name(),
+            dec.p50_m,
+            alone.p50_m,
+            dec.p90_m,
+            alone.p90_m,
+            dec.coverage90,
+            dec.crlb_m,
+            alone.crlb_m
+        );
+        assert_eq!(dec.non_finite_estimates, 0);
+        // The peers at least shorten the tail, and the bound says how much more there is to get.
+        assert!(
+            dec.p90_m < alone.p90_m,
+            "{}: p90 {} vs {}",
+            v.name(),
+            dec.p90_m,
+            alone.p90_m
+        );
+        assert!(dec.crlb_m < 0.7 * alone.crlb_m, "{}: the peers' information", v.name());
+        assert!(
+            (0.75..=0.97).contains(&dec.coverage90),
+            "{}: coverage90 {:.3}",
+            v.name(),
+            dec.coverage90
+        );
+        if v.uses_pdr() {
+            assert!(
+                dec.p50_m < alone.p50_m,
+                "{}: median {} vs {}",
+                v.name(),
+                dec.p50_m,
+                alone.p50_m
+            );
+        }
+    }
+}
