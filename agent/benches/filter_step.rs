@@ -173,6 +173,7 @@ fn config(variant: Variant, particles: usize, map: &Arc<FloorMap>) -> AgentConfi
         map: Arc::clone(map),
         magnetic_north_map_rad: NORTH_MAP_RAD,
         seed: 42,
+        cooperation: None,
     }
 }
 
