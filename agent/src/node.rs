@@ -175,7 +175,10 @@ mod tests {
             // The budget: the envelope header, the ids and stamps, then 24 bytes per cluster.
             let budget = coloc_transport::codec::HEADER_LEN + 5 + 2 * 9 + 1 + 24 * k;
             let bytes = summary_wire_bytes(&s);
-            assert!(bytes > 24 * k && bytes <= budget, "K = {k}: {bytes} bytes, budget {budget}");
+            assert!(
+                bytes > 24 * k && bytes <= budget,
+                "K = {k}: {bytes} bytes, budget {budget}"
+            );
             assert_eq!(belief_from_wire(&belief_to_wire(&s)), s);
         }
     }

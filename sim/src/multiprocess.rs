@@ -687,8 +687,15 @@ pub(crate) fn run_lockstep(
         .map(|c| AgentSpec::from_config(c, MAP_CELL_M, delivery))
         .collect();
     let n = specs.len();
+    let trace = std::env::var_os("COLOC_TRACE").is_some();
+    let phase = |what: &str| {
+        if trace {
+            eprintln!("[{:8.3} s] {run_id}: {what}", started.elapsed().as_secs_f64());
+        }
+    };
     let wt = WorldTransport::open(exec.transport, n)?;
     let t = wt.as_dyn();
+    phase("transport open");
 
     let mut fleet = Fleet {
         handles: (0..n).map(|_| None).collect(),
@@ -737,6 +744,7 @@ pub(crate) fn run_lockstep(
     for (i, spec) in specs.iter().enumerate() {
         fleet.handles[i] = Some(spawner.spawn(spec, slots[i].spec_path.as_deref(), false)?);
     }
+    phase("agents started");
 
     // Start-up: every agent says Hello (once it hears all its peers).
     let deadline = Instant::now() + exec.startup_timeout;
@@ -777,6 +785,7 @@ pub(crate) fn run_lockstep(
         );
         s.state = State::Active;
     }
+    phase("every agent said Hello");
 
     let cooperate = mode == Mode::Decentralized;
     let mut out = ModeOutcome::new(mode, variant);
@@ -807,6 +816,17 @@ pub(crate) fn run_lockstep(
                 fleet.handles[i] = Some(spawner.spawn(&specs[i], s.spec_path.as_deref(), true)?);
                 if let Some(o) = s.outage {
                     outages[o].restarted_at_s = Some(start_s);
+                }
+                // Simulated time stands still until the new process says Hello, so it joins at
+                // this very tick whatever the machine's speed.
+                let deadline = Instant::now() + exec.startup_timeout;
+                while !s.hello && Instant::now() < deadline && fleet.handles[i].as_mut().is_some_and(Handle::alive) {
+                    pump(s, now_ns)?;
+                    let subs: Vec<&dyn Subscriber> = vec![s.control.inner()];
+                    wait_any(&subs, Duration::from_millis(20))?;
+                }
+                if !s.hello {
+                    eprintln!("warning: run {run_id}: the restarted agent {} did not say Hello", s.user);
                 }
             }
             pump(s, now_ns)?;
@@ -923,6 +943,7 @@ pub(crate) fn run_lockstep(
         out.ticks += 1;
     }
 
+    phase("ticks done");
     // Shutdown: every agent still running says Bye and exits.
     world_control.send(&Message::Control(Control::Shutdown), 0)?;
     let expected: Vec<usize> = (0..n)
@@ -936,7 +957,9 @@ pub(crate) fn run_lockstep(
         }
         wait_slots(&slots, Duration::from_millis(20))?;
     }
+    phase("Byes received");
     fleet.finish(Duration::from_secs(5));
+    phase("agents ended");
     let mut world_dropped = 0;
     for s in &mut slots {
         pump(s, 0)?;

@@ -66,7 +66,8 @@ pub struct AgentArgs {
 }
 
 fn seconds(name: &str, s: f64) -> Result<Duration> {
-    Duration::try_from_secs_f64(s).with_context(|| format!("--{name} must be a non-negative number of seconds, got {s}"))
+    Duration::try_from_secs_f64(s)
+        .with_context(|| format!("--{name} must be a non-negative number of seconds, got {s}"))
 }
 
 /// Runs the agent the arguments describe.

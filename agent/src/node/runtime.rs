@@ -352,6 +352,7 @@ impl Node<'_> {
         }
         let delay = Duration::from_secs_f64(self.spec.delivery.delay_ms * 1e-3);
         let mut received = Vec::new();
+        let mut answer_ping = false;
         for p in &mut self.peers {
             while let Some((h, m)) = p.sub.try_recv()? {
                 if h.sender != p.user {
@@ -366,16 +367,23 @@ impl Node<'_> {
                     }
                     Message::Control(Control::Hello { agent, pid }) if agent == p.user => {
                         p.heard = true;
-                        if p.pid.is_some_and(|old| old != pid) && self.started {
-                            // A new incarnation of the peer: its predecessor's summaries stop.
-                            p.lost = true;
-                            self.stats.peers_marked_lost += 1;
+                        if self.started {
+                            // A peer starting after us (a restart) waits to hear from us.
+                            answer_ping = true;
+                            if p.pid.is_some_and(|old| old != pid) && !p.lost {
+                                // A new incarnation: its predecessor's summaries stop.
+                                p.lost = true;
+                                self.stats.peers_marked_lost += 1;
+                            }
                         }
                         p.pid = Some(pid);
                     }
                     _ => self.mismatched += 1,
                 }
             }
+        }
+        if answer_ping {
+            self.ping()?;
         }
         for s in received {
             if !self.opts.lockstep && !delay.is_zero() {
@@ -519,7 +527,10 @@ impl Node<'_> {
             p.send(&Message::Belief(empty), wall_ns())?;
         }
         if self.opts.lockstep {
-            self.send_control(Control::Done { agent: me, tick: b.tick })?;
+            self.send_control(Control::Done {
+                agent: me,
+                tick: b.tick,
+            })?;
         }
         self.prev = Some((b.tick, b.stamp_ns));
         Ok(())

@@ -189,11 +189,7 @@ impl AgentSpec {
             variant: self.variant,
             filter: self.filter.clone(),
             path_loss: self.path_loss,
-            anchors: self
-                .anchors
-                .iter()
-                .map(|a| (TagId(a.tag), a.position_m))
-                .collect(),
+            anchors: self.anchors.iter().map(|a| (TagId(a.tag), a.position_m)).collect(),
             map: Arc::new(map),
             magnetic_north_map_rad: self.magnetic_north_map_rad,
             seed: self.seed,
@@ -336,6 +332,21 @@ mod tests {
     }
 
     #[test]
+    fn every_float_survives_the_json_round_trip() {
+        use rand::Rng;
+        let mut rng = crate::rng::stream(1, "spec-test", 0);
+        let mut s = spec();
+        for _ in 0..2000 {
+            let v: f64 = rng.random_range(-100.0..100.0) * 10f64.powi(rng.random_range(-8..8));
+            s.path_loss.p0_dbm = v;
+            s.magnetic_north_map_rad = v.sin();
+            let back = AgentSpec::from_json("test", &s.to_json()).expect("parses");
+            assert_eq!(back.path_loss.p0_dbm.to_bits(), v.to_bits(), "{v:e}");
+            assert_eq!(back.magnetic_north_map_rad.to_bits(), v.sin().to_bits());
+        }
+    }
+
+    #[test]
     fn a_hand_written_spec_with_defaults() {
         let text = r#"{ "user": 3, "variant": "pdr", "path_loss": { "p0_dbm": -40, "exponent": 2, "sigma_db": 4 },
             "anchors": [], "map": { "bounds_m": [0, 0, 10, 10] }, "magnetic_north_map_rad": 0, "seed": 1 }"#;
@@ -353,7 +364,11 @@ mod tests {
             .to_string();
         assert!(e.contains("bad.json") && e.contains("colour"), "{e}");
         let mut s = spec();
-        s.cooperation.as_mut().expect("coop").peers.push(PeerSpec { user: 1, tag: 101 });
+        s.cooperation
+            .as_mut()
+            .expect("coop")
+            .peers
+            .push(PeerSpec { user: 1, tag: 101 });
         let e = AgentSpec::from_json("self.json", &s.to_json()).unwrap_err().to_string();
         assert!(e.contains("itself"), "{e}");
         let mut s = spec();
@@ -362,7 +377,9 @@ mod tests {
         let mut s = spec();
         s.filter.particles = 0;
         assert!(matches!(s.build_agent(), Err(SpecError::Config(_))));
-        let e = AgentSpec::load(Path::new("/nonexistent/spec.json")).unwrap_err().to_string();
+        let e = AgentSpec::load(Path::new("/nonexistent/spec.json"))
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("/nonexistent/spec.json"), "{e}");
     }
 }

@@ -1,0 +1,188 @@
+//! The `coloc-agent` program as a user meets it: clear errors, and a free-running agent that
+//! counts and skips bad messages, answers a batch with an estimate and leaves on `Shutdown`.
+//! (Having an integration test also makes `cargo test --workspace` build the binary, which the
+//! multi-process tests of `tests/` start.) Loopback only.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::PathBuf;
+use std::process::{Command, Stdio};
+use std::time::{Duration, Instant};
+
+use coloc_agent::node::spec::{AgentSpec, AnchorSpec, MapSpec};
+use coloc_agent::{FilterConfig, PathLossModel, Variant};
+use coloc_transport::codec::Message;
+use coloc_transport::iceoryx2::{IceoryxOptions, IceoryxTransport};
+use coloc_transport::topics::WORLD_SENDER;
+use coloc_transport::wire::{Control, SensorBatch, WireAccel, WireRfid};
+use coloc_transport::{
+    MessagePublisher, MessageSubscriber, Stream, Topic, Transport, wait_for_publishers, wait_for_subscribers,
+};
+
+fn bin() -> PathBuf {
+    PathBuf::from(env!("CARGO_BIN_EXE_coloc-agent"))
+}
+
+fn dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("coloc-agent-cli-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    std::fs::create_dir_all(&d).unwrap();
+    d
+}
+
+fn spec() -> AgentSpec {
+    AgentSpec {
+        user: 7,
+        variant: Variant::Pdr,
+        filter: FilterConfig {
+            particles: 200,
+            ..FilterConfig::default()
+        },
+        path_loss: PathLossModel {
+            p0_dbm: -40.0,
+            exponent: 2.0,
+            sigma_db: 4.0,
+        },
+        anchors: vec![AnchorSpec {
+            tag: 1,
+            position_m: [1.0, 1.0],
+        }],
+        map: MapSpec {
+            walls_m: vec![],
+            bounds_m: [0.0, 0.0, 20.0, 20.0],
+            cell_m: 2.0,
+        },
+        magnetic_north_map_rad: 0.0,
+        seed: 3,
+        cooperation: None,
+        delivery: Default::default(),
+    }
+}
+
+#[test]
+fn errors_are_one_clear_line() {
+    let d = dir("errors");
+    let bad = d.join("bad.json");
+    std::fs::write(&bad, "{ \"user\": 1, \"colour\": 3 }").unwrap();
+    let out = Command::new(bin())
+        .args(["--transport", "iceoryx2", "--run", "r1", "--spec"])
+        .arg(&bad)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("bad.json") && err.contains("colour"), "{err}");
+
+    let good = d.join("good.json");
+    spec().write(&good).unwrap();
+    let out = Command::new(bin())
+        .args(["--transport", "mem", "--run", "r1", "--spec"])
+        .arg(&good)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("only exists inside one process"), "{err}");
+
+    let out = Command::new(bin())
+        .args(["--transport", "iceoryx2", "--run", "a/b", "--spec"])
+        .arg(&good)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("--run") && err.contains("'/'"), "{err}");
+
+    // Lockstep without a world: a clear start-up error, not a hang.
+    let started = Instant::now();
+    let out = Command::new(bin())
+        .args(["--transport", "iceoryx2", "--run", "no-world", "--lockstep", "--startup-timeout-s", "0.5"])
+        .arg("--spec")
+        .arg(&good)
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("no world subscribed"), "{err}");
+    assert!(started.elapsed() < Duration::from_secs(20));
+    let _ = std::fs::remove_dir_all(d);
+}
+
+fn batch(tick: u64) -> SensorBatch {
+    let t0 = tick * 500_000_000;
+    SensorBatch {
+        tick,
+        active: true,
+        stamp_ns: t0 + 500_000_000,
+        accel: (1..=25)
+            .map(|i| WireAccel {
+                stamp_ns: t0 + i * 20_000_000,
+                accel_mps2: [0.0, 0.0, 9.81],
+            })
+            .collect(),
+        mag: Vec::new(),
+        rfid: vec![WireRfid {
+            stamp_ns: t0 + 100_000_000,
+            reader: 0,
+            tag: 1,
+            rss_dbm: [Some(-55.0), None],
+        }],
+    }
+}
+
+#[test]
+fn free_running_agent_skips_bad_messages_and_leaves_on_shutdown() {
+    let d = dir("free");
+    let path = d.join("agent.json");
+    spec().write(&path).unwrap();
+    let run = format!("cli{}", std::process::id());
+    let world = IceoryxTransport::new(&IceoryxOptions::new(2)).unwrap();
+    let mut control = MessageSubscriber::new(world.subscriber(&Topic::agent_id(&run, 7, Stream::Control).unwrap(), 32).unwrap());
+    let mut estimates =
+        MessageSubscriber::new(world.subscriber(&Topic::agent_id(&run, 7, Stream::Estimate).unwrap(), 32).unwrap());
+    let mut raw = world.publisher(&Topic::agent_id(&run, 7, Stream::Sensors).unwrap()).unwrap();
+    let mut sensors = MessagePublisher::new(
+        world.publisher(&Topic::agent_id(&run, 7, Stream::Sensors).unwrap()).unwrap(),
+        WORLD_SENDER,
+    );
+    let mut shutdown = MessagePublisher::new(world.publisher(&Topic::world_control(&run).unwrap()).unwrap(), WORLD_SENDER);
+    let mut child = Command::new(bin())
+        .args(["--transport", "iceoryx2", "--max-agents", "2", "--run", &run, "--spec"])
+        .arg(&path)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    assert!(wait_for_subscribers(sensors.inner(), Duration::from_secs(20)).unwrap());
+    assert_eq!(
+        wait_for_publishers(estimates.inner_mut(), 1, Duration::from_secs(20)).unwrap(),
+        1
+    );
+    raw.send(b"not a coloc message").unwrap();
+    sensors.send(&Message::Control(Control::Shutdown), 0).unwrap(); // wrong kind for the topic
+    for k in 0..3 {
+        sensors.send(&Message::Sensors(batch(k)), 0).unwrap();
+        let (_, m) = estimates.recv_timeout(Duration::from_secs(20)).unwrap().expect("an estimate");
+        let Message::Estimate(e) = m else { panic!("{m:?}") };
+        assert_eq!((e.agent, e.stamp_ns), (7, batch(k).stamp_ns));
+        assert!(e.position_m.iter().all(|v| v.is_finite()));
+    }
+    shutdown.send(&Message::Control(Control::Shutdown), 0).unwrap();
+    let deadline = Instant::now() + Duration::from_secs(20);
+    let mut bye = None;
+    while bye.is_none() && Instant::now() < deadline {
+        if let Some((_, Message::Control(Control::Bye { agent, stats }))) =
+            control.recv_timeout(Duration::from_millis(200)).unwrap()
+        {
+            bye = Some((agent, stats));
+        }
+    }
+    let (agent, stats) = bye.expect("Bye after Shutdown");
+    assert_eq!(agent, 7);
+    assert_eq!(stats.steps, 3);
+    assert_eq!(stats.rejected_messages, 2, "{stats:?}");
+    assert!(stats.estimate_bytes > 0);
+    let status = child.wait().unwrap();
+    assert!(status.success(), "{status}");
+    let _ = std::fs::remove_dir_all(d);
+}

@@ -1,0 +1,144 @@
+//! The same scenario and seeds over every way of running the agents — in this process, as
+//! threads over `mem`, as `coloc-agent` processes over iceoryx2 and over zenoh (loopback) —
+//! give byte-identical `errors.csv`, in the individual and decentralized modes, and the same
+//! `summary.json` apart from what the clock and the transport measured.
+//!
+//! The agent processes are the `coloc-agent` binary of this build (`cargo test --workspace`
+//! builds it; alone, `cargo build -p coloc-agent` first).
+
+use coloc_agent::Variant;
+use coloc_sim::experiment::{RunOptions, run_with};
+use coloc_sim::multiprocess::{AgentProgram, Exec, TransportChoice};
+use coloc_sim::runner::Mode;
+use coloc_sim::scenario::Scenario;
+use std::path::{Path, PathBuf};
+
+fn out_dir(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("coloc-transports-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+fn program() -> AgentProgram {
+    match AgentProgram::next_to_current_exe() {
+        Ok(p) => p,
+        Err(e) => panic!("{e:#}"),
+    }
+}
+
+/// The summary without what the clock or the transport measured.
+fn comparable_summary(dir: &Path) -> serde_json::Value {
+    let text = std::fs::read_to_string(dir.join("summary.json")).expect("summary.json written");
+    let mut v: serde_json::Value = serde_json::from_str(&text).expect("valid JSON");
+    let o = v.as_object_mut().expect("an object");
+    for key in ["timing", "transport", "exec"] {
+        o.remove(key).expect("present");
+    }
+    for e in o["results"].as_array_mut().expect("results") {
+        let e = e.as_object_mut().expect("an entry");
+        e.remove("cpu_ms_per_tick").expect("has cpu_ms_per_tick");
+        e.remove("transport").expect("has transport");
+    }
+    v
+}
+
+#[test]
+fn every_transport_gives_byte_identical_errors() {
+    let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
+    let program = program();
+    let mut dirs = Vec::new();
+    for transport in TransportChoice::ALL {
+        let dir = out_dir(transport.name());
+        let opts = RunOptions {
+            runs: 2,
+            seed: 7,
+            out: dir.clone(),
+            // Two seeds at once: their agents must not hear each other.
+            jobs: 2,
+            variants: vec![Variant::Rss, Variant::PdrMap],
+            modes: vec![Mode::Individual, Mode::Decentralized],
+        };
+        let exec = Exec {
+            program: Some(program.clone()),
+            ..Exec::with_transport(transport)
+        };
+        let report = run_with(&sc, &opts, &exec, &|| {}).unwrap_or_else(|e| panic!("{transport}: {e:#}"));
+        assert_eq!(report.summary.transport, transport.name());
+        for e in &report.summary.results {
+            match (&e.transport, transport) {
+                (None, TransportChoice::InProcess) => {}
+                (Some(t), _) if transport != TransportChoice::InProcess => {
+                    assert_eq!(t.barrier_timeouts, 0, "{transport} {} {}", e.mode, e.variant);
+                    assert_eq!(t.peers_marked_lost, 0, "{transport} {} {}", e.mode, e.variant);
+                    assert!(t.outages.is_empty(), "{transport}: {:?}", t.outages);
+                    assert_eq!(t.rejected_messages, 0, "{transport}");
+                    let b = &t.bytes_per_agent_per_s;
+                    assert!(b.sensors > 1000.0 && b.estimate > 100.0 && b.control > 10.0, "{transport}: {b:?}");
+                    if e.mode == "decentralized" {
+                        // About one summary per tick per agent (plus empty ones before a
+                        // user's start and the start-up pings).
+                        let summary = e.summary_bytes_per_agent_per_s.expect("decentralized");
+                        assert!(
+                            b.belief > 0.8 * summary && b.belief < 1.5 * summary + 100.0,
+                            "{transport}: {b:?}, summaries {summary} B/s"
+                        );
+                    } else {
+                        assert_eq!(b.belief, 0.0);
+                    }
+                }
+                (t, _) => panic!("{transport}: transport block {t:?}"),
+            }
+        }
+        dirs.push((transport, dir));
+    }
+    let csv = |d: &Path| std::fs::read(d.join("errors.csv")).expect("errors.csv written");
+    let (_, reference) = &dirs[0];
+    let text = String::from_utf8(csv(reference)).expect("UTF-8");
+    assert!(text.contains(",decentralized,") && text.contains(",individual,"));
+    for (transport, d) in &dirs[1..] {
+        assert!(
+            csv(reference) == csv(d),
+            "errors.csv over {transport} differs from the in-process runner's"
+        );
+        assert_eq!(
+            comparable_summary(reference),
+            comparable_summary(d),
+            "summary.json over {transport}"
+        );
+    }
+    for (_, d) in dirs {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+#[test]
+fn loss_and_delay_are_the_same_in_process_and_over_a_transport() {
+    let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
+    let program = program();
+    let mut csvs = Vec::new();
+    for transport in [TransportChoice::InProcess, TransportChoice::Iceoryx2] {
+        let dir = out_dir(&format!("loss-{transport}"));
+        let opts = RunOptions {
+            runs: 1,
+            seed: 11,
+            out: dir.clone(),
+            jobs: 1,
+            variants: vec![Variant::PdrMap],
+            modes: vec![Mode::Decentralized],
+        };
+        let mut exec = Exec {
+            program: Some(program.clone()),
+            ..Exec::with_transport(transport)
+        };
+        exec.perturb.loss = 0.3;
+        exec.perturb.delay_ms = 400.0; // one extra tick of 0.5 s
+        let report = run_with(&sc, &opts, &exec, &|| {}).unwrap_or_else(|e| panic!("{transport}: {e:#}"));
+        assert_eq!(report.summary.exec.delay_ticks, 1);
+        let e = &report.summary.results[0];
+        assert!(e.summaries_lost > 0, "{transport}: nothing lost");
+        csvs.push((e.summaries_lost, std::fs::read(dir.join("errors.csv")).expect("written")));
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    assert_eq!(csvs[0].0, csvs[1].0, "the same summaries are lost");
+    assert!(csvs[0].1 == csvs[1].1, "errors.csv with --loss/--delay-ms differs over iceoryx2");
+}
