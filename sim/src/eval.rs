@@ -23,13 +23,19 @@
 //!   scan's AP values are dropped; every remaining scan is scored once, against the ground truth
 //!   of that row. The random-walk σ of the filter and the Kalman's process noise are chosen on
 //!   circle 1 (the calibration circle) from a fixed candidate list, never on circles 2–5.
+//!   The filters run both phones' agents in lockstep ([`rtt_pair_filters`]): `individual` (AP
+//!   RSS only) and `cooperative` (AP RSS + the phone-to-phone RSS fused against the other
+//!   phone's belief summary of the previous tick), same seeds, so the difference is paired. The
+//!   phone-to-phone path loss is fitted on circle 1 at the aligned true distances
+//!   ([`calibrate_peer`]; the exponent is held, the phones being 4.83–5.05 m apart there).
 //!
 //! Filter figures are the median over `runs` seeds of each seed's p50 / p90.
 
 use crate::datasets::baselines::{
-    self, Track, calibrate_phone, cv_kalman, rss_multilateration, rtt_multilateration, track_at, weighted_centroid,
+    self, PhoneCalibration, Track, calibrate_phone, cv_kalman, rss_multilateration, rtt_multilateration, track_at,
+    weighted_centroid,
 };
-use crate::datasets::rtt_two_phones::{self, PhoneLog, Walk};
+use crate::datasets::rtt_two_phones::{self, PhoneLog, PhoneScan, Walk};
 use crate::datasets::xyz10::{self, FloorPlan, Xyz10Trace};
 use crate::metrics::quantile;
 use crate::plots::{ErrorSeries, MapPlot, Track as PlotTrack, write_error_cdf_svg, write_map_svg};
@@ -37,7 +43,10 @@ use anyhow::{Context, Result, bail};
 use coloc_agent::agent::{AccelSample, AgentInput, MagSample, RfidReading};
 use coloc_agent::floor_map::FloorMap;
 use coloc_agent::geometry::{P2, dist_m};
-use coloc_agent::{Agent, AgentConfig, FilterConfig, PathLossModel, TagId, UserId, Variant};
+use coloc_agent::path_loss::fit_path_loss;
+use coloc_agent::{
+    Agent, AgentConfig, BeliefSummary, Cooperation, FilterConfig, PathLossModel, TagId, UserId, Variant,
+};
 use serde::Serialize;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
@@ -576,6 +585,30 @@ fn fix_errors(fixes: &[(u64, Option<P2>, P2)]) -> ScoredRun {
     (errs, pts)
 }
 
+/// The AP readings of one scan (AP k is tag k).
+fn scan_readings(s: &PhoneScan) -> Vec<RfidReading> {
+    let t = s.stamp_ns();
+    s.aps
+        .iter()
+        .enumerate()
+        .filter_map(|(k, o)| {
+            o.map(|o| RfidReading {
+                stamp_ns: t,
+                tag: TagId(k as u32 + 1),
+                rss_dbm: [Some(o.rss_dbm), None],
+            })
+        })
+        .collect()
+}
+
+fn rtt_filter_config(random_walk_sigma: f64) -> FilterConfig {
+    FilterConfig {
+        particles: RTT_PARTICLES,
+        random_walk_sigma_m_per_sqrt_s: random_walk_sigma,
+        ..FilterConfig::default()
+    }
+}
+
 /// The `rss` filter over one phone's fresh scans; (stamp, truth, estimate) per scan.
 pub fn rtt_rss_filter(
     log: &PhoneLog,
@@ -585,38 +618,343 @@ pub fn rtt_rss_filter(
     random_walk_sigma: f64,
     seed: u64,
 ) -> Result<Vec<(u64, P2, P2)>> {
-    let filter = FilterConfig {
-        particles: RTT_PARTICLES,
-        random_walk_sigma_m_per_sqrt_s: random_walk_sigma,
-        ..FilterConfig::default()
-    };
     let anchors = aps.iter().map(|&(n, p)| (TagId(n), p)).collect();
-    let mut agent =
-        Agent::new(agent_config(Variant::Rss, filter, model, anchors, map, seed)).context("agent configuration")?;
+    let cfg = agent_config(
+        Variant::Rss,
+        rtt_filter_config(random_walk_sigma),
+        model,
+        anchors,
+        map,
+        seed,
+    );
+    let mut agent = Agent::new(cfg).context("agent configuration")?;
     let mut out = Vec::new();
     for s in log.fresh_scans() {
         let t = s.stamp_ns();
-        let rfid = s
-            .aps
-            .iter()
-            .enumerate()
-            .filter_map(|(k, o)| {
-                o.map(|o| RfidReading {
-                    stamp_ns: t,
-                    tag: TagId(k as u32 + 1),
-                    rss_dbm: [Some(o.rss_dbm), None],
-                })
-            })
-            .collect();
         let o = agent.step(&AgentInput {
             stamp_ns: t,
-            rfid,
+            rfid: scan_readings(s),
             ..AgentInput::default()
         });
         out.push((t, s.truth_m, o.estimate_m));
     }
     Ok(out)
 }
+
+/// The tag M1 wears on rtt_two_phones (what M2 hears in the phone-to-phone log) …
+pub const M1_TAG: TagId = TagId(101);
+/// … and the one M2 wears (what M1 hears).
+pub const M2_TAG: TagId = TagId(102);
+
+/// One row of the phone-to-phone log on the phone files' clock.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PeerReading {
+    pub stamp_ns: u64,
+    pub rss_dbm: f64,
+    /// |gt1 − gt2| at the reading's time, from the aligned ground truths.
+    pub true_dist_m: f64,
+}
+
+/// The phone-to-phone log of a walk on the phone files' clock, by the walk's alignment (phone
+/// t = log t − `offset_ms`, both phones assumed to have started together); rows before either
+/// phone's first scan or after its last are dropped, as are rows without an RSS (≥ 0 dBm).
+/// Empty without an alignment (no `real_distance` column, e.g. Canteen).
+pub fn peer_readings(w: &Walk) -> Vec<PeerReading> {
+    let (Some(peer), Some(al)) = (&w.peer, w.alignment) else {
+        return Vec::new();
+    };
+    let span = |l: &PhoneLog| {
+        (
+            l.scans.first().map_or(f64::INFINITY, |s| s.t_ms),
+            l.scans.last().map_or(f64::NEG_INFINITY, |s| s.t_ms),
+        )
+    };
+    let (a1, b1) = span(&w.m1);
+    let (a2, b2) = span(&w.m2);
+    let (first, last) = (a1.max(a2), b1.min(b2));
+    peer.rows
+        .iter()
+        .filter_map(|r| {
+            let t = r.t_ms - al.offset_ms;
+            if !(first..=last).contains(&t) || r.rss_dbm >= 0.0 {
+                return None;
+            }
+            let (a, b) = (w.m1.truth_at(t)?, w.m2.truth_at(t)?);
+            Some(PeerReading {
+                stamp_ns: (t * 1e6).round() as u64,
+                rss_dbm: r.rss_dbm,
+                true_dist_m: dist_m(a, b),
+            })
+        })
+        .collect()
+}
+
+/// The phone-to-phone path loss fitted on one walk's readings.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PeerCalibration {
+    /// P0 and σ fitted, the exponent held (see [`calibrate_peer`]).
+    pub model: PathLossModel,
+    pub pairs: usize,
+    pub dist_min_m: f64,
+    pub dist_max_m: f64,
+    pub residual_mean_db: f64,
+    pub residual_max_abs_db: f64,
+    /// The unconstrained least-squares fit, for the record only: it is not identified over these
+    /// distances.
+    pub free_fit: Option<PathLossModel>,
+}
+
+/// P0 and σ of the phone-to-phone link with the exponent held at `exponent`: on Laboratory the
+/// two phones stay 4.83–5.05 m apart on circle 1, a 0.02-decade range of distances, over which a
+/// free fit of the exponent is meaningless (it gives n ≈ 41 there). σ is the residual standard
+/// deviation with one degree of freedom removed. `None` with fewer than 3 readings.
+pub fn calibrate_peer(readings: &[PeerReading], exponent: f64) -> Option<PeerCalibration> {
+    let m = readings.len();
+    if m < 3 {
+        return None;
+    }
+    let unit = PathLossModel {
+        p0_dbm: 0.0,
+        exponent,
+        sigma_db: 1.0,
+    };
+    let p0_dbm = readings
+        .iter()
+        .map(|r| r.rss_dbm - unit.expected_rss_dbm(r.true_dist_m))
+        .sum::<f64>()
+        / m as f64;
+    let model = PathLossModel { p0_dbm, ..unit };
+    let res: Vec<f64> = readings
+        .iter()
+        .map(|r| r.rss_dbm - model.expected_rss_dbm(r.true_dist_m))
+        .collect();
+    let ss: f64 = res.iter().map(|r| r * r).sum();
+    let pairs: Vec<(f64, f64)> = readings.iter().map(|r| (r.true_dist_m, r.rss_dbm)).collect();
+    let dists = readings.iter().map(|r| r.true_dist_m);
+    Some(PeerCalibration {
+        model: PathLossModel {
+            sigma_db: (ss / (m as f64 - 1.0)).sqrt(),
+            ..model
+        },
+        pairs: m,
+        dist_min_m: dists.clone().fold(f64::INFINITY, f64::min),
+        dist_max_m: dists.fold(f64::NEG_INFINITY, f64::max),
+        residual_mean_db: res.iter().sum::<f64>() / m as f64,
+        residual_max_abs_db: res.iter().fold(0.0, |a, r| a.max(r.abs())),
+        free_fit: fit_path_loss(&pairs).ok().map(|f| f.model),
+    })
+}
+
+/// One phone's side of a lockstep run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PhoneTrack {
+    /// (stamp, truth, estimate) at each of the phone's fresh scans.
+    pub points: Vec<(u64, P2, P2)>,
+    /// Peer readings fused against the other phone's summary.
+    pub peer_updates: u32,
+    /// Peer readings not fused (no summary of the other phone yet).
+    pub unused_readings: u32,
+}
+
+/// Both phones' sides of a lockstep run.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct PairRun {
+    /// M1, M2.
+    pub phones: [PhoneTrack; 2],
+    /// (estimated, true) M1–M2 distance at every tick.
+    pub separation_m: Vec<(f64, f64)>,
+}
+
+impl PairRun {
+    /// Medians of the estimated and the true M1–M2 distance over the ticks.
+    pub fn median_separation_m(&self) -> (f64, f64) {
+        let est: Vec<f64> = self.separation_m.iter().map(|s| s.0).collect();
+        let truth: Vec<f64> = self.separation_m.iter().map(|s| s.1).collect();
+        (median(&est), median(&truth))
+    }
+}
+
+/// What the two phones' agents share in a lockstep run.
+#[derive(Debug, Clone, Copy)]
+pub struct PairSetup<'a> {
+    pub aps: &'a [(u32, P2)],
+    /// The anchor path loss of M1 and M2 (circle 1).
+    pub models: [PathLossModel; 2],
+    /// The random-walk σ of M1 and M2 (circle 1); each agent also takes its peer's as the drift
+    /// of that peer since its summary.
+    pub random_walk_sigma: [f64; 2],
+    pub map: &'a Arc<FloorMap>,
+    /// `None`: each phone's individual filter (no peer readings given). Otherwise the user→user
+    /// model and the phone-to-phone readings, each given to both agents (one RSS per row: the
+    /// link is read once and both ends use it).
+    pub peer: Option<(PathLossModel, &'a [PeerReading])>,
+}
+
+/// Both phones' `rss` agents in lockstep over one walk. The ticks are the union of the two
+/// phones' fresh scan times; at each tick both agents step (a phone without a scan at that tick
+/// only diffuses), each with its own scans and the peer readings stamped since the previous tick
+/// and, when cooperating, the summary the other agent published at the previous tick (the
+/// lockstep convention: agent i at tick k fuses its peers' summaries of tick k − 1). A phone is
+/// scored at its own scans, with its estimate of that tick.
+pub fn rtt_pair_filters(walk: &Walk, setup: &PairSetup<'_>, seed: u64) -> Result<PairRun> {
+    let users = [UserId(1), UserId(2)];
+    let tags = [M1_TAG, M2_TAG];
+    let scans = [walk.m1.fresh_scans(), walk.m2.fresh_scans()];
+    let anchors: Vec<(TagId, P2)> = setup.aps.iter().map(|&(n, p)| (TagId(n), p)).collect();
+    let mut agents = Vec::with_capacity(2);
+    for i in 0..2 {
+        let mut filter = rtt_filter_config(setup.random_walk_sigma[i]);
+        filter.peer_drift_sigma_m_per_sqrt_s = setup.random_walk_sigma[1 - i];
+        let mut cfg = agent_config(Variant::Rss, filter, setup.models[i], anchors.clone(), setup.map, seed);
+        cfg.user = users[i];
+        cfg.cooperation = setup.peer.map(|(model, _)| Cooperation {
+            path_loss: model,
+            peer_tags: vec![(tags[1 - i], users[1 - i])],
+        });
+        agents.push(Agent::new(cfg).context("agent configuration")?);
+    }
+    let mut ticks: Vec<u64> = scans.iter().flatten().map(|s| s.stamp_ns()).collect();
+    ticks.sort_unstable();
+    ticks.dedup();
+    let readings: &[PeerReading] = setup.peer.map_or(&[], |p| p.1);
+    let mut next_scan = [0usize; 2];
+    let mut next_peer = 0usize;
+    let mut published: [Option<BeliefSummary>; 2] = [None, None];
+    let mut out = PairRun::default();
+    for &t in &ticks {
+        let k = next_peer + readings[next_peer..].partition_point(|p| p.stamp_ns <= t);
+        let peer_now = &readings[next_peer..k];
+        next_peer = k;
+        let mut now: [Option<BeliefSummary>; 2] = [None, None];
+        let mut est = [[0.0; 2]; 2];
+        for i in 0..2 {
+            let mut rfid = Vec::new();
+            let mut scored = None;
+            while let Some(s) = scans[i].get(next_scan[i]).filter(|s| s.stamp_ns() <= t) {
+                rfid.extend(scan_readings(s));
+                scored = Some(s.truth_m);
+                next_scan[i] += 1;
+            }
+            rfid.extend(peer_now.iter().map(|p| RfidReading {
+                stamp_ns: p.stamp_ns,
+                tag: tags[1 - i],
+                rss_dbm: [Some(p.rss_dbm), None],
+            }));
+            let o = agents[i].step(&AgentInput {
+                stamp_ns: t,
+                rfid,
+                peers: published[1 - i].iter().cloned().collect(),
+                ..AgentInput::default()
+            });
+            let side = &mut out.phones[i];
+            side.peer_updates += o.peer_updates;
+            side.unused_readings += o.unused_readings;
+            if let Some(truth) = scored {
+                side.points.push((t, truth, o.estimate_m));
+            }
+            est[i] = o.estimate_m;
+            now[i] = Some(o.summary);
+        }
+        let t_ms = t as f64 * 1e-6;
+        if let (Some(a), Some(b)) = (walk.m1.truth_at(t_ms), walk.m2.truth_at(t_ms)) {
+            out.separation_m.push((dist_m(est[0], est[1]), dist_m(a, b)));
+        }
+        published = now;
+    }
+    Ok(out)
+}
+
+/// A phone's circle-1 calibration and the choices made on circle 1.
+struct PhoneSetup {
+    cal: PhoneCalibration,
+    random_walk_sigma: f64,
+    random_walk_c1_p50_m: f64,
+    kalman_accel_sigma: f64,
+}
+
+fn phone_setup(calib_log: &PhoneLog, aps: &[(u32, P2)], map: &Arc<FloorMap>, seed: u64) -> Result<PhoneSetup> {
+    let cal = calibrate_phone(calib_log)?;
+    let mut best_rw = (f64::INFINITY, RANDOM_WALK_CANDIDATES[0]);
+    for &s in &RANDOM_WALK_CANDIDATES {
+        let pts = rtt_rss_filter(calib_log, aps, cal.rss.model, map, s, seed)?;
+        let (p50, _) = p50_p90(&pts.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>());
+        if p50 < best_rw.0 {
+            best_rw = (p50, s);
+        }
+    }
+    let rtt_fixes_c1 = scan_fixes(calib_log, map.bounds_m(), |s| {
+        rtt_multilateration(s, aps, cal.rtt_bias_m)
+    });
+    let mut best_q = (f64::INFINITY, KALMAN_ACCEL_CANDIDATES[0]);
+    for &q in &KALMAN_ACCEL_CANDIDATES {
+        let e = kalman_errors(&rtt_fixes_c1, q, cal.rtt_sigma_m.max(0.3)).0;
+        let (p50, _) = p50_p90(&e);
+        if p50 < best_q.0 {
+            best_q = (p50, q);
+        }
+    }
+    Ok(PhoneSetup {
+        cal,
+        random_walk_sigma: best_rw.1,
+        random_walk_c1_p50_m: best_rw.0,
+        kalman_accel_sigma: best_q.1,
+    })
+}
+
+/// Accumulates table rows, error points and pooled errors (by group: `all`, and per phone).
+#[derive(Default)]
+struct Rows {
+    rows: Vec<EvalRow>,
+    points: Vec<ErrorPoint>,
+    /// (group, method, kind, errors per run).
+    pooled: Vec<(String, String, &'static str, Vec<Vec<f64>>)>,
+}
+
+impl Rows {
+    fn add(&mut self, walk: &str, groups: &[String], label: &str, kind: &'static str, runs: &[ScoredRun]) {
+        let errs: Vec<Vec<f64>> = runs.iter().map(|r| r.0.clone()).collect();
+        for (r, (_, pts)) in runs.iter().enumerate() {
+            for &(t, truth, est) in pts {
+                self.points.push(ErrorPoint {
+                    walk: walk.to_string(),
+                    method: label.to_string(),
+                    run: r as u32,
+                    t_s: t as f64 * 1e-9,
+                    true_m: truth,
+                    estimate_m: est,
+                    error_m: dist_m(truth, est),
+                });
+            }
+        }
+        self.rows.push(row(walk, label, kind, &errs));
+        for g in groups {
+            match self.pooled.iter_mut().find(|p| p.0 == *g && p.1 == label) {
+                Some(p) => {
+                    for (acc, e) in p.3.iter_mut().zip(&errs) {
+                        acc.extend(e);
+                    }
+                }
+                None => self.pooled.push((g.clone(), label.to_string(), kind, errs.clone())),
+            }
+        }
+    }
+
+    /// The rows, then the pooled rows: per-phone groups first, `all` last (methods in order).
+    fn finish(mut self) -> (Vec<EvalRow>, Vec<ErrorPoint>) {
+        self.pooled.sort_by_key(|p| (p.0 == "all", p.0.clone()));
+        for (group, label, kind, errs) in &self.pooled {
+            self.rows.push(row(group, label, kind, errs));
+        }
+        (self.rows, self.points)
+    }
+}
+
+/// The label of the individual filter rows on rtt_two_phones.
+pub const RSS_INDIVIDUAL: &str = "rss filter (individual)";
+/// The label of the cooperative filter rows.
+pub const RSS_COOPERATIVE: &str = "rss filter (cooperative)";
+/// The label of the diagnostic rows (in `summary.json` notes only).
+pub const RSS_COOPERATIVE_REFIT: &str = "rss filter (cooperative, peer refit on this circle)";
 
 fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
     let dir = &opts.path;
@@ -628,8 +966,6 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
     }
     let map = rtt_map(&aps, &walks.iter().collect::<Vec<_>>())?;
     let mut notes = serde_json::Map::new();
-    let mut rows = Vec::new();
-    let mut points = Vec::new();
     let mut true_tracks = Vec::new();
     let mut est_tracks = Vec::new();
     notes.insert(
@@ -645,117 +981,154 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
                 .collect::<Vec<_>>(),
         )?,
     );
-    type Pick<'a> = &'a dyn Fn(&Walk) -> &PhoneLog;
-    let phones: [(&str, Pick<'_>); 2] = [("M1", &|w: &Walk| &w.m1), ("M2", &|w: &Walk| &w.m2)];
-    let mut pooled: Vec<(String, &'static str, Vec<Vec<f64>>)> = Vec::new();
-    for (phone, pick) in phones {
-        let calib_log = pick(&walks[0]);
-        let cal = calibrate_phone(calib_log).with_context(|| format!("path loss of {phone} on circle 1"))?;
-        // Choices on circle 1 only.
-        let mut best_rw = (f64::INFINITY, RANDOM_WALK_CANDIDATES[0]);
-        for &s in &RANDOM_WALK_CANDIDATES {
-            let pts = rtt_rss_filter(calib_log, &aps, cal.rss.model, &map, s, opts.seed)?;
-            let (p50, _) = p50_p90(&pts.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>());
-            if p50 < best_rw.0 {
-                best_rw = (p50, s);
-            }
-        }
-        let rtt_fixes_c1 = scan_fixes(calib_log, map.bounds_m(), |s| {
-            rtt_multilateration(s, &aps, cal.rtt_bias_m)
-        });
-        let mut best_q = (f64::INFINITY, KALMAN_ACCEL_CANDIDATES[0]);
-        for &q in &KALMAN_ACCEL_CANDIDATES {
-            let e = kalman_errors(&rtt_fixes_c1, q, cal.rtt_sigma_m.max(0.3)).0;
-            let (p50, _) = p50_p90(&e);
-            if p50 < best_q.0 {
-                best_q = (p50, q);
-            }
-        }
+    let phones = ["M1", "M2"];
+    let mut setups = Vec::new();
+    for (i, phone) in phones.iter().enumerate() {
+        let log = if i == 0 { &walks[0].m1 } else { &walks[0].m2 };
+        let s = phone_setup(log, &aps, &map, opts.seed).with_context(|| format!("calibrating {phone} on circle 1"))?;
         notes.insert(
             format!("{phone}_calibration_circle1"),
             serde_json::json!({
-                "path_loss": cal.rss.model,
-                "pairs": cal.rss.pairs,
-                "rtt_bias_m": cal.rtt_bias_m,
-                "rtt_sigma_m": cal.rtt_sigma_m,
-                "random_walk_sigma_m_per_sqrt_s": best_rw.1,
-                "random_walk_circle1_p50_m": best_rw.0,
-                "kalman_accel_sigma_mps2": best_q.1,
+                "path_loss": s.cal.rss.model,
+                "pairs": s.cal.rss.pairs,
+                "rtt_bias_m": s.cal.rtt_bias_m,
+                "rtt_sigma_m": s.cal.rtt_sigma_m,
+                "random_walk_sigma_m_per_sqrt_s": s.random_walk_sigma,
+                "random_walk_circle1_p50_m": s.random_walk_c1_p50_m,
+                "kalman_accel_sigma_mps2": s.kalman_accel_sigma,
             }),
         );
-        for w in &walks[1..] {
-            let log = pick(w);
-            let walk = format!("c{} {phone}", w.circle);
-            let model = cal.rss.model;
-            let mut add = |label: &str, kind: &'static str, runs: Vec<ScoredRun>| {
-                let errs: Vec<Vec<f64>> = runs.iter().map(|r| r.0.clone()).collect();
-                for (r, (_, pts)) in runs.iter().enumerate() {
-                    for &(t, truth, est) in pts {
-                        points.push(ErrorPoint {
-                            walk: walk.clone(),
-                            method: label.to_string(),
-                            run: r as u32,
-                            t_s: t as f64 * 1e-9,
-                            true_m: truth,
-                            estimate_m: est,
-                            error_m: dist_m(truth, est),
-                        });
-                    }
-                }
-                rows.push(row(&walk, label, kind, &errs));
-                match pooled.iter_mut().find(|p| p.0 == label) {
-                    Some(p) => {
-                        for (acc, e) in p.2.iter_mut().zip(errs) {
-                            acc.extend(e);
-                        }
-                    }
-                    None => pooled.push((label.to_string(), kind, errs)),
-                }
-            };
-            add(
-                "rss weighted centroid",
-                "baseline",
-                vec![fix_errors(&scan_fixes(log, map.bounds_m(), |s| {
-                    weighted_centroid(s, &aps, &model)
-                }))],
-            );
-            add(
-                "rss multilateration",
-                "baseline",
-                vec![fix_errors(&scan_fixes(log, map.bounds_m(), |s| {
-                    rss_multilateration(s, &aps, &model)
-                }))],
-            );
-            let rtt = scan_fixes(log, map.bounds_m(), |s| rtt_multilateration(s, &aps, cal.rtt_bias_m));
-            add("rtt multilateration", "baseline", vec![fix_errors(&rtt)]);
-            add(
-                "rtt multilateration + cv kalman",
-                "baseline",
-                vec![kalman_errors(&rtt, best_q.1, cal.rtt_sigma_m.max(0.3))],
-            );
-            let mut runs = Vec::new();
-            for r in 0..opts.runs {
-                let pts = rtt_rss_filter(log, &aps, model, &map, best_rw.1, opts.seed + u64::from(r))?;
-                runs.push((pts.iter().map(|p| dist_m(p.1, p.2)).collect(), pts));
+        setups.push(s);
+    }
+    // The phone-to-phone link on circle 1, the exponent held at the mean of the two phones'
+    // anchor exponents (same radios, same room).
+    let exponent = (setups[0].cal.rss.model.exponent + setups[1].cal.rss.model.exponent) / 2.0;
+    let peer_cal = calibrate_peer(&peer_readings(&walks[0]), exponent)
+        .context("circle 1 has fewer than 3 aligned phone-to-phone readings")?;
+    notes.insert("peer_calibration_circle1".into(), serde_json::to_value(peer_cal)?);
+    let models = [setups[0].cal.rss.model, setups[1].cal.rss.model];
+    let rw = [setups[0].random_walk_sigma, setups[1].random_walk_sigma];
+    let mut acc = Rows::default();
+    let mut diagnostic = Rows::default();
+    let mut peer_notes = Vec::new();
+    for w in &walks[1..] {
+        let readings = peer_readings(w);
+        let base = PairSetup {
+            aps: &aps,
+            models,
+            random_walk_sigma: rw,
+            map: &map,
+            peer: None,
+        };
+        let coop_setup = PairSetup {
+            peer: Some((peer_cal.model, &readings)),
+            ..base
+        };
+        // Diagnostic only (it fits on the evaluated circle): the peer P0 and σ refitted on this
+        // circle's own readings, to tell a gain from the readings' information from one that
+        // comes from the circle-1 offset.
+        let refit = calibrate_peer(&readings, exponent).map(|c| c.model);
+        let refit_setup = refit.map(|m| PairSetup {
+            peer: Some((m, &readings)),
+            ..base
+        });
+        let mut individual = Vec::new();
+        let mut cooperative = Vec::new();
+        let mut refitted = Vec::new();
+        for r in 0..opts.runs {
+            let seed = opts.seed + u64::from(r);
+            individual.push(rtt_pair_filters(w, &base, seed)?);
+            cooperative.push(rtt_pair_filters(w, &coop_setup, seed)?);
+            if let Some(s) = &refit_setup {
+                refitted.push(rtt_pair_filters(w, s, seed)?);
             }
+        }
+        let under_c1: Vec<f64> = readings
+            .iter()
+            .map(|p| p.rss_dbm - peer_cal.model.expected_rss_dbm(p.true_dist_m))
+            .collect();
+        let span_s =
+            |f: fn(&[PeerReading]) -> Option<&PeerReading>| f(&readings).map_or(0.0, |p| p.stamp_ns as f64 * 1e-9);
+        peer_notes.push(serde_json::json!({
+            "circle": w.circle,
+            "readings": readings.len(),
+            "first_s": span_s(<[PeerReading]>::first),
+            "last_s": span_s(<[PeerReading]>::last),
+            "walk_s": ([&w.m1, &w.m2].iter().map(|l| l.scans.last().map_or(0.0, |s| s.t_ms * 1e-3)).collect::<Vec<_>>()),
+            "true_dist_m": [
+                readings.iter().map(|p| p.true_dist_m).fold(f64::INFINITY, f64::min),
+                readings.iter().map(|p| p.true_dist_m).fold(f64::NEG_INFINITY, f64::max),
+            ],
+            "mean_residual_under_circle1_model_db": under_c1.iter().sum::<f64>() / under_c1.len().max(1) as f64,
+            "peer_updates_run0": cooperative.first().map(|c| [c.phones[0].peer_updates, c.phones[1].peer_updates]),
+            "unused_readings_run0": cooperative.first().map(|c| [c.phones[0].unused_readings, c.phones[1].unused_readings]),
+            "refit_peer_model_diagnostic": refit,
+            "median_separation_m_run0": {
+                "individual": individual.first().map(PairRun::median_separation_m),
+                "cooperative": cooperative.first().map(PairRun::median_separation_m),
+                "cooperative_refit_diagnostic": refitted.first().map(PairRun::median_separation_m),
+            },
+        }));
+        for (i, phone) in phones.iter().enumerate() {
+            let setup = &setups[i];
+            let log = if i == 0 { &w.m1 } else { &w.m2 };
+            let walk = format!("c{} {phone}", w.circle);
+            let groups = ["all".to_string(), format!("{phone} c2-5")];
+            let model = setup.cal.rss.model;
+            let bias = setup.cal.rtt_bias_m;
+            let b = map.bounds_m();
+            let wc = fix_errors(&scan_fixes(log, b, |s| weighted_centroid(s, &aps, &model)));
+            acc.add(&walk, &groups, "rss weighted centroid", "baseline", &[wc]);
+            let ml = fix_errors(&scan_fixes(log, b, |s| rss_multilateration(s, &aps, &model)));
+            acc.add(&walk, &groups, "rss multilateration", "baseline", &[ml]);
+            let rtt = scan_fixes(log, b, |s| rtt_multilateration(s, &aps, bias));
+            acc.add(&walk, &groups, "rtt multilateration", "baseline", &[fix_errors(&rtt)]);
+            let kf = kalman_errors(&rtt, setup.kalman_accel_sigma, setup.cal.rtt_sigma_m.max(0.3));
+            acc.add(&walk, &groups, "rtt multilateration + cv kalman", "baseline", &[kf]);
+            let scored = |runs: &[PairRun]| -> Vec<ScoredRun> {
+                runs.iter()
+                    .map(|r| {
+                        let pts = r.phones[i].points.clone();
+                        (pts.iter().map(|p| dist_m(p.1, p.2)).collect(), pts)
+                    })
+                    .collect()
+            };
+            let ind = scored(&individual);
+            let coop = scored(&cooperative);
             if w.circle == 2 {
-                true_tracks.push((format!("{phone} c2 true"), runs[0].1.iter().map(|p| p.1).collect()));
+                true_tracks.push((format!("{phone} c2 true"), ind[0].1.iter().map(|p| p.1).collect()));
                 est_tracks.push((
-                    format!("{phone} c2 rss filter"),
-                    runs[0].1.iter().map(|p| p.2).collect(),
+                    format!("{phone} c2 rss individual"),
+                    ind[0].1.iter().map(|p| p.2).collect(),
+                ));
+                est_tracks.push((
+                    format!("{phone} c2 rss cooperative"),
+                    coop[0].1.iter().map(|p| p.2).collect(),
                 ));
             }
-            add("rss filter (individual)", "filter", runs);
+            acc.add(&walk, &groups, RSS_INDIVIDUAL, "filter", &ind);
+            acc.add(&walk, &groups, RSS_COOPERATIVE, "filter", &coop);
+            let diag = scored(&refitted);
+            if !diag.is_empty() {
+                diagnostic.add(&walk, &groups, RSS_COOPERATIVE_REFIT, "filter", &diag);
+            }
         }
     }
-    for (label, kind, errs) in &pooled {
-        rows.push(row("all", label, kind, errs));
-    }
+    let (rows, points) = acc.finish();
+    notes.insert("peer_readings".into(), serde_json::Value::Array(peer_notes));
+    notes.insert(
+        "cooperative_refit_diagnostic".into(),
+        serde_json::json!({
+            "what": "cooperative with the peer P0/sigma refitted on the evaluated circle itself (not a result: it fits on the test data); shows how much of the cooperative gain the circle-1 peer offset carries",
+            "rows": diagnostic.finish().0,
+        }),
+    );
+    notes.insert("cooperative_minus_individual".into(), paired_differences(&rows));
     notes.insert("aps".into(), serde_json::to_value(&aps)?);
     notes.insert(
         "scoring".into(),
         serde_json::json!(
-            "circles 2-5, every scan that does not repeat the previous one, against that row's ground truth; a per-scan method without a fix (fewer than 3 APs) holds its previous fix"
+            "circles 2-5, every scan that does not repeat the previous one, against that row's ground truth; a per-scan method without a fix (fewer than 3 APs) holds its previous fix; the filters run both phones in lockstep (ticks = the union of both phones' fresh scans) and score each phone at its own scans"
         ),
     );
     Ok(EvalReport {
@@ -774,6 +1147,31 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
         true_tracks,
         est_tracks,
     })
+}
+
+/// Per walk (and pooled group), the cooperative minus the individual p50 and p90 of each seed
+/// (the same seed drives both runs, so the difference is paired).
+pub fn paired_differences(rows: &[EvalRow]) -> serde_json::Value {
+    let mut out = serde_json::Map::new();
+    for ind in rows.iter().filter(|r| r.method == RSS_INDIVIDUAL) {
+        let Some(coop) = rows.iter().find(|r| r.method == RSS_COOPERATIVE && r.walk == ind.walk) else {
+            continue;
+        };
+        let diff = |a: &[f64], b: &[f64]| a.iter().zip(b).map(|(c, i)| c - i).collect::<Vec<f64>>();
+        let d50 = diff(&coop.p50_m_per_run, &ind.p50_m_per_run);
+        let d90 = diff(&coop.p90_m_per_run, &ind.p90_m_per_run);
+        out.insert(
+            ind.walk.clone(),
+            serde_json::json!({
+                "p50_m_per_run": d50,
+                "p90_m_per_run": d90,
+                "p50_m_median": median(&d50),
+                "p90_m_median": median(&d90),
+                "runs_better_p50": d50.iter().filter(|d| **d < 0.0).count(),
+            }),
+        );
+    }
+    serde_json::Value::Object(out)
 }
 
 /// One run's errors and its (stamp, truth, estimate) points.
@@ -872,4 +1270,137 @@ pub fn write_outputs(dir: &Path, report: &EvalReport) -> Result<()> {
         },
     )?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::datasets::Skipped;
+    use crate::datasets::rtt_two_phones::{ApObs, MAX_APS};
+
+    const MODEL: PathLossModel = PathLossModel {
+        p0_dbm: -40.0,
+        exponent: 2.0,
+        sigma_db: 4.0,
+    };
+
+    /// A phone walking along y = `y` at 0.1 m/s, scanning every `period_ms`, hearing every AP at
+    /// the model's RSS ± 1 dB.
+    fn phone(y: f64, aps: &[(u32, P2)], period_ms: f64, scans: usize) -> PhoneLog {
+        PhoneLog {
+            path: PathBuf::new(),
+            user: None,
+            circle: None,
+            scans: (0..scans)
+                .map(|i| {
+                    let t_ms = i as f64 * period_ms;
+                    let truth_m = [2.0 + 1e-4 * t_ms, y];
+                    let mut obs = [None; MAX_APS];
+                    for &(n, p) in aps {
+                        let d = dist_m(p, truth_m);
+                        obs[n as usize - 1] = Some(ApObs {
+                            true_dist_m: d,
+                            rtt_dist_m: d,
+                            rtt_std_m: 0.1,
+                            rss_dbm: MODEL.expected_rss_dbm(d) + (i % 3) as f64 - 1.0,
+                        });
+                    }
+                    PhoneScan {
+                        t_ms,
+                        aps: obs,
+                        accel_mps2: [0.0; 3],
+                        gyro_radps: [0.0; 3],
+                        mag_ut: [0.0; 3],
+                        orientation_rad: [0.0; 3],
+                        truth_m,
+                    }
+                })
+                .collect(),
+            repeated_scans: 0,
+            skipped: Skipped::default(),
+        }
+    }
+
+    #[test]
+    fn lockstep_fuses_the_summary_of_the_previous_tick() {
+        let aps = [(1, [0.0, 0.0]), (2, [10.0, 0.0]), (3, [0.0, 10.0]), (4, [10.0, 10.0])];
+        let walk = Walk {
+            circle: 2,
+            m1: phone(2.0, &aps, 250.0, 40),
+            m2: phone(7.0, &aps, 500.0, 20),
+            peer: None,
+            alignment: None,
+        };
+        let map = rtt_map(&aps, &[&walk]).expect("bounds");
+        // A phone-to-phone reading every 500 ms from t = 0: the one at the first tick finds no
+        // summary yet (nothing was published before it), every later one is fused by both.
+        let readings: Vec<PeerReading> = (0..20)
+            .map(|i| PeerReading {
+                stamp_ns: i * 500_000_000,
+                rss_dbm: MODEL.expected_rss_dbm(5.0),
+                true_dist_m: 5.0,
+            })
+            .collect();
+        let base = PairSetup {
+            aps: &aps,
+            models: [MODEL; 2],
+            random_walk_sigma: [0.1; 2],
+            map: &map,
+            peer: None,
+        };
+        let coop = PairSetup {
+            peer: Some((MODEL, &readings)),
+            ..base
+        };
+        let run = rtt_pair_filters(&walk, &coop, 3).expect("runs");
+        for side in &run.phones {
+            assert_eq!((side.peer_updates, side.unused_readings), (19, 1), "{side:?}");
+        }
+        assert_eq!(run.phones[0].points.len(), 40);
+        assert_eq!(run.phones[1].points.len(), 20);
+        assert_eq!(run.separation_m.len(), 40, "one per tick (the union of the scan times)");
+        assert!((run.median_separation_m().1 - 5.0).abs() < 1e-9);
+        assert_eq!(
+            run,
+            rtt_pair_filters(&walk, &coop, 3).expect("runs"),
+            "same seed, same run"
+        );
+        let alone = rtt_pair_filters(&walk, &base, 3).expect("runs");
+        assert!(
+            alone
+                .phones
+                .iter()
+                .all(|s| s.peer_updates == 0 && s.unused_readings == 0)
+        );
+        let err = |r: &PairRun| {
+            let e: Vec<f64> = r
+                .phones
+                .iter()
+                .flat_map(|s| s.points.iter().map(|p| dist_m(p.1, p.2)))
+                .collect();
+            p50_p90(&e).0
+        };
+        assert!(err(&alone) < 2.0 && err(&run) < 2.0, "{} {}", err(&alone), err(&run));
+    }
+
+    #[test]
+    fn peer_fit_holds_the_exponent() {
+        let readings: Vec<PeerReading> = (0..50)
+            .map(|i| {
+                let d = 4.8 + 0.004 * i as f64;
+                PeerReading {
+                    stamp_ns: i,
+                    rss_dbm: -50.0 - 20.0 * d.log10() + if i % 2 == 0 { 1.0 } else { -1.0 },
+                    true_dist_m: d,
+                }
+            })
+            .collect();
+        let c = calibrate_peer(&readings, 2.0).expect("fits");
+        assert!((c.model.p0_dbm + 50.0).abs() < 0.05, "{c:?}");
+        assert_eq!(c.model.exponent, 2.0);
+        assert!((c.model.sigma_db - 1.0).abs() < 0.05, "{c:?}");
+        assert!((c.dist_min_m - 4.8).abs() < 1e-12 && c.pairs == 50);
+        assert!(c.residual_max_abs_db < 1.1 && c.residual_mean_db.abs() < 0.05);
+        assert!(calibrate_peer(&readings[..2], 2.0).is_none());
+    }
 }

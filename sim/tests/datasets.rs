@@ -1,5 +1,6 @@
 //! One real walk of each data set end to end, read from `$COLOC_DATASETS` (the folder holding
-//! `xyz10_site1_F1/` and `rtt_two_phones/`). Skipped, saying so, when the variable is unset.
+//! `xyz10_site1_F1/`, `rtt_two_phones/`, `uji_ble_db/` and `ble_phone_to_phone_static/`), and the
+//! path-loss calibrations from the two static sets. Skipped, saying so, when the variable is unset.
 //! The bands are generous margins around what `coloc-sim eval` measured (see the report in the
 //! README's "Real data" section): they catch a broken reader, frame or filter, not a 10 % drift.
 
@@ -8,8 +9,12 @@ use coloc_agent::geometry::dist_m;
 use coloc_sim::datasets::baselines::{
     calibrate_phone, rtt_multilateration, score_at_waypoints, weighted_centroid, xyz10_dead_reckoning,
 };
+use coloc_sim::datasets::calibration::{self, FitRow};
 use coloc_sim::datasets::rtt_two_phones;
-use coloc_sim::eval::{HeadingSource, load_xyz10, rtt_map, rtt_rss_filter, xyz10_filter_track};
+use coloc_sim::eval::{
+    HeadingSource, PairSetup, calibrate_peer, load_xyz10, peer_readings, rtt_map, rtt_pair_filters, rtt_rss_filter,
+    xyz10_filter_track,
+};
 use coloc_sim::metrics::error_stats;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -97,4 +102,115 @@ fn rtt_two_phones_walk_end_to_end() {
     assert_eq!(e.samples, 687);
     // Measured 1.42 / 2.29 m (median of 5 seeds).
     assert!(e.p50_m < 2.8 && e.p90_m < 5.0, "{e:?}");
+}
+
+fn fit<'a>(fits: &'a [FitRow], name: &str) -> &'a FitRow {
+    fits.iter()
+        .find(|f| f.name == name)
+        .unwrap_or_else(|| panic!("no fit `{name}`"))
+}
+
+#[test]
+fn path_loss_from_the_static_sets() {
+    let Some(root) = datasets() else { return };
+    let uji = calibration::calibrate_uji(&root.join("uji_ble_db")).expect("uji_ble_db reads and fits");
+    assert_eq!(uji.fits.len(), 3);
+    // Measured: lib P0 -59.8 dBm, n 2.67, sigma 9.6 dB (25419 pairs); geo -60.6, 1.69, 7.7 (19808).
+    let lib = fit(&uji.fits, "lib");
+    assert_eq!((lib.pairs, lib.near_field_pairs), (25419, 0));
+    assert!((2.2..3.2).contains(&lib.model.exponent), "{lib:?}");
+    assert!((-64.0..-56.0).contains(&lib.model.p0_dbm), "{lib:?}");
+    assert!((7.0..12.0).contains(&lib.model.sigma_db), "{lib:?}");
+    let geo = fit(&uji.fits, "geo");
+    assert!((1.2..2.2).contains(&geo.model.exponent), "{geo:?}");
+    assert!(lib.residual_mean_db.abs() < 1e-6 && lib.residual_max_abs_db > lib.model.sigma_db);
+    // The RSS columns follow the deployment's rows (measured 22 of 24 and 22 of 22 columns).
+    for (zone, min) in [("lib", 20), ("geo", 20)] {
+        let m = uji.notes[zone]["column_order_check"]["columns_matching"]
+            .as_u64()
+            .expect("a count");
+        assert!(m >= min, "{zone}: {m} columns match");
+    }
+
+    let p2p = calibration::calibrate_p2p(&root.join("ble_phone_to_phone_static")).expect("p2p reads and fits");
+    assert_eq!(p2p.fits.len(), 7, "six carry positions and all");
+    let all = fit(&p2p.fits, "all");
+    // Measured: P0 -83.8 dBm, n 1.34, sigma 10.6 dB over 105535 pairs (18183 closer than 0.5 m).
+    assert_eq!(all.pairs + all.near_field_pairs, 123_718);
+    assert!((0.8..2.0).contains(&all.model.exponent), "{all:?}");
+    assert!((9.0..12.5).contains(&all.model.sigma_db), "{all:?}");
+    assert_eq!(all.by_distance.len(), 13, "0.2 … 2.0 m, 3, 4, 5 m");
+    let hh = fit(&p2p.fits, "hand-hand");
+    // Hand-to-hand has the clearest distance law (n 1.96); pocket-backpack none (n -0.25).
+    assert!((1.5..2.5).contains(&hh.model.exponent), "{hh:?}");
+    assert!(fit(&p2p.fits, "pocket-backpack").model.exponent < 0.5);
+}
+
+#[test]
+fn rtt_two_phones_cooperative_walk() {
+    let Some(root) = datasets() else { return };
+    let lab = root.join("rtt_two_phones").join("Laboratory");
+    let aps = rtt_two_phones::load_aps(&lab).expect("AP table");
+    let c1 = rtt_two_phones::load_walk(&lab, 1).expect("circle 1");
+    let c5 = rtt_two_phones::load_walk(&lab, 5).expect("circle 5");
+    let cal = [
+        calibrate_phone(&c1.m1).expect("M1 on circle 1"),
+        calibrate_phone(&c1.m2).expect("M2 on circle 1"),
+    ];
+    let exponent = (cal[0].rss.model.exponent + cal[1].rss.model.exponent) / 2.0;
+    let c1_peer = peer_readings(&c1);
+    assert_eq!(c1_peer.len(), 278);
+    let peer = calibrate_peer(&c1_peer, exponent).expect("peer fit");
+    // Measured: P0 -54.7 dBm at n 2.28 (held), sigma 3.9 dB, 4.83-5.05 m.
+    assert!(peer.dist_min_m > 4.8 && peer.dist_max_m < 5.1, "{peer:?}");
+    assert!((-60.0..-50.0).contains(&peer.model.p0_dbm), "{peer:?}");
+    assert!((2.5..5.5).contains(&peer.model.sigma_db), "{peer:?}");
+
+    let readings = peer_readings(&c5);
+    assert_eq!(readings.len(), 493);
+    let map = rtt_map(&aps, &[&c1, &c5]).expect("bounds");
+    // The random-walk sigmas `coloc-sim eval` chooses on circle 1 (M1 1.0, M2 0.1 m/sqrt s).
+    let base = PairSetup {
+        aps: &aps,
+        models: [cal[0].rss.model, cal[1].rss.model],
+        random_walk_sigma: [1.0, 0.1],
+        map: &map,
+        peer: None,
+    };
+    let individual = rtt_pair_filters(&c5, &base, 1).expect("runs");
+    let coop_setup = PairSetup {
+        peer: Some((peer.model, &readings)),
+        ..base
+    };
+    let cooperative = rtt_pair_filters(&c5, &coop_setup, 1).expect("runs");
+    for side in &cooperative.phones {
+        assert!(side.peer_updates >= 490 && side.unused_readings <= 1, "{side:?}");
+    }
+    assert!(individual.phones.iter().all(|s| s.peer_updates == 0));
+    let stats = |r: &coloc_sim::eval::PairRun, i: usize| {
+        error_stats(&r.phones[i].points.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>())
+    };
+    let (ind_m2, coop_m2) = (stats(&individual, 1), stats(&cooperative, 1));
+    assert_eq!((ind_m2.samples, coop_m2.samples), (784, 784));
+    // Measured (5 seeds): M2 individual 2.17 / 3.35 m, cooperative 1.35 / 2.30 m; M1 3.03 / 6.17
+    // and 2.79 / 5.64 m.
+    assert!(ind_m2.p50_m > 1.6 && ind_m2.p50_m < 2.8, "{ind_m2:?}");
+    assert!(
+        coop_m2.p50_m < ind_m2.p50_m - 0.3,
+        "individual {ind_m2:?}, cooperative {coop_m2:?}"
+    );
+    let (ind_m1, coop_m1) = (stats(&individual, 0), stats(&cooperative, 0));
+    assert!(
+        coop_m1.p50_m < ind_m1.p50_m + 0.1,
+        "individual {ind_m1:?}, cooperative {coop_m1:?}"
+    );
+    // The individual estimates sit too far apart (measured 8.1 m against 5.1 m, median over the
+    // ticks); cooperating brings them to the true distance (measured 5.2 m).
+    let (ind_sep, truth) = individual.median_separation_m();
+    let (coop_sep, _) = cooperative.median_separation_m();
+    assert!(ind_sep > truth + 1.0, "individual {ind_sep} m, true {truth} m");
+    assert!(
+        (coop_sep - truth).abs() < 1.0,
+        "cooperative {coop_sep} m, true {truth} m"
+    );
 }
