@@ -96,7 +96,15 @@ fn errors_are_one_clear_line() {
     // Lockstep without a world: a clear start-up error, not a hang.
     let started = Instant::now();
     let out = Command::new(bin())
-        .args(["--transport", "iceoryx2", "--run", "no-world", "--lockstep", "--startup-timeout-s", "0.5"])
+        .args([
+            "--transport",
+            "iceoryx2",
+            "--run",
+            "no-world",
+            "--lockstep",
+            "--startup-timeout-s",
+            "0.5",
+        ])
         .arg("--spec")
         .arg(&good)
         .output()
@@ -137,15 +145,29 @@ fn free_running_agent_skips_bad_messages_and_leaves_on_shutdown() {
     spec().write(&path).unwrap();
     let run = format!("cli{}", std::process::id());
     let world = IceoryxTransport::new(&IceoryxOptions::new(2)).unwrap();
-    let mut control = MessageSubscriber::new(world.subscriber(&Topic::agent_id(&run, 7, Stream::Control).unwrap(), 32).unwrap());
-    let mut estimates =
-        MessageSubscriber::new(world.subscriber(&Topic::agent_id(&run, 7, Stream::Estimate).unwrap(), 32).unwrap());
-    let mut raw = world.publisher(&Topic::agent_id(&run, 7, Stream::Sensors).unwrap()).unwrap();
+    let mut control = MessageSubscriber::new(
+        world
+            .subscriber(&Topic::agent_id(&run, 7, Stream::Control).unwrap(), 32)
+            .unwrap(),
+    );
+    let mut estimates = MessageSubscriber::new(
+        world
+            .subscriber(&Topic::agent_id(&run, 7, Stream::Estimate).unwrap(), 32)
+            .unwrap(),
+    );
+    let mut raw = world
+        .publisher(&Topic::agent_id(&run, 7, Stream::Sensors).unwrap())
+        .unwrap();
     let mut sensors = MessagePublisher::new(
-        world.publisher(&Topic::agent_id(&run, 7, Stream::Sensors).unwrap()).unwrap(),
+        world
+            .publisher(&Topic::agent_id(&run, 7, Stream::Sensors).unwrap())
+            .unwrap(),
         WORLD_SENDER,
     );
-    let mut shutdown = MessagePublisher::new(world.publisher(&Topic::world_control(&run).unwrap()).unwrap(), WORLD_SENDER);
+    let mut shutdown = MessagePublisher::new(
+        world.publisher(&Topic::world_control(&run).unwrap()).unwrap(),
+        WORLD_SENDER,
+    );
     let mut child = Command::new(bin())
         .args(["--transport", "iceoryx2", "--max-agents", "2", "--run", &run, "--spec"])
         .arg(&path)
@@ -162,7 +184,10 @@ fn free_running_agent_skips_bad_messages_and_leaves_on_shutdown() {
     sensors.send(&Message::Control(Control::Shutdown), 0).unwrap(); // wrong kind for the topic
     for k in 0..3 {
         sensors.send(&Message::Sensors(batch(k)), 0).unwrap();
-        let (_, m) = estimates.recv_timeout(Duration::from_secs(20)).unwrap().expect("an estimate");
+        let (_, m) = estimates
+            .recv_timeout(Duration::from_secs(20))
+            .unwrap()
+            .expect("an estimate");
         let Message::Estimate(e) = m else { panic!("{m:?}") };
         assert_eq!((e.agent, e.stamp_ns), (7, batch(k).stamp_ns));
         assert!(e.position_m.iter().all(|v| v.is_finite()));

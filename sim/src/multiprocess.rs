@@ -481,7 +481,13 @@ impl Fleet {
     fn finish(&mut self, timeout: Duration) {
         let deadline = Instant::now() + timeout;
         loop {
-            let running = self.handles.iter_mut().flatten().map(|h| h.alive()).filter(|a| *a).count();
+            let running = self
+                .handles
+                .iter_mut()
+                .flatten()
+                .map(|h| h.alive())
+                .filter(|a| *a)
+                .count();
             if running == 0 || Instant::now() >= deadline {
                 break;
             }
@@ -541,15 +547,7 @@ struct Slot {
     outage: Option<usize>,
 }
 
-fn agent_args(
-    c: &mut Command,
-    spec: &Path,
-    exec: &Exec,
-    run_id: &str,
-    wt: &WorldTransport,
-    n: usize,
-    rejoin: bool,
-) {
+fn agent_args(c: &mut Command, spec: &Path, exec: &Exec, run_id: &str, wt: &WorldTransport, n: usize, rejoin: bool) {
     c.arg("--spec").arg(spec).arg("--run").arg(run_id).arg("--lockstep");
     match wt {
         WorldTransport::Iceoryx2(_) => {
@@ -722,8 +720,13 @@ pub(crate) fn run_lockstep(
             user: u,
             spec_path,
             state: State::Starting,
-            sensors: MessagePublisher::new(t.publisher(&Topic::agent_id(&run_id, u, Stream::Sensors)?)?, WORLD_SENDER),
-            estimates: MessageSubscriber::new(t.subscriber(&Topic::agent_id(&run_id, u, Stream::Estimate)?, MAX_DEPTH)?),
+            sensors: MessagePublisher::new(
+                t.publisher(&Topic::agent_id(&run_id, u, Stream::Sensors)?)?,
+                WORLD_SENDER,
+            ),
+            estimates: MessageSubscriber::new(
+                t.subscriber(&Topic::agent_id(&run_id, u, Stream::Estimate)?, MAX_DEPTH)?,
+            ),
             control: MessageSubscriber::new(t.subscriber(&Topic::agent_id(&run_id, u, Stream::Control)?, MAX_DEPTH)?),
             hello: false,
             done: None,
@@ -826,7 +829,10 @@ pub(crate) fn run_lockstep(
                     wait_any(&subs, Duration::from_millis(20))?;
                 }
                 if !s.hello {
-                    eprintln!("warning: run {run_id}: the restarted agent {} did not say Hello", s.user);
+                    eprintln!(
+                        "warning: run {run_id}: the restarted agent {} did not say Hello",
+                        s.user
+                    );
                 }
             }
             pump(s, now_ns)?;
@@ -915,7 +921,10 @@ pub(crate) fn run_lockstep(
                 }
                 continue;
             }
-            wait_slots(&slots, next_check.saturating_duration_since(now).max(Duration::from_millis(1)))?;
+            wait_slots(
+                &slots,
+                next_check.saturating_duration_since(now).max(Duration::from_millis(1)),
+            )?;
         }
         // Score, in user order, like the in-process runner.
         for (i, s) in slots.iter_mut().enumerate() {
@@ -1007,7 +1016,8 @@ pub(crate) fn run_lockstep(
     if let WorldTransport::Iceoryx2(ice) = &wt {
         // Killed agents leave stale shared memory behind: remove it now rather than at the next
         // start.
-        ice.cleanup_dead_nodes().context("cleaning up iceoryx2 resources of dead agents")?;
+        ice.cleanup_dead_nodes()
+            .context("cleaning up iceoryx2 resources of dead agents")?;
     }
     drop(fleet);
     Ok(out)

@@ -311,10 +311,22 @@ pub fn table(entries: &[ResultEntry]) -> String {
     let _ = writeln!(
         s,
         "{:<13} {:<9} {:>8} {:>8} {:>8} {:>8} {:>6} {:>6} {:>8} {:>9} {:>8}",
-        "mode", "variant", "p50 [m]", "p90 [m]", "rmse [m]", "crlb [m]", "ratio", "cov90", "ms/tick", "particles", "B/agent/s"
+        "mode",
+        "variant",
+        "p50 [m]",
+        "p90 [m]",
+        "rmse [m]",
+        "crlb [m]",
+        "ratio",
+        "cov90",
+        "ms/tick",
+        "particles",
+        "B/agent/s"
     );
     for e in entries {
-        let bytes = e.summary_bytes_per_agent_per_s.map_or("-".to_string(), |b| format!("{b:.0}"));
+        let bytes = e
+            .summary_bytes_per_agent_per_s
+            .map_or("-".to_string(), |b| format!("{b:.0}"));
         let _ = writeln!(
             s,
             "{:<13} {:<9} {:>8.2} {:>8.2} {:>8.2} {:>8.2} {:>6.2} {:>6.3} {:>8.2} {:>9} {:>8}",

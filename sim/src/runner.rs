@@ -5,13 +5,13 @@
 
 use crate::centralized::{CentralConfig, CentralFilter};
 use crate::crlb::{JointCrb, PosteriorCrb, reading_information, rss_information_scale, step_noise};
+use crate::multiprocess::{self, Exec, TransportOutcome};
 use crate::scenario::Scenario;
 use crate::world::{UserRecording, Walk, World, simulate, stamp_ns};
-use crate::multiprocess::{self, Exec, TransportOutcome};
 use coloc_agent::agent::{AgentInput, ConfigError, Cooperation, FilterConfig, RfidReading};
-use coloc_agent::node::{Delivery, Inbox};
 use coloc_agent::floor_map::FloorMap;
 use coloc_agent::geometry::{P2, dist_m};
+use coloc_agent::node::{Delivery, Inbox};
 use coloc_agent::path_loss::{FitError, PathLossFit, fit_path_loss};
 use coloc_agent::rng::stream;
 use coloc_agent::{Agent, AgentConfig, BeliefSummary, TagId, UserId, Variant};
@@ -211,7 +211,15 @@ impl ModeOutcome {
         }
     }
 
-    pub(crate) fn score(&mut self, run: u32, rec: &UserRecording, t_s: f64, estimate_m: P2, credible90_m: f64, crlb_m: f64) {
+    pub(crate) fn score(
+        &mut self,
+        run: u32,
+        rec: &UserRecording,
+        t_s: f64,
+        estimate_m: P2,
+        credible90_m: f64,
+        crlb_m: f64,
+    ) {
         let true_m = rec.walk.position_m(t_s);
         self.crlb_sum_m += crlb_m;
         self.rows.push(ErrorRow {
@@ -292,8 +300,8 @@ pub fn run_seed(
     let grid = tick_grid(sc, &world);
     let mut outcomes = Vec::new();
     for &variant in setup.variants {
-        let individual_bound = (setup.modes.contains(&Mode::Individual))
-            .then(|| bound_per_tick(setup, &world, &grid, variant, false));
+        let individual_bound =
+            (setup.modes.contains(&Mode::Individual)).then(|| bound_per_tick(setup, &world, &grid, variant, false));
         let cooperative_bound = (setup.modes.iter().any(|m| *m != Mode::Individual))
             .then(|| bound_per_tick(setup, &world, &grid, variant, true));
         for &mode in setup.modes {
@@ -504,7 +512,14 @@ fn run_centralized(
             out.rejected_samples += o.rejected_samples as usize;
             out.peer_updates += o.peer_updates as usize;
             let estimate_m = o.belief.clusters.first().map_or([0.0, 0.0], |c| c.mean_m);
-            out.score(run, &world.users[i], *t_s, estimate_m, o.belief.credible90_m, bound[i][k]);
+            out.score(
+                run,
+                &world.users[i],
+                *t_s,
+                estimate_m,
+                o.belief.credible90_m,
+                bound[i][k],
+            );
         }
     }
     Ok(out)
@@ -525,7 +540,9 @@ fn bound_per_tick(
     let b_anchor = rss_information_scale(setup.radio.anchor.model.exponent, setup.radio.anchor.model.sigma_db);
     let b_peer = rss_information_scale(setup.radio.peer.model.exponent, setup.radio.peer.model.sigma_db);
     let anchors = anchors(sc);
-    let mut single: Vec<PosteriorCrb> = (0..users).map(|_| PosteriorCrb::uniform_prior(sc.floor.bounds_m)).collect();
+    let mut single: Vec<PosteriorCrb> = (0..users)
+        .map(|_| PosteriorCrb::uniform_prior(sc.floor.bounds_m))
+        .collect();
     let mut joint = JointCrb::uniform_prior(users, sc.floor.bounds_m);
     let mut bound = vec![Vec::with_capacity(grid.len()); users];
     for (t_s, windows) in grid {

@@ -106,13 +106,21 @@ fn a_killed_agent_is_marked_lost_restarted_and_the_others_keep_their_band() {
 
 #[test]
 fn a_killed_agent_without_restart_over_zenoh() {
-    let dir = run(TransportChoice::Zenoh, vec![Kill { user: 2, at_s: 30.0 }], None, "kill-zenoh");
+    let dir = run(
+        TransportChoice::Zenoh,
+        vec![Kill { user: 2, at_s: 30.0 }],
+        None,
+        "kill-zenoh",
+    );
     let o = outages(&dir);
     assert_eq!(o.len(), 1, "{o:?}");
     assert_eq!(o[0]["user"], 2);
     assert_eq!(o[0]["restarted_at_s"], serde_json::Value::Null);
     let u2 = user_errors(&dir, 2);
-    assert!(u2.iter().all(|(t, _)| *t <= 30.0), "no estimates of user 2 after its kill");
+    assert!(
+        u2.iter().all(|(t, _)| *t <= 30.0),
+        "no estimates of user 2 after its kill"
+    );
     let u1 = user_errors(&dir, 1);
     assert!(u1.iter().any(|(t, _)| *t >= 59.0), "user 1 runs to the end");
     let _ = std::fs::remove_dir_all(dir);

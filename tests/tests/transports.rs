@@ -73,7 +73,10 @@ fn every_transport_gives_byte_identical_errors() {
                     assert!(t.outages.is_empty(), "{transport}: {:?}", t.outages);
                     assert_eq!(t.rejected_messages, 0, "{transport}");
                     let b = &t.bytes_per_agent_per_s;
-                    assert!(b.sensors > 1000.0 && b.estimate > 100.0 && b.control > 10.0, "{transport}: {b:?}");
+                    assert!(
+                        b.sensors > 1000.0 && b.estimate > 100.0 && b.control > 10.0,
+                        "{transport}: {b:?}"
+                    );
                     if e.mode == "decentralized" {
                         // About one summary per tick per agent (plus empty ones before a
                         // user's start and the start-up pings).
@@ -136,9 +139,15 @@ fn loss_and_delay_are_the_same_in_process_and_over_a_transport() {
         assert_eq!(report.summary.exec.delay_ticks, 1);
         let e = &report.summary.results[0];
         assert!(e.summaries_lost > 0, "{transport}: nothing lost");
-        csvs.push((e.summaries_lost, std::fs::read(dir.join("errors.csv")).expect("written")));
+        csvs.push((
+            e.summaries_lost,
+            std::fs::read(dir.join("errors.csv")).expect("written"),
+        ));
         let _ = std::fs::remove_dir_all(dir);
     }
     assert_eq!(csvs[0].0, csvs[1].0, "the same summaries are lost");
-    assert!(csvs[0].1 == csvs[1].1, "errors.csv with --loss/--delay-ms differs over iceoryx2");
+    assert!(
+        csvs[0].1 == csvs[1].1,
+        "errors.csv with --loss/--delay-ms differs over iceoryx2"
+    );
 }

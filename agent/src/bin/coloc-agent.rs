@@ -8,7 +8,11 @@ use clap::Parser;
 use coloc_agent::node::cli::{AgentArgs, main_with};
 
 #[derive(Debug, Parser)]
-#[command(name = "coloc-agent", version, about = "One coloc agent (particle filter) over iceoryx2 or zenoh")]
+#[command(
+    name = "coloc-agent",
+    version,
+    about = "One coloc agent (particle filter) over iceoryx2 or zenoh"
+)]
 struct Cli {
     #[command(flatten)]
     args: AgentArgs,
