@@ -28,6 +28,13 @@
 //!   phone's belief summary of the previous tick), same seeds, so the difference is paired. The
 //!   phone-to-phone path loss is fitted on circle 1 at the aligned true distances
 //!   ([`calibrate_peer`]; the exponent is held, the phones being 4.83–5.05 m apart there).
+//!   Read the cooperative gain with care: the phone-to-phone RSS of circles 2–5 is 6–13 dB
+//!   stronger than on circle 1, so the circle-1 model reads the peer as closer than it is; the
+//!   individual estimates sit too far apart (median 6.3–8.1 m against 4.9–5.1 m true), and that
+//!   miscalibration is what pulls them together. With the peer P0 refitted on each evaluated
+//!   circle (a diagnostic in `summary.json`, not a result) most of the gain disappears
+//!   (measured 5 seeds: pooled p50 2.45 → 2.15 m with the circle-1 model, 2.45 → 2.39 m
+//!   refitted).
 //!
 //! Filter figures are the median over `runs` seeds of each seed's p50 / p90.
 
