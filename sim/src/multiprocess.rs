@@ -326,10 +326,50 @@ impl Exec {
                 k.user
             );
         }
-        if self.transport.uses_processes() && self.program.is_none() {
-            self.program = Some(AgentProgram::next_to_current_exe()?);
+        if self.transport.uses_processes() {
+            if self.program.is_none() {
+                self.program = Some(AgentProgram::next_to_current_exe()?);
+            }
+            remove_stale_spec_dirs();
         }
         Ok(())
+    }
+}
+
+/// Removes the spec directories (`$TMPDIR/coloc-c<pid>-…`) that simulators killed before
+/// they could clean up left behind (Linux: their pid is gone from /proc).
+fn remove_stale_spec_dirs() {
+    let proc = Path::new("/proc");
+    if !proc.is_dir() {
+        return;
+    }
+    let Ok(entries) = std::fs::read_dir(std::env::temp_dir()) else {
+        return;
+    };
+    for e in entries.flatten() {
+        let name = e.file_name();
+        let Some(pid) = name
+            .to_str()
+            .and_then(|n| n.strip_prefix("coloc-c"))
+            .and_then(|rest| rest.split('-').next())
+            .filter(|p| !p.is_empty() && p.bytes().all(|b| b.is_ascii_digit()))
+        else {
+            continue;
+        };
+        if proc.join(pid).exists() {
+            continue;
+        }
+        // Only directories holding nothing but agent specs.
+        let ours = std::fs::read_dir(e.path()).is_ok_and(|files| {
+            files.flatten().all(|f| {
+                f.file_name()
+                    .to_str()
+                    .is_some_and(|n| n.starts_with("agent-") && n.ends_with(".json"))
+            })
+        });
+        if ours {
+            let _ = std::fs::remove_dir_all(e.path());
+        }
     }
 }
 
@@ -500,9 +540,8 @@ impl Fleet {
                     let _ = c.wait();
                 }
                 Some(Handle::Thread(t)) if t.is_finished() => {
-                    if let Ok(Err(e)) = t.join() {
-                        eprintln!("warning: agent thread ended with an error: {e}");
-                    }
+                    // Its error, if any, was printed by the thread itself.
+                    let _ = t.join();
                 }
                 // A thread still running leaves by itself once the world's ports are gone.
                 Some(Handle::Thread(_)) | None => {}
@@ -593,7 +632,13 @@ impl Spawner<'_> {
                 let opts = node_options(self.exec, self.run_id, rejoin);
                 let t = std::thread::Builder::new()
                     .name(format!("agent-{}", spec.user))
-                    .spawn(move || run_node(&spec, &bus, &opts))
+                    .spawn(move || {
+                        let r = run_node(&spec, &bus, &opts);
+                        if let Err(e) = &r {
+                            eprintln!("coloc-agent {} (thread): error: {e}", spec.user);
+                        }
+                        r
+                    })
                     .context("starting an agent thread")?;
                 Ok(Handle::Thread(t))
             }
