@@ -89,7 +89,9 @@ impl JointCrb {
 
     /// `q[u]`: user u's motion noise over the step; users move independently.
     pub fn predict(&mut self, q: &[Matrix2<f64>]) {
-        let Some(mut p) = self.info.clone().try_inverse() else { return };
+        let Some(mut p) = self.info.clone().try_inverse() else {
+            return;
+        };
         for (u, qu) in q.iter().enumerate() {
             let mut block = p.view_mut((2 * u, 2 * u), (2, 2));
             block += qu;
@@ -151,11 +153,17 @@ mod tests {
         let alone: Vec<f64> = single.iter().map(PosteriorCrb::bound_m).collect();
         let together = joint.bounds_m();
         for u in 0..2 {
-            assert!((alone[u] - together[u]).abs() < 1e-9 * alone[u], "{alone:?} {together:?}");
+            assert!(
+                (alone[u] - together[u]).abs() < 1e-9 * alone[u],
+                "{alone:?} {together:?}"
+            );
         }
         joint.update_pair(0, 1, &reading_information(b, b_pos[0], b_pos[1]));
         let with_peer = joint.bounds_m();
-        assert!(with_peer[0] < together[0] && with_peer[1] < together[1], "{with_peer:?}");
+        assert!(
+            with_peer[0] < together[0] && with_peer[1] < together[1],
+            "{with_peer:?}"
+        );
     }
 
     #[test]

@@ -54,7 +54,10 @@ fn same_seed_gives_identical_outputs() {
     assert_ne!(csv(&dirs[0]), csv(&dirs[2]), "another seed must give other errors");
     let text = String::from_utf8(csv(&dirs[0])).expect("UTF-8");
     for mode in Mode::ALL {
-        assert!(text.contains(&format!(",{},", mode.name())), "{mode:?} rows in errors.csv");
+        assert!(
+            text.contains(&format!(",{},", mode.name())),
+            "{mode:?} rows in errors.csv"
+        );
     }
     for f in ["cdf-rss.svg", "cdf-pdr-map.svg", "map.svg"] {
         assert!(dirs[0].join(f).exists(), "{f} written");

@@ -70,7 +70,11 @@ fn joint_filter_with_one_user_equals_the_agent() {
             assert_eq!(a.estimate_m, best.mean_m, "{variant:?} tick {k}");
             assert_eq!(a.credible90_m, j.belief.credible90_m, "{variant:?} tick {k}");
             assert_eq!(a.clusters, j.belief.clusters, "{variant:?} tick {k}");
-            assert_eq!((a.steps, a.rss_updates), (j.steps, j.rss_updates), "{variant:?} tick {k}");
+            assert_eq!(
+                (a.steps, a.rss_updates),
+                (j.steps, j.rss_updates),
+                "{variant:?} tick {k}"
+            );
             moved |= k > 20 && a.estimate_m != [0.0, 0.0];
             compared += 1;
             prev_ns = now_ns;
