@@ -30,8 +30,9 @@
 //!   leaves within about a second: its loop checks that the world's control topic still has
 //!   a publisher (and gives up after 30 s of silence in any case). iceoryx2 resources of dead
 //!   processes are removed when a transport starts and again when a run ends.
-//! - **Run ids**: `c<pid>-r<run>-<mode>-<variant>`, so concurrent seeds (`--jobs`) and
-//!   concurrent simulators never share a topic.
+//! - **Run ids**: `c<pid>-<n>-r<run>-<mode>-<variant>` (`n` counts the runs of this process),
+//!   so concurrent seeds (`--jobs`), concurrent library callers and concurrent simulators never
+//!   share a topic or a spec directory.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -718,7 +719,10 @@ pub(crate) fn run_lockstep(
     let started = Instant::now();
     let exec = setup.exec;
     let sc = setup.sc;
-    let run_id = format!("{}-r{run}-{}-{}", exec.run_prefix, mode.name(), variant.name());
+    // Unique within this process too (concurrent seeds, concurrent callers of the library).
+    static RUNS: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n_run = RUNS.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+    let run_id = format!("{}-{n_run}-r{run}-{}-{}", exec.run_prefix, mode.name(), variant.name());
     coloc_transport::topics::check_run(&run_id).with_context(|| format!("run id {run_id:?}"))?;
     let configs = agent_configs(setup, world, mode, variant, seed);
     for c in &configs {
