@@ -69,7 +69,11 @@ fn run_writes_every_output_and_no_progress_bar_when_piped() {
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(dir.join("summary.json")).expect("summary")).expect("JSON");
     assert_eq!(summary["scenario"], "small");
-    assert_eq!(summary["results"].as_array().map(Vec::len), Some(12), "4 variants × 3 modes");
+    assert_eq!(
+        summary["results"].as_array().map(Vec::len),
+        Some(12),
+        "4 variants × 3 modes"
+    );
     assert!(summary["timing"]["realtime_factor"].as_f64().is_some_and(|f| f > 0.0));
     let csv = std::fs::read_to_string(dir.join("errors.csv")).expect("csv");
     assert!(csv.starts_with("run,mode,user,variant,t_s,true_x_m,true_y_m,est_x_m,est_y_m,error_m,credible90_m\n"));
