@@ -207,6 +207,7 @@ fn free_running_agent_skips_bad_messages_and_leaves_on_shutdown() {
     assert_eq!(stats.steps, 3);
     assert_eq!(stats.rejected_messages, 2, "{stats:?}");
     assert!(stats.estimate_bytes > 0);
+    drop(shutdown); // tells the agent its Bye arrived
     let status = child.wait().unwrap();
     assert!(status.success(), "{status}");
     let _ = std::fs::remove_dir_all(d);

@@ -202,6 +202,11 @@ struct AgentRunArgs {
     /// Agents: mark a peer lost when its summary is this late.
     #[arg(long, default_value_t = 5.0)]
     peer_timeout_s: f64,
+    /// Free-running instead of lockstep: the world sends each tick at its wall-clock time,
+    /// SPEEDUP times faster than real time (default 1), with no barrier; agents fuse the latest
+    /// summaries they hold, and message latencies are reported. Results vary from run to run.
+    #[arg(long, value_name = "SPEEDUP", num_args = 0..=1, default_missing_value = "1")]
+    realtime: Option<f64>,
 }
 
 impl AgentRunArgs {
@@ -225,6 +230,7 @@ impl AgentRunArgs {
             restart_after_s: self.restart_after,
             barrier_timeout: secs("barrier-timeout-s", self.barrier_timeout_s)?,
             peer_timeout: secs("peer-timeout-s", self.peer_timeout_s)?,
+            realtime: self.realtime,
             ..Exec::default()
         })
     }
@@ -285,6 +291,7 @@ fn run(
         );
     }
     print!("{}", output::table(&s.results));
+    print!("{}", output::latency_table(&s.results));
     let t = &s.timing;
     println!(
         "{} simulated s in {:.1} s wall ({:.0}x real time, {} threads); wrote {}",

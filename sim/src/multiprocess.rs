@@ -56,7 +56,7 @@ use coloc_transport::{
 use serde::Serialize;
 
 use crate::runner::{Mode, ModeOutcome, RunSetup, agent_configs, delivery, input_for};
-use crate::world::{World, stamp_ns};
+use crate::world::{UserRecording, World, stamp_ns};
 
 /// The wall grid cell of the agents' floor map (the same as [`crate::scenario::Scenario::floor_map`]).
 const MAP_CELL_M: f64 = 2.0;
@@ -268,6 +268,8 @@ pub struct Exec {
     pub startup_timeout: Duration,
     /// First chunk of every run id (default `c<pid>`).
     pub run_prefix: String,
+    /// Free-running at this many times real time instead of lockstep (`--realtime`).
+    pub realtime: Option<f64>,
 }
 
 impl Default for Exec {
@@ -282,6 +284,7 @@ impl Default for Exec {
             barrier_timeout: Duration::from_secs(15),
             startup_timeout: Duration::from_secs(60),
             run_prefix: format!("c{}", std::process::id()),
+            realtime: None,
         }
     }
 }
@@ -312,6 +315,17 @@ impl Exec {
             ensure!(
                 self.transport.uses_processes(),
                 "--kill and --restart-after need agent processes: use --transport iceoryx2 or zenoh"
+            );
+        }
+        if let Some(x) = self.realtime {
+            ensure!(x.is_finite() && x > 0.0, "--realtime SPEEDUP must be positive, got {x}");
+            ensure!(
+                !self.transport.is_in_process(),
+                "--realtime needs agents over a transport: use --transport iceoryx2, zenoh or mem"
+            );
+            ensure!(
+                self.kills.is_empty(),
+                "--kill is supported in lockstep runs only (drop --realtime)"
             );
         }
         if let Some(s) = self.restart_after_s {
@@ -434,6 +448,77 @@ pub struct TransportOutcome {
     pub rejected_messages: u64,
     /// Agents that were killed or failed.
     pub outages: Vec<Outage>,
+    /// Free-running runs (`--realtime`): pacing, missing estimates, latencies (raw samples,
+    /// summarized in `summary.json`).
+    #[serde(skip)]
+    pub free_running: Option<FreeRunOutcome>,
+}
+
+/// What the world measured in a free-running (`--realtime`) run. Latencies are in ms on the
+/// host's wall clock (every process of a run shares it): envelope stamp at the sender →
+/// receipt at the world.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct FreeRunOutcome {
+    /// Simulated seconds per wall second.
+    pub speedup: f64,
+    /// Estimates the world asked for (active batches sent) and those that never came back.
+    pub estimates_expected: usize,
+    pub estimates_missing: usize,
+    /// Ticks the world sent more than one tick period late (the machine could not keep pace).
+    pub ticks_behind: usize,
+    /// Agent → world, one hop: estimates, and summaries (the world subscribes to each agent's
+    /// summaries like one more peer).
+    pub estimate_ms: Vec<f64>,
+    pub summary_ms: Vec<f64>,
+    /// World sends a batch → its estimate is back: two hops and one filter step.
+    pub sensor_to_estimate_ms: Vec<f64>,
+}
+
+/// The world's record of one free-running agent, by tick.
+struct FreeLog {
+    stamps_ns: std::sync::Arc<[u64]>,
+    sent: Vec<Option<Instant>>,
+    got: Vec<Option<wire::Estimate>>,
+    estimate_ms: Vec<f64>,
+    summary_ms: Vec<f64>,
+    sensor_to_estimate_ms: Vec<f64>,
+}
+
+impl FreeLog {
+    fn new(stamps_ns: std::sync::Arc<[u64]>) -> Self {
+        let n = stamps_ns.len();
+        FreeLog {
+            stamps_ns,
+            sent: vec![None; n],
+            got: vec![None; n],
+            estimate_ms: Vec::new(),
+            summary_ms: Vec::new(),
+            sensor_to_estimate_ms: Vec::new(),
+        }
+    }
+
+    /// Keeps the first estimate of each tick; a repeat or an unknown stamp is not kept.
+    fn record(&mut self, sent_wall_ns: u64, e: wire::Estimate) -> bool {
+        let Ok(k) = self.stamps_ns.binary_search(&e.stamp_ns) else {
+            return false;
+        };
+        if self.got[k].is_some() {
+            return false;
+        }
+        self.estimate_ms.push(ms_since_wall(sent_wall_ns));
+        if let Some(t) = self.sent[k] {
+            self.sensor_to_estimate_ms.push(t.elapsed().as_secs_f64() * 1e3);
+        }
+        self.got[k] = Some(e);
+        true
+    }
+}
+
+fn ms_since_wall(stamp_ns: u64) -> f64 {
+    let now_ns = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    (now_ns as f64 - stamp_ns as f64) * 1e-6
 }
 
 /// The world's own transport (kept concrete for iceoryx2's cleanup).
@@ -585,10 +670,18 @@ struct Slot {
     killed_at_s: Option<f64>,
     restarted: bool,
     outage: Option<usize>,
+    /// Free-running runs: every estimate by tick, and the agent's summaries (for latency).
+    free: Option<FreeLog>,
+    beliefs: Option<MessageSubscriber>,
+    /// Messages that decoded but were not expected (wrong agent, repeated or unknown tick).
+    unexpected: u64,
 }
 
 fn agent_args(c: &mut Command, spec: &Path, exec: &Exec, run_id: &str, wt: &WorldTransport, n: usize, rejoin: bool) {
-    c.arg("--spec").arg(spec).arg("--run").arg(run_id).arg("--lockstep");
+    c.arg("--spec").arg(spec).arg("--run").arg(run_id);
+    if exec.realtime.is_none() {
+        c.arg("--lockstep");
+    }
     match wt {
         WorldTransport::Iceoryx2(_) => {
             c.args(["--transport", "iceoryx2", "--max-agents"]).arg(n.to_string());
@@ -613,6 +706,7 @@ fn node_options(exec: &Exec, run_id: &str, rejoin: bool) -> NodeOptions {
         peer_timeout: exec.peer_timeout,
         startup_timeout: exec.startup_timeout,
         rejoin,
+        lockstep: exec.realtime.is_none(),
         ..NodeOptions::lockstep(run_id)
     }
 }
@@ -684,12 +778,23 @@ fn pump(slot: &mut Slot, now_ns: u64) -> Result<()> {
             _ => {}
         }
     }
-    while let Some((_, m)) = slot.estimates.try_recv()? {
-        if let Message::Estimate(e) = m
-            && e.agent == slot.user
-            && e.stamp_ns == now_ns
-        {
-            slot.estimate = Some(e);
+    while let Some((h, m)) = slot.estimates.try_recv()? {
+        let kept = match (m, &mut slot.free) {
+            (Message::Estimate(e), _) if e.agent != slot.user => false,
+            (Message::Estimate(e), Some(free)) => free.record(h.stamp_ns, e),
+            (Message::Estimate(e), None) if e.stamp_ns == now_ns => {
+                slot.estimate = Some(e);
+                true
+            }
+            _ => false,
+        };
+        slot.unexpected += u64::from(!kept);
+    }
+    if let (Some(b), Some(free)) = (&mut slot.beliefs, &mut slot.free) {
+        while let Some((h, m)) = b.try_recv()? {
+            if matches!(m, Message::Belief(_)) {
+                free.summary_ms.push(ms_since_wall(h.stamp_ns));
+            }
         }
     }
     Ok(())
@@ -698,15 +803,126 @@ fn pump(slot: &mut Slot, now_ns: u64) -> Result<()> {
 fn wait_slots(slots: &[Slot], timeout: Duration) -> Result<()> {
     let subs: Vec<&dyn Subscriber> = slots
         .iter()
-        .flat_map(|s| [s.control.inner(), s.estimates.inner()])
+        .flat_map(|s| [Some(s.control.inner()), Some(s.estimates.inner()), s.beliefs.as_ref().map(|b| b.inner())])
+        .flatten()
         .collect();
     wait_any(&subs, timeout)?;
     Ok(())
 }
 
-/// One (seed, mode, variant) of the individual or decentralized agents over a transport.
+/// The batch of user `i` for tick `tick` (inactive before the user starts).
+fn batch_for(world: &World, i: usize, tick: u64, window: Option<u64>, now_ns: u64) -> wire::SensorBatch {
+    match window {
+        Some(prev_ns) => sensors_to_wire(tick, &input_for(&world.users[i], prev_ns, now_ns, Vec::new())),
+        None => wire::SensorBatch {
+            tick,
+            active: false,
+            stamp_ns: now_ns,
+            ..wire::SensorBatch::default()
+        },
+    }
+}
+
+/// Adds one agent's estimate to the outcome, as the in-process runner does.
+fn score_estimate(out: &mut ModeOutcome, e: wire::Estimate, run: u32, rec: &UserRecording, t_s: f64, bound_m: f64) {
+    out.recoveries += e.recoveries as usize;
+    out.steps_detected += e.steps as usize;
+    out.rejected_samples += e.rejected_samples as usize;
+    out.peer_updates += e.peer_updates as usize;
+    out.unused_readings += e.unused_readings as usize;
+    out.filter_s += e.filter_ns as f64 * 1e-9;
+    if out.mode == Mode::Decentralized && e.summary_bytes > 0 {
+        out.summaries_sent += 1;
+        out.summary_bytes += e.summary_bytes as usize;
+    }
+    out.score(run, rec, t_s, e.position_m, e.credible90_m, bound_m);
+}
+
+/// Free-running ticks (`--realtime`): each tick's batches leave at their wall-clock time
+/// (tick length / speedup) with no barrier; estimates are recorded as they arrive. An agent
+/// whose process ended is marked lost. Returns the ticks sent more than a period late.
 #[allow(clippy::too_many_arguments)]
-pub(crate) fn run_lockstep(
+fn free_ticks(
+    slots: &mut [Slot],
+    fleet: &mut Fleet,
+    world: &World,
+    grid: &[(f64, Vec<Option<u64>>)],
+    tick_s: f64,
+    speedup: f64,
+    outages: &mut Vec<Outage>,
+    run_id: &str,
+) -> Result<usize> {
+    let period = Duration::from_secs_f64(tick_s / speedup);
+    let t0 = Instant::now();
+    let mut behind = 0;
+    for (k, (t_s, windows)) in grid.iter().enumerate() {
+        let due = t0 + period.mul_f64(k as f64);
+        loop {
+            for s in slots.iter_mut() {
+                pump(s, 0)?;
+            }
+            let now = Instant::now();
+            if now >= due {
+                behind += usize::from(now > due + period);
+                break;
+            }
+            wait_slots(slots, due - now)?;
+        }
+        let now_ns = stamp_ns(*t_s);
+        for (i, s) in slots.iter_mut().enumerate() {
+            if s.state != State::Active {
+                continue;
+            }
+            if let Some(h) = fleet.handles[i].as_mut()
+                && !h.alive()
+            {
+                eprintln!("warning: run {run_id}: agent {} ended ({}): marked lost", s.user, h.status());
+                s.state = State::Lost;
+                s.outage = Some(outages.len());
+                outages.push(Outage {
+                    user: s.user,
+                    killed_at_s: None,
+                    lost_at_s: *t_s,
+                    detected_by: "process exited",
+                    restarted_at_s: None,
+                    rejoined_at_s: None,
+                    ticks_without_estimate: 0,
+                });
+                continue;
+            }
+            let batch = batch_for(world, i, k as u64, windows[i], now_ns);
+            s.sensors.send(&Message::Sensors(batch), now_ns)?;
+            if let (Some(f), Some(_)) = (&mut s.free, windows[i]) {
+                f.sent[k] = Some(Instant::now());
+            }
+        }
+    }
+    // The last answers: until every active batch has its estimate, at most 2 s and two ticks.
+    let deadline = Instant::now() + Duration::from_secs(2) + period * 2;
+    loop {
+        for s in slots.iter_mut() {
+            pump(s, 0)?;
+        }
+        let outstanding = slots.iter().any(|s| {
+            s.state == State::Active
+                && s
+                    .free
+                    .as_ref()
+                    .is_some_and(|f| f.sent.iter().zip(&f.got).any(|(a, b)| a.is_some() && b.is_none()))
+        });
+        let now = Instant::now();
+        if !outstanding || now >= deadline {
+            break;
+        }
+        wait_slots(slots, deadline - now)?;
+    }
+    Ok(behind)
+}
+
+/// One (seed, mode, variant) of the individual or decentralized agents over a transport:
+/// lockstep, or free-running with `--realtime`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn run_over_transport(
     setup: &RunSetup<'_>,
     world: &World,
     grid: &[(f64, Vec<Option<u64>>)],
@@ -754,6 +970,7 @@ pub(crate) fn run_lockstep(
         fleet.spec_dir = Some(dir);
     }
     let mut world_control = MessagePublisher::new(t.publisher(&Topic::world_control(&run_id)?)?, WORLD_SENDER);
+    let stamps_ns: std::sync::Arc<[u64]> = grid.iter().map(|(t_s, _)| stamp_ns(*t_s)).collect();
     let mut slots = Vec::with_capacity(n);
     for spec in &specs {
         let u = spec.user;
@@ -785,6 +1002,14 @@ pub(crate) fn run_lockstep(
             killed_at_s: None,
             restarted: false,
             outage: None,
+            free: exec.realtime.map(|_| FreeLog::new(stamps_ns.clone())),
+            beliefs: match (exec.realtime, mode) {
+                (Some(_), Mode::Decentralized) => Some(MessageSubscriber::new(
+                    t.subscriber(&Topic::agent_id(&run_id, u, Stream::Belief)?, MAX_DEPTH)?,
+                )),
+                _ => None,
+            },
+            unexpected: 0,
         });
     }
     let spawner = Spawner {
@@ -798,11 +1023,21 @@ pub(crate) fn run_lockstep(
     }
     phase("agents started");
 
-    // Start-up: every agent says Hello (once it hears all its peers).
+    // Start-up: in lockstep every agent says Hello (once it hears all its peers). A
+    // free-running agent says Hello at once, which zenoh may drop before the routes are up: it
+    // is ready when it subscribes to its batches and publishes estimates (and summaries).
     let deadline = Instant::now() + exec.startup_timeout;
     loop {
         for s in &mut slots {
             pump(s, 0)?;
+            if exec.realtime.is_some() && !s.hello {
+                s.hello = s.sensors.inner().has_subscribers()?
+                    && s.estimates.inner_mut().publishers()? > 0
+                    && match s.beliefs.as_mut() {
+                        Some(b) => b.inner_mut().publishers()? > 0,
+                        None => true,
+                    };
+            }
         }
         if slots.iter().all(|s| s.hello) {
             break;
@@ -838,12 +1073,56 @@ pub(crate) fn run_lockstep(
         s.state = State::Active;
     }
     phase("every agent said Hello");
+    if exec.realtime.is_some() {
+        // Peer-to-peer routes settle meanwhile (zenoh); summaries sent before are simply
+        // not fused, as in the field.
+        std::thread::sleep(Duration::from_millis(300));
+    }
 
-    let cooperate = mode == Mode::Decentralized;
     let mut out = ModeOutcome::new(mode, variant);
     out.particles_total = sc.filter.particles * n;
     let mut outages: Vec<Outage> = Vec::new();
     let mut barrier_timeouts = 0;
+    let mut free_running = None;
+    if let Some(speedup) = exec.realtime {
+        let ticks_behind = free_ticks(&mut slots, &mut fleet, world, grid, sc.run.tick_s, speedup, &mut outages, &run_id)?;
+        let mut f = FreeRunOutcome {
+            speedup,
+            ticks_behind,
+            ..FreeRunOutcome::default()
+        };
+        for (k, (t_s, windows)) in grid.iter().enumerate() {
+            for (i, s) in slots.iter_mut().enumerate() {
+                let Some(log) = s.free.as_mut() else { continue };
+                if windows[i].is_none() || log.sent[k].is_none() {
+                    continue;
+                }
+                f.estimates_expected += 1;
+                match log.got[k].take() {
+                    Some(e) => score_estimate(&mut out, e, run, &world.users[i], *t_s, bound[i][k]),
+                    None => {
+                        f.estimates_missing += 1;
+                        if let Some(o) = s.outage {
+                            outages[o].ticks_without_estimate += 1;
+                        }
+                    }
+                }
+            }
+            out.ticks += 1;
+        }
+        for log in slots.iter_mut().filter_map(|s| s.free.as_mut()) {
+            f.estimate_ms.append(&mut log.estimate_ms);
+            f.summary_ms.append(&mut log.summary_ms);
+            f.sensor_to_estimate_ms.append(&mut log.sensor_to_estimate_ms);
+        }
+        if f.estimates_missing > 0 {
+            eprintln!(
+                "warning: run {run_id}: {} of {} estimates never came back (agents behind the pace? try a smaller --realtime speedup)",
+                f.estimates_missing, f.estimates_expected
+            );
+        }
+        free_running = Some(f);
+    } else {
     for (k, (t_s, windows)) in grid.iter().enumerate() {
         let tick = k as u64;
         let now_ns = stamp_ns(*t_s);
@@ -898,15 +1177,7 @@ pub(crate) fn run_lockstep(
                 continue;
             }
             s.estimate = None;
-            let batch = match windows[i] {
-                Some(prev_ns) => sensors_to_wire(tick, &input_for(&world.users[i], prev_ns, now_ns, Vec::new())),
-                None => wire::SensorBatch {
-                    tick,
-                    active: false,
-                    stamp_ns: now_ns,
-                    ..wire::SensorBatch::default()
-                },
-            };
+            let batch = batch_for(world, i, tick, windows[i], now_ns);
             s.sensors.send(&Message::Sensors(batch), now_ns)?;
         }
         // The barrier: Done (and the estimate) from every live agent.
@@ -986,20 +1257,11 @@ pub(crate) fn run_lockstep(
                 }
                 continue;
             };
-            out.recoveries += e.recoveries as usize;
-            out.steps_detected += e.steps as usize;
-            out.rejected_samples += e.rejected_samples as usize;
-            out.peer_updates += e.peer_updates as usize;
-            out.unused_readings += e.unused_readings as usize;
-            out.filter_s += e.filter_ns as f64 * 1e-9;
-            if cooperate && e.summary_bytes > 0 {
-                out.summaries_sent += 1;
-                out.summary_bytes += e.summary_bytes as usize;
-            }
-            out.score(run, &world.users[i], *t_s, e.position_m, e.credible90_m, bound[i][k]);
+            score_estimate(&mut out, e, run, &world.users[i], *t_s, bound[i][k]);
         }
         out.ticks += 1;
     }
+    } // lockstep
 
     phase("ticks done");
     // Shutdown: every agent still running says Bye and exits.
@@ -1016,12 +1278,16 @@ pub(crate) fn run_lockstep(
         wait_slots(&slots, Duration::from_millis(20))?;
     }
     phase("Byes received");
+    // Closing the control topic tells the agents their Bye arrived: they leave at once.
+    drop(world_control);
     fleet.finish(Duration::from_secs(5));
     phase("agents ended");
     let mut world_dropped = 0;
     for s in &mut slots {
         pump(s, 0)?;
-        world_dropped += s.control.inner().dropped() + s.estimates.inner().dropped();
+        world_dropped += s.control.inner().dropped()
+            + s.estimates.inner().dropped()
+            + s.beliefs.as_ref().map_or(0, |b| b.inner().dropped());
     }
     let missing_byes: Vec<u32> = expected
         .iter()
@@ -1031,7 +1297,6 @@ pub(crate) fn run_lockstep(
     if !missing_byes.is_empty() {
         eprintln!("warning: run {run_id}: no Bye from agents {missing_byes:?} (their byte counts are missing)");
     }
-    drop(world_control);
     let bytes = slots
         .iter()
         .map(|s| AgentBytes {
@@ -1057,9 +1322,15 @@ pub(crate) fn run_lockstep(
         rejected_messages: stats(|s| s.rejected_messages)
             + slots
                 .iter()
-                .map(|s| s.control.rejected() + s.estimates.rejected())
+                .map(|s| {
+                    s.control.rejected()
+                        + s.estimates.rejected()
+                        + s.beliefs.as_ref().map_or(0, MessageSubscriber::rejected)
+                        + s.unexpected
+                })
                 .sum::<u64>(),
         outages,
+        free_running,
     });
     drop(slots);
     if let WorldTransport::Iceoryx2(ice) = &wt {

@@ -1,7 +1,7 @@
 //! What a run leaves in `--out DIR`: `summary.json`, `errors.csv`, `cdf.svg`, `map.svg`.
 
 use crate::metrics::error_stats;
-use crate::multiprocess::{Exec, Kill, Outage};
+use crate::multiprocess::{Exec, FreeRunOutcome, Kill, Outage};
 use crate::plots::{ErrorSeries, MapPlot, Track, write_error_cdf_svg, write_map_svg};
 use crate::runner::{ErrorRow, Mode, ModeOutcome, RadioFits, SeedOutcome};
 use crate::scenario::Scenario;
@@ -41,6 +41,8 @@ pub struct ExecSummary {
     /// `--kill`, `--restart-after`.
     pub kills: Vec<Kill>,
     pub restart_after_s: Option<f64>,
+    /// `--realtime`: free-running at this speedup (`null`: lockstep).
+    pub realtime_speedup: Option<f64>,
 }
 
 impl ExecSummary {
@@ -56,6 +58,7 @@ impl ExecSummary {
             delay_ticks: exec.perturb.delay_ticks(tick_s),
             kills: exec.kills.clone(),
             restart_after_s: exec.restart_after_s,
+            realtime_speedup: exec.realtime,
         }
     }
 }
@@ -89,6 +92,66 @@ pub struct TransportEntry {
     pub rejected_messages: u64,
     /// Every outage (killed or failed agent), with the run it happened in.
     pub outages: Vec<OutageEntry>,
+    /// Free-running runs (`--realtime`) only.
+    pub free_running: Option<FreeRunEntry>,
+}
+
+/// Pacing and message latency of free-running runs, pooled over the runs of one entry.
+#[derive(Debug, Serialize)]
+pub struct FreeRunEntry {
+    /// Simulated seconds per wall second.
+    pub speedup: f64,
+    pub estimates_expected: usize,
+    /// Active batches whose estimate never came back.
+    pub estimates_missing: usize,
+    /// Ticks the world sent more than a tick period late.
+    pub ticks_behind: usize,
+    /// Agent → subscriber, one hop, on the host clock: summaries (as a peer gets them) and
+    /// estimates (`null` without summaries, in `individual`).
+    pub summary_latency_ms: Option<Percentiles>,
+    pub estimate_latency_ms: Option<Percentiles>,
+    /// World sends a batch → its estimate back: two hops and one filter step.
+    pub sensor_to_estimate_ms: Option<Percentiles>,
+}
+
+#[derive(Debug, Serialize, Clone, Copy)]
+pub struct Percentiles {
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+    pub samples: usize,
+}
+
+impl Percentiles {
+    /// `None` for no samples.
+    pub fn of(v: &[f64]) -> Option<Self> {
+        let mut v: Vec<f64> = v.iter().copied().filter(|x| x.is_finite()).collect();
+        if v.is_empty() {
+            return None;
+        }
+        v.sort_by(f64::total_cmp);
+        let q = |p: f64| v[((p * (v.len() - 1) as f64).round() as usize).min(v.len() - 1)];
+        Some(Percentiles {
+            p50: q(0.5),
+            p99: q(0.99),
+            max: v[v.len() - 1],
+            samples: v.len(),
+        })
+    }
+}
+
+fn free_run_entry(runs: &[&FreeRunOutcome]) -> Option<FreeRunEntry> {
+    let first = runs.first()?;
+    let pool = |f: fn(&FreeRunOutcome) -> &Vec<f64>| -> Vec<f64> { runs.iter().flat_map(|r| f(r).iter().copied()).collect() };
+    Some(FreeRunEntry {
+        speedup: first.speedup,
+        estimates_expected: runs.iter().map(|r| r.estimates_expected).sum(),
+        estimates_missing: runs.iter().map(|r| r.estimates_missing).sum(),
+        ticks_behind: runs.iter().map(|r| r.ticks_behind).sum(),
+        summary_latency_ms: Percentiles::of(&pool(|r| &r.summary_ms)),
+        estimate_latency_ms: Percentiles::of(&pool(|r| &r.estimate_ms)),
+        sensor_to_estimate_ms: Percentiles::of(&pool(|r| &r.sensor_to_estimate_ms)),
+    })
 }
 
 #[derive(Debug, Serialize)]
@@ -189,8 +252,14 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         transport_dropped: 0,
         rejected_messages: 0,
         outages: Vec::new(),
+        free_running: None,
     };
     let mut agents = 0usize;
+    let free: Vec<&FreeRunOutcome> = per_run
+        .iter()
+        .filter_map(|o| o.transport.as_ref()?.free_running.as_ref())
+        .collect();
+    e.free_running = free_run_entry(&free);
     for (o, &run) in per_run.iter().zip(runs) {
         let Some(t) = &o.transport else { continue };
         any = true;
@@ -341,6 +410,43 @@ pub fn table(entries: &[ResultEntry]) -> String {
             e.cpu_ms_per_tick,
             e.particles_total,
             bytes
+        );
+    }
+    s
+}
+
+/// Free-running runs: message latency and pacing per entry (empty for lockstep runs).
+pub fn latency_table(entries: &[ResultEntry]) -> String {
+    let rows: Vec<(&ResultEntry, &FreeRunEntry)> = entries
+        .iter()
+        .filter_map(|e| Some((e, e.transport.as_ref()?.free_running.as_ref()?)))
+        .collect();
+    let mut s = String::new();
+    let Some((_, first)) = rows.first() else {
+        return s;
+    };
+    let _ = writeln!(
+        s,
+        "\nfree-running at {}x real time; latency p50 / p99 [ms]",
+        first.speedup
+    );
+    let _ = writeln!(
+        s,
+        "{:<13} {:<9} {:>17} {:>17} {:>17} {:>9} {:>7}",
+        "mode", "variant", "summary", "estimate", "sensor→estimate", "missing", "behind"
+    );
+    let pct = |p: Option<Percentiles>| p.map_or("-".to_string(), |p| format!("{:.3} / {:.3}", p.p50, p.p99));
+    for (e, f) in rows {
+        let _ = writeln!(
+            s,
+            "{:<13} {:<9} {:>17} {:>17} {:>17} {:>9} {:>7}",
+            e.mode,
+            e.variant,
+            pct(f.summary_latency_ms),
+            pct(f.estimate_latency_ms),
+            pct(f.sensor_to_estimate_ms),
+            format!("{}/{}", f.estimates_missing, f.estimates_expected),
+            f.ticks_behind
         );
     }
     s

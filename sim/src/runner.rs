@@ -315,7 +315,7 @@ pub fn run_seed(
                 _ if setup.exec.transport.is_in_process() => {
                     run_agents(setup, &world, &grid, bound, mode, variant, run, seed)?
                 }
-                _ => multiprocess::run_lockstep(setup, &world, &grid, bound, mode, variant, run, seed)
+                _ => multiprocess::run_over_transport(setup, &world, &grid, bound, mode, variant, run, seed)
                     .map_err(|e| RunError::Transport(format!("{e:#}")))?,
             };
             outcomes.push(out);

@@ -151,3 +151,62 @@ fn loss_and_delay_are_the_same_in_process_and_over_a_transport() {
         "errors.csv with --loss/--delay-ms differs over iceoryx2"
     );
 }
+
+/// `--realtime`: free-running agent processes paced by the wall clock, no barrier. The run
+/// must complete with (almost) every estimate back, report its latencies, and stay as accurate
+/// as the lockstep run of the same seed (the agents fuse slightly older summaries).
+#[test]
+fn free_running_runs_report_latency_and_keep_their_accuracy() {
+    let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
+    let program = program();
+    let opts = |dir: &Path| RunOptions {
+        runs: 1,
+        seed: 5,
+        out: dir.to_path_buf(),
+        jobs: 1,
+        variants: vec![Variant::PdrMap],
+        modes: vec![Mode::Individual, Mode::Decentralized],
+    };
+    let dir = out_dir("lockstep-reference");
+    let lockstep = run_with(&sc, &opts(&dir), &Exec::default(), &|| {}).expect("in-process run");
+    let _ = std::fs::remove_dir_all(&dir);
+    for transport in [TransportChoice::Iceoryx2, TransportChoice::Zenoh] {
+        let dir = out_dir(&format!("realtime-{transport}"));
+        let exec = Exec {
+            program: Some(program.clone()),
+            realtime: Some(10.0),
+            ..Exec::with_transport(transport)
+        };
+        let report = run_with(&sc, &opts(&dir), &exec, &|| {}).unwrap_or_else(|e| panic!("{transport}: {e:#}"));
+        assert_eq!(report.summary.exec.realtime_speedup, Some(10.0));
+        for (e, reference) in report.summary.results.iter().zip(&lockstep.summary.results) {
+            let what = format!("{transport} {} {}", e.mode, e.variant);
+            let t = e.transport.as_ref().expect("over a transport");
+            let f = t.free_running.as_ref().expect("free-running block");
+            assert_eq!(f.speedup, 10.0);
+            assert!(f.estimates_expected > 100, "{what}: {f:?}");
+            assert!(f.estimates_missing * 20 <= f.estimates_expected, "{what}: {f:?}");
+            assert_eq!(e.samples, f.estimates_expected - f.estimates_missing, "{what}");
+            let est = f.estimate_latency_ms.expect("estimate latency");
+            let s2e = f.sensor_to_estimate_ms.expect("sensor→estimate latency");
+            // Loopback and one 500-particle step: milliseconds at most, even on a loaded machine.
+            assert!(est.p50 > 0.0 && est.p50 < 50.0, "{what}: {est:?}");
+            assert!(s2e.p50 >= est.p50 && s2e.p50 < 100.0, "{what}: {s2e:?}");
+            match e.mode {
+                "decentralized" => {
+                    let s = f.summary_latency_ms.expect("summary latency");
+                    assert!(s.samples > 100 && s.p50 > 0.0 && s.p50 < 50.0, "{what}: {s:?}");
+                }
+                _ => assert!(f.summary_latency_ms.is_none(), "{what}"),
+            }
+            assert_eq!((e.mode, e.variant), (reference.mode, reference.variant));
+            assert!(
+                e.p50_m <= 1.5 * reference.p50_m + 0.5,
+                "{what}: median {:.2} m free-running, {:.2} m in lockstep",
+                e.p50_m,
+                reference.p50_m
+            );
+        }
+        let _ = std::fs::remove_dir_all(dir);
+    }
+}

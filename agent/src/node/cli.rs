@@ -105,10 +105,6 @@ pub fn run(args: &AgentArgs) -> Result<NodeReport> {
     let transport = open(&config).with_context(|| format!("opening the {} transport", args.transport))?;
     let report = run_node(&spec, transport.as_ref(), &opts)
         .with_context(|| format!("agent {} on run {}", spec.user, args.run))?;
-    if args.transport == BackendKind::Zenoh {
-        // Let the last puts (Bye) leave before the session closes.
-        std::thread::sleep(Duration::from_millis(100));
-    }
     drop(transport);
     Ok(report)
 }

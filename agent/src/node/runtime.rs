@@ -27,7 +27,8 @@
 //!    it arrives again. Then it steps its filter with the summaries [`Inbox::deliver`] hands
 //!    over, publishes its summary (an empty one for an inactive batch) and its estimate, and
 //!    sends `Done{tick}`.
-//! 3. On `Shutdown` it sends `Bye` with its [`wire::NodeStats`] and returns.
+//! 3. On `Shutdown` it sends `Bye` with its [`wire::NodeStats`], waits (at most 2 s) until the
+//!    world closes its control topic, and returns.
 //!
 //! Because every agent publishes a summary every tick and the barrier waits for exactly the
 //! summaries of the previous tick, each filter fuses the same summaries as in the in-process
@@ -138,6 +139,8 @@ const PING_EVERY: Duration = Duration::from_millis(20);
 const LIVENESS_EVERY: Duration = Duration::from_secs(1);
 const PEER_LIVENESS_EVERY: Duration = Duration::from_millis(100);
 const IDLE_WAIT: Duration = Duration::from_millis(200);
+/// Longest stay after `Bye` (see [`Node::linger`]).
+const LINGER: Duration = Duration::from_secs(2);
 
 fn wall_ns() -> u64 {
     SystemTime::now()
@@ -246,6 +249,7 @@ pub fn run_node(spec: &AgentSpec, transport: &dyn Transport, opts: &NodeOptions)
         let stats = node.stats;
         node.send_control(Control::Bye { agent: me, stats })?;
         node.fill_stats();
+        node.linger()?;
     }
     Ok(NodeReport {
         exit,
@@ -533,6 +537,18 @@ impl Node<'_> {
             })?;
         }
         self.prev = Some((b.tick, b.stamp_ns));
+        Ok(())
+    }
+
+    /// Stays until the world closes its control topic (it does once it holds every `Bye`), at
+    /// most [`LINGER`]. Leaving at once can take the `Bye` with us: iceoryx2 unlinks a
+    /// publisher's shared memory when its process ends, and a subscriber that had not mapped it
+    /// yet loses the sample ("Lost chunk").
+    fn linger(&mut self) -> Result<(), NodeError> {
+        let deadline = Instant::now() + LINGER;
+        while Instant::now() < deadline && self.world.inner_mut().publishers()? > 0 {
+            std::thread::sleep(Duration::from_millis(10));
+        }
         Ok(())
     }
 
