@@ -174,6 +174,7 @@ fn config(variant: Variant, particles: usize, map: &Arc<FloorMap>) -> AgentConfi
         magnetic_north_map_rad: NORTH_MAP_RAD,
         seed: 42,
         cooperation: None,
+        ranging: None,
     }
 }
 

@@ -8,7 +8,7 @@ use crate::floor_map::FloorMap;
 use crate::geometry::{P2, dist_m};
 use crate::ids::{TagId, UserId};
 use crate::joint::JointFilter;
-use crate::likelihood::{PeerSpread, RssLikelihood};
+use crate::likelihood::{PeerSpread, RangeLikelihood, RangeModel, RssLikelihood};
 use crate::motion::{AccelOutcome, MotionFrontEnd};
 use crate::particles::ParticleSet;
 use crate::path_loss::PathLossModel;
@@ -156,6 +156,8 @@ pub struct AgentConfig {
     pub seed: u64,
     /// `None`: the individual filter, peers' tags are ignored (and counted as unused).
     pub cooperation: Option<Cooperation>,
+    /// The model of [`AgentInput::ranges`]; `None`: ranges are counted as unused.
+    pub ranging: Option<RangeModel>,
 }
 
 /// What an agent needs to fuse readings of its peers' tags.
@@ -324,9 +326,21 @@ pub struct AgentInput {
     pub accel: Vec<AccelSample>,
     pub mag: Vec<MagSample>,
     pub rfid: Vec<RfidReading>,
+    /// Ranges to anchors (e.g. Wi-Fi RTT); used when the agent has a [`AgentConfig::ranging`]
+    /// model, otherwise counted as unused.
+    #[serde(default)]
+    pub ranges: Vec<RangeReading>,
     /// The latest summary received from each peer (any age: the agent ignores stale ones).
     #[serde(default)]
     pub peers: Vec<BeliefSummary>,
+}
+
+/// A measured distance to the anchor whose id is `tag` (an RTT responder, say).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct RangeReading {
+    pub stamp_ns: u64,
+    pub tag: TagId,
+    pub range_m: f64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -359,10 +373,13 @@ pub struct AgentOutput {
     pub steps: u32,
     /// Anchor readings fused.
     pub rss_updates: u32,
+    /// Ranges fused.
+    pub range_updates: u32,
     /// Peer readings fused against a summary.
     pub peer_updates: u32,
-    /// Readings of tags that are not anchors and could not be fused (no cooperation, an unknown
-    /// tag, or no recent summary of its wearer).
+    /// Readings that could not be fused: tags that are not anchors (no cooperation, an unknown
+    /// tag, or no recent summary of its wearer), ranges without a ranging model or to an
+    /// unknown anchor.
     pub unused_readings: u32,
     pub recoveries: Vec<Recovery>,
     /// Samples ignored because they held NaN or infinite values.
@@ -378,6 +395,7 @@ pub struct Agent {
     filter: JointFilter,
     anchor_rss: RssLikelihood,
     peer_rss: Option<RssLikelihood>,
+    range: Option<RangeLikelihood>,
     last_tick_ns: Option<u64>,
     seq: u64,
 }
@@ -386,11 +404,26 @@ enum Event<'a> {
     Accel(&'a AccelSample),
     Mag(&'a MagSample),
     Rfid(&'a RfidReading),
+    Range(&'a RangeReading),
 }
 
 impl Agent {
     pub fn new(cfg: AgentConfig) -> Result<Self, ConfigError> {
         validate_filter(&cfg.filter)?;
+        if let Some(r) = cfg.ranging {
+            for (key, value, ok) in [
+                ("ranging.sigma_m", r.sigma_m, r.sigma_m.is_finite() && r.sigma_m > 0.0),
+                ("ranging.bias_m", r.bias_m, r.bias_m.is_finite()),
+            ] {
+                if !ok {
+                    return Err(ConfigError::Bad {
+                        key,
+                        expected: "a positive σ and a finite bias",
+                        value,
+                    });
+                }
+            }
+        }
         let models = std::iter::once(("path_loss.sigma_db", cfg.path_loss)).chain(
             cfg.cooperation
                 .as_ref()
@@ -418,6 +451,7 @@ impl Agent {
             ),
             filter: JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), rng),
             anchor_rss: RssLikelihood::new(cfg.path_loss, f.rss_outlier_prob),
+            range: cfg.ranging.map(|m| RangeLikelihood::new(m, f.rss_outlier_prob)),
             peer_rss: cfg
                 .cooperation
                 .as_ref()
@@ -451,6 +485,7 @@ impl Agent {
             },
             steps: 0,
             rss_updates: 0,
+            range_updates: 0,
             peer_updates: 0,
             unused_readings: 0,
             recoveries: Vec::new(),
@@ -464,6 +499,7 @@ impl Agent {
         events.extend(input.accel.iter().map(|s| (s.stamp_ns, 0, Event::Accel(s))));
         events.extend(input.mag.iter().map(|s| (s.stamp_ns, 1, Event::Mag(s))));
         events.extend(input.rfid.iter().map(|s| (s.stamp_ns, 2, Event::Rfid(s))));
+        events.extend(input.ranges.iter().map(|s| (s.stamp_ns, 3, Event::Range(s))));
         events.sort_by_key(|e| (e.0, e.1));
         for (_, _, ev) in events {
             match ev {
@@ -482,6 +518,7 @@ impl Agent {
                     }
                 }
                 Event::Rfid(r) => self.on_rfid(r, &input.peers, &mut out),
+                Event::Range(r) => self.on_range(r, &mut out),
             }
         }
         if !self.cfg.variant.uses_pdr()
@@ -510,6 +547,20 @@ impl Agent {
         out.resampled = resampled;
         out.compass_calibrated = self.motion.compass_calibrated();
         out
+    }
+
+    fn on_range(&mut self, r: &RangeReading, out: &mut AgentOutput) {
+        if !r.range_m.is_finite() {
+            out.rejected_samples += 1;
+            return;
+        }
+        let anchor = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag).map(|a| a.1);
+        let (Some(l), Some(anchor)) = (self.range, anchor) else {
+            out.unused_readings += 1;
+            return;
+        };
+        self.filter.weight(0, |p| l.ln(r.range_m, dist_m(p, anchor)), r.stamp_ns, &mut out.recoveries);
+        out.range_updates += 1;
     }
 
     fn on_rfid(&mut self, r: &RfidReading, peers: &[BeliefSummary], out: &mut AgentOutput) {
@@ -587,6 +638,7 @@ mod tests {
             magnetic_north_map_rad: std::f64::consts::FRAC_PI_2,
             seed: 5,
             cooperation: None,
+            ranging: None,
         };
         Agent::new(cfg).expect("valid config")
     }
@@ -772,6 +824,7 @@ mod tests {
             magnetic_north_map_rad: 0.0,
             seed: 1,
             cooperation: None,
+            ranging: None,
         };
         assert_eq!(
             Agent::new(cfg).err(),

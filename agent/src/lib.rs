@@ -21,7 +21,10 @@ pub mod path_loss;
 pub mod pdr;
 pub mod rng;
 
-pub use agent::{Agent, AgentConfig, AgentInput, AgentOutput, Cooperation, DoubleCounting, FilterConfig, Variant};
+pub use agent::{
+    Agent, AgentConfig, AgentInput, AgentOutput, Cooperation, DoubleCounting, FilterConfig, RangeReading, Variant,
+};
+pub use likelihood::RangeModel;
 pub use belief::{BeliefSummary, SummaryCluster};
 pub use clustering::Cluster;
 pub use floor_map::FloorMap;

@@ -1,8 +1,9 @@
-//! RSS likelihoods: a reading of a tag at a known place (an anchor, or a peer inside the same joint
-//! particle), and a reading of a peer known only through its belief summary.
+//! Measurement likelihoods: RSS of a tag at a known place (an anchor, or a peer inside the same
+//! joint particle), RSS of a peer known only through its belief summary, and a range to an
+//! anchor (Wi-Fi RTT).
 //!
-//! Both are robust: a Gaussian in the dB residual mixed with a small uniform floor, so one reading
-//! through an unmodelled wall cannot kill every particle.
+//! All are robust: a Gaussian in the residual mixed with a small uniform floor, so one reading
+//! through an unmodelled wall (or one multipath range) cannot kill every particle.
 
 use crate::belief::BeliefSummary;
 use crate::geometry::P2;
@@ -11,6 +12,48 @@ use std::f64::consts::{LN_10, TAU};
 
 /// The RSS span over which an outlier reading is uniformly distributed.
 const RSS_OUTLIER_SPAN_DB: f64 = 60.0;
+/// The range span over which an outlier range is uniformly distributed.
+const RANGE_OUTLIER_SPAN_M: f64 = 50.0;
+
+/// A ranging model (e.g. Wi-Fi RTT): measured range = distance + `bias_m` + N(0, `sigma_m`²).
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct RangeModel {
+    pub bias_m: f64,
+    pub sigma_m: f64,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct RangeLikelihood {
+    bias_m: f64,
+    inv_sigma_m: f64,
+    inlier_norm: f64,
+    outlier_density: f64,
+    ln_outlier_density: f64,
+}
+
+impl RangeLikelihood {
+    pub fn new(model: RangeModel, outlier_prob: f64) -> Self {
+        let outlier_density = outlier_prob / RANGE_OUTLIER_SPAN_M;
+        RangeLikelihood {
+            bias_m: model.bias_m,
+            inv_sigma_m: 1.0 / model.sigma_m,
+            inlier_norm: (1.0 - outlier_prob) / (model.sigma_m * TAU.sqrt()),
+            outlier_density,
+            ln_outlier_density: outlier_density.ln(),
+        }
+    }
+
+    /// Log-likelihood of `range_m` measured to an anchor `dist_m` away.
+    pub fn ln(&self, range_m: f64, dist_m: f64) -> f64 {
+        let z = (range_m - self.bias_m - dist_m) * self.inv_sigma_m;
+        let z2 = z * z;
+        if z2 > 60.0 {
+            self.ln_outlier_density
+        } else {
+            (self.inlier_norm * (-0.5 * z2).exp() + self.outlier_density).ln()
+        }
+    }
+}
 
 #[derive(Debug, Clone, Copy)]
 pub struct RssLikelihood {
@@ -192,5 +235,25 @@ mod tests {
             ..peer.clone()
         };
         assert!((l.ln_peer(rss, [0.0, 0.0], &empty, fresh) - (0.05f64 / 60.0).ln()).abs() < 1e-12);
+    }
+
+    #[test]
+    fn range_likelihood_peaks_at_the_debiased_range_and_floors_far_off() {
+        let l = RangeLikelihood::new(
+            RangeModel {
+                bias_m: 0.8,
+                sigma_m: 0.5,
+            },
+            0.05,
+        );
+        let at = |d: f64| l.ln(5.8, d);
+        // Peak at range − bias, symmetric, and one σ off costs about ½ in log-likelihood.
+        assert!(at(5.0) > at(4.9) && at(5.0) > at(5.1));
+        assert!((at(4.5) - at(5.5)).abs() < 1e-12);
+        assert!((at(5.0) - at(5.5) - 0.5).abs() < 0.01, "{}", at(5.0) - at(5.5));
+        // Far off, every distance gets the same outlier floor: one bad range cannot kill a
+        // particle.
+        assert_eq!(at(30.0), at(40.0));
+        assert!(at(30.0).is_finite());
     }
 }

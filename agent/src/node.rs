@@ -20,7 +20,7 @@ pub use inbox::{Delivery, Inbox};
 pub use runtime::{NodeError, NodeOptions, NodeReport, run_node};
 pub use spec::{AgentSpec, SpecError};
 
-use crate::agent::{AccelSample, AgentInput, AgentOutput, MagSample, RfidReading};
+use crate::agent::{AccelSample, AgentInput, AgentOutput, MagSample, RangeReading, RfidReading};
 use crate::belief::{BeliefSummary, SummaryCluster};
 use crate::ids::{TagId, UserId};
 use coloc_transport::codec::{Message, encoded_len};
@@ -98,6 +98,15 @@ pub fn sensors_to_wire(tick: u64, input: &AgentInput) -> wire::SensorBatch {
                 rss_dbm: r.rss_dbm,
             })
             .collect(),
+        ranges: input
+            .ranges
+            .iter()
+            .map(|r| wire::WireRange {
+                stamp_ns: r.stamp_ns,
+                tag: r.tag.0,
+                range_m: r.range_m,
+            })
+            .collect(),
     }
 }
 
@@ -128,6 +137,15 @@ pub fn sensors_from_wire(b: &wire::SensorBatch, peers: Vec<BeliefSummary>) -> Ag
                 stamp_ns: r.stamp_ns,
                 tag: TagId(r.tag),
                 rss_dbm: r.rss_dbm,
+            })
+            .collect(),
+        ranges: b
+            .ranges
+            .iter()
+            .map(|r| RangeReading {
+                stamp_ns: r.stamp_ns,
+                tag: TagId(r.tag),
+                range_m: r.range_m,
             })
             .collect(),
         peers,

@@ -56,6 +56,7 @@ fn spec() -> AgentSpec {
         seed: 3,
         cooperation: None,
         delivery: Default::default(),
+        ranging: None,
     }
 }
 
@@ -135,6 +136,7 @@ fn batch(tick: u64) -> SensorBatch {
             tag: 1,
             rss_dbm: [Some(-55.0), None],
         }],
+        ranges: Vec::new(),
     }
 }
 

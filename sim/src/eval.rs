@@ -282,6 +282,7 @@ fn agent_config(
         magnetic_north_map_rad: std::f64::consts::FRAC_PI_2,
         seed,
         cooperation: None,
+        ranging: None,
     }
 }
 

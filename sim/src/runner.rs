@@ -283,6 +283,7 @@ pub(crate) fn input_for(rec: &UserRecording, prev_ns: u64, now_ns: u64, peers: V
         accel: window(&rec.accel, |s| s.stamp_ns, prev_ns, now_ns).to_vec(),
         mag: window(&rec.mag, |s| s.stamp_ns, prev_ns, now_ns).to_vec(),
         rfid: window(&rec.rfid, |s| s.stamp_ns, prev_ns, now_ns).to_vec(),
+        ranges: Vec::new(),
         peers,
     }
 }
@@ -373,6 +374,7 @@ pub(crate) fn agent_configs(
                     .map(|p| (p.tag, p.user))
                     .collect(),
             }),
+            ranging: None,
         })
         .collect()
 }

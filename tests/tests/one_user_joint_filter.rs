@@ -29,6 +29,7 @@ fn joint_filter_with_one_user_equals_the_agent() {
             magnetic_north_map_rad: sc.floor.magnetic_north_rad,
             seed,
             cooperation: None,
+            ranging: None,
         })
         .expect("agent");
         let mut joint = CentralFilter::new(
@@ -61,6 +62,7 @@ fn joint_filter_with_one_user_equals_the_agent() {
                 accel: rec.accel.iter().filter(|s| within(s.stamp_ns)).copied().collect(),
                 mag: rec.mag.iter().filter(|s| within(s.stamp_ns)).copied().collect(),
                 rfid: rec.rfid.iter().filter(|s| within(s.stamp_ns)).copied().collect(),
+                ranges: Vec::new(),
                 peers: Vec::new(),
             };
             let a = agent.step(&input);

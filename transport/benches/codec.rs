@@ -47,6 +47,7 @@ fn messages() -> Vec<(&'static str, Message)> {
                 rss_dbm: [Some(-61.0 - i as f64), if i % 2 == 0 { None } else { Some(-70.5) }],
             })
             .collect(),
+        ranges: Vec::new(),
     };
     vec![
         ("sensors", Message::Sensors(sensors)),

@@ -363,7 +363,7 @@ pub fn decode_expect(bytes: &[u8], expected: MessageKind) -> Result<(Header, Mes
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::wire::{NodeStats, WireAccel, WireCluster, WireMag, WireRfid};
+    use crate::wire::{NodeStats, WireAccel, WireCluster, WireMag, WireRange, WireRfid};
     use rand::{Rng, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 
@@ -413,6 +413,11 @@ mod tests {
                     rss_dbm: [Some(-55.25), Some(-57.0)],
                 },
             ],
+            ranges: vec![WireRange {
+                stamp_ns: 4,
+                tag: 3,
+                range_m: 4.25,
+            }],
         };
         vec![
             Message::Sensors(sensors),

@@ -59,6 +59,19 @@ pub struct SensorBatch {
     pub mag: Vec<WireMag>,
     /// RFID readings, in time order.
     pub rfid: Vec<WireRfid>,
+    /// Ranges to anchors (e.g. Wi-Fi RTT), in time order.
+    pub ranges: Vec<WireRange>,
+}
+
+/// A measured distance to an anchor.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+pub struct WireRange {
+    /// Measurement time, ns.
+    pub stamp_ns: u64,
+    /// The anchor's id.
+    pub tag: u32,
+    /// Measured distance, m.
+    pub range_m: f64,
 }
 
 /// One Gaussian cluster of a belief summary.

@@ -35,6 +35,7 @@ use crate::floor_map::{FloorMap, MapError};
 use crate::geometry::P2;
 use crate::ids::{TagId, UserId};
 use crate::node::inbox::Delivery;
+use crate::likelihood::RangeModel;
 use crate::path_loss::PathLossModel;
 
 /// A fixed anchor tag.
@@ -112,6 +113,9 @@ pub struct AgentSpec {
     /// How peer summaries are delivered (simulation perturbations); default: as received.
     #[serde(default)]
     pub delivery: Delivery,
+    /// The model of range readings (e.g. Wi-Fi RTT); `None`: ranges are not used.
+    #[serde(default)]
+    pub ranging: Option<RangeModel>,
 }
 
 /// Why a spec could not be read or used.
@@ -177,6 +181,7 @@ impl AgentSpec {
                     .collect(),
             }),
             delivery,
+            ranging: cfg.ranging,
         }
     }
 
@@ -197,6 +202,7 @@ impl AgentSpec {
                 path_loss: c.path_loss,
                 peer_tags: c.peers.iter().map(|p| (TagId(p.tag), UserId(p.user))).collect(),
             }),
+            ranging: self.ranging,
         })
     }
 
