@@ -668,6 +668,7 @@ mod tests {
             accel,
             mag,
             rfid: Vec::new(),
+            ranges: Vec::new(),
             peers: Vec::new(),
         }
     }

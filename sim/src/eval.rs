@@ -52,7 +52,8 @@ use coloc_agent::floor_map::FloorMap;
 use coloc_agent::geometry::{P2, dist_m};
 use coloc_agent::path_loss::fit_path_loss;
 use coloc_agent::{
-    Agent, AgentConfig, BeliefSummary, Cooperation, FilterConfig, PathLossModel, TagId, UserId, Variant,
+    Agent, AgentConfig, BeliefSummary, Cooperation, FilterConfig, PathLossModel, RangeModel, RangeReading, TagId, UserId,
+    Variant,
 };
 use serde::Serialize;
 use std::fmt::Write as _;
@@ -609,6 +610,22 @@ fn scan_readings(s: &PhoneScan) -> Vec<RfidReading> {
         .collect()
 }
 
+/// The RTT ranges of one scan (AP k is tag k, like its RSS).
+fn scan_ranges(s: &PhoneScan) -> Vec<RangeReading> {
+    let t = s.stamp_ns();
+    s.aps
+        .iter()
+        .enumerate()
+        .filter_map(|(k, o)| {
+            o.map(|o| RangeReading {
+                stamp_ns: t,
+                tag: TagId(k as u32 + 1),
+                range_m: o.rtt_dist_m,
+            })
+        })
+        .collect()
+}
+
 fn rtt_filter_config(random_walk_sigma: f64) -> FilterConfig {
     FilterConfig {
         particles: RTT_PARTICLES,
@@ -617,17 +634,19 @@ fn rtt_filter_config(random_walk_sigma: f64) -> FilterConfig {
     }
 }
 
-/// The `rss` filter over one phone's fresh scans; (stamp, truth, estimate) per scan.
+/// The `rss` filter over one phone's fresh scans (and their RTT ranges, given a `ranging`
+/// model); (stamp, truth, estimate) per scan.
 pub fn rtt_rss_filter(
     log: &PhoneLog,
     aps: &[(u32, P2)],
     model: PathLossModel,
+    ranging: Option<RangeModel>,
     map: &Arc<FloorMap>,
     random_walk_sigma: f64,
     seed: u64,
 ) -> Result<Vec<(u64, P2, P2)>> {
     let anchors = aps.iter().map(|&(n, p)| (TagId(n), p)).collect();
-    let cfg = agent_config(
+    let mut cfg = agent_config(
         Variant::Rss,
         rtt_filter_config(random_walk_sigma),
         model,
@@ -635,6 +654,7 @@ pub fn rtt_rss_filter(
         map,
         seed,
     );
+    cfg.ranging = ranging;
     let mut agent = Agent::new(cfg).context("agent configuration")?;
     let mut out = Vec::new();
     for s in log.fresh_scans() {
@@ -642,6 +662,7 @@ pub fn rtt_rss_filter(
         let o = agent.step(&AgentInput {
             stamp_ns: t,
             rfid: scan_readings(s),
+            ranges: if ranging.is_some() { scan_ranges(s) } else { Vec::new() },
             ..AgentInput::default()
         });
         out.push((t, s.truth_m, o.estimate_m));
@@ -792,6 +813,8 @@ pub struct PairSetup<'a> {
     /// of that peer since its summary.
     pub random_walk_sigma: [f64; 2],
     pub map: &'a Arc<FloorMap>,
+    /// The RTT model of M1 and M2 (circle 1); `None`: RSS only.
+    pub ranging: Option<[RangeModel; 2]>,
     /// `None`: each phone's individual filter (no peer readings given). Otherwise the user→user
     /// model and the phone-to-phone readings, each given to both agents (one RSS per row: the
     /// link is read once and both ends use it).
@@ -815,6 +838,7 @@ pub fn rtt_pair_filters(walk: &Walk, setup: &PairSetup<'_>, seed: u64) -> Result
         filter.peer_drift_sigma_m_per_sqrt_s = setup.random_walk_sigma[1 - i];
         let mut cfg = agent_config(Variant::Rss, filter, setup.models[i], anchors.clone(), setup.map, seed);
         cfg.user = users[i];
+        cfg.ranging = setup.ranging.map(|r| r[i]);
         cfg.cooperation = setup.peer.map(|(model, _)| Cooperation {
             path_loss: model,
             peer_tags: vec![(tags[1 - i], users[1 - i])],
@@ -838,8 +862,12 @@ pub fn rtt_pair_filters(walk: &Walk, setup: &PairSetup<'_>, seed: u64) -> Result
         for i in 0..2 {
             let mut rfid = Vec::new();
             let mut scored = None;
+            let mut ranges = Vec::new();
             while let Some(s) = scans[i].get(next_scan[i]).filter(|s| s.stamp_ns() <= t) {
                 rfid.extend(scan_readings(s));
+                if setup.ranging.is_some() {
+                    ranges.extend(scan_ranges(s));
+                }
                 scored = Some(s.truth_m);
                 next_scan[i] += 1;
             }
@@ -851,6 +879,7 @@ pub fn rtt_pair_filters(walk: &Walk, setup: &PairSetup<'_>, seed: u64) -> Result
             let o = agents[i].step(&AgentInput {
                 stamp_ns: t,
                 rfid,
+                ranges,
                 peers: published[1 - i].iter().cloned().collect(),
                 ..AgentInput::default()
             });
@@ -875,21 +904,44 @@ pub fn rtt_pair_filters(walk: &Walk, setup: &PairSetup<'_>, seed: u64) -> Result
 /// A phone's circle-1 calibration and the choices made on circle 1.
 struct PhoneSetup {
     cal: PhoneCalibration,
+    /// The random-walk σ and its circle-1 median, RSS only and with RTT.
     random_walk_sigma: f64,
     random_walk_c1_p50_m: f64,
+    rtt_random_walk_sigma: f64,
+    rtt_random_walk_c1_p50_m: f64,
     kalman_accel_sigma: f64,
+}
+
+impl PhoneSetup {
+    /// The filter's RTT model: circle 1's bias and spread (at least 0.3 m, the same floor as
+    /// the Kalman baseline's).
+    fn ranging(&self) -> RangeModel {
+        RangeModel {
+            bias_m: self.cal.rtt_bias_m,
+            sigma_m: self.cal.rtt_sigma_m.max(0.3),
+        }
+    }
 }
 
 fn phone_setup(calib_log: &PhoneLog, aps: &[(u32, P2)], map: &Arc<FloorMap>, seed: u64) -> Result<PhoneSetup> {
     let cal = calibrate_phone(calib_log)?;
-    let mut best_rw = (f64::INFINITY, RANDOM_WALK_CANDIDATES[0]);
-    for &s in &RANDOM_WALK_CANDIDATES {
-        let pts = rtt_rss_filter(calib_log, aps, cal.rss.model, map, s, seed)?;
-        let (p50, _) = p50_p90(&pts.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>());
-        if p50 < best_rw.0 {
-            best_rw = (p50, s);
+    let ranging = RangeModel {
+        bias_m: cal.rtt_bias_m,
+        sigma_m: cal.rtt_sigma_m.max(0.3),
+    };
+    let best_random_walk = |ranging: Option<RangeModel>| -> Result<(f64, f64)> {
+        let mut best = (f64::INFINITY, RANDOM_WALK_CANDIDATES[0]);
+        for &s in &RANDOM_WALK_CANDIDATES {
+            let pts = rtt_rss_filter(calib_log, aps, cal.rss.model, ranging, map, s, seed)?;
+            let (p50, _) = p50_p90(&pts.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>());
+            if p50 < best.0 {
+                best = (p50, s);
+            }
         }
-    }
+        Ok(best)
+    };
+    let best_rw = best_random_walk(None)?;
+    let best_rtt_rw = best_random_walk(Some(ranging))?;
     let rtt_fixes_c1 = scan_fixes(calib_log, map.bounds_m(), |s| {
         rtt_multilateration(s, aps, cal.rtt_bias_m)
     });
@@ -905,6 +957,8 @@ fn phone_setup(calib_log: &PhoneLog, aps: &[(u32, P2)], map: &Arc<FloorMap>, see
         cal,
         random_walk_sigma: best_rw.1,
         random_walk_c1_p50_m: best_rw.0,
+        rtt_random_walk_sigma: best_rtt_rw.1,
+        rtt_random_walk_c1_p50_m: best_rtt_rw.0,
         kalman_accel_sigma: best_q.1,
     })
 }
@@ -961,6 +1015,9 @@ impl Rows {
 pub const RSS_INDIVIDUAL: &str = "rss filter (individual)";
 /// The label of the cooperative filter rows.
 pub const RSS_COOPERATIVE: &str = "rss filter (cooperative)";
+/// The labels of the filter rows that also fuse the RTT ranges.
+pub const RTT_INDIVIDUAL: &str = "rss + rtt filter (individual)";
+pub const RTT_COOPERATIVE: &str = "rss + rtt filter (cooperative)";
 /// The label of the diagnostic rows (in `summary.json` notes only).
 pub const RSS_COOPERATIVE_REFIT: &str = "rss filter (cooperative, peer refit on this circle)";
 
@@ -1003,6 +1060,8 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
                 "rtt_sigma_m": s.cal.rtt_sigma_m,
                 "random_walk_sigma_m_per_sqrt_s": s.random_walk_sigma,
                 "random_walk_circle1_p50_m": s.random_walk_c1_p50_m,
+                "rtt_filter_random_walk_sigma_m_per_sqrt_s": s.rtt_random_walk_sigma,
+                "rtt_filter_random_walk_circle1_p50_m": s.rtt_random_walk_c1_p50_m,
                 "kalman_accel_sigma_mps2": s.kalman_accel_sigma,
             }),
         );
@@ -1016,6 +1075,8 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
     notes.insert("peer_calibration_circle1".into(), serde_json::to_value(peer_cal)?);
     let models = [setups[0].cal.rss.model, setups[1].cal.rss.model];
     let rw = [setups[0].random_walk_sigma, setups[1].random_walk_sigma];
+    let rtt_rw = [setups[0].rtt_random_walk_sigma, setups[1].rtt_random_walk_sigma];
+    let ranging = [setups[0].ranging(), setups[1].ranging()];
     let mut acc = Rows::default();
     let mut diagnostic = Rows::default();
     let mut peer_notes = Vec::new();
@@ -1026,11 +1087,21 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
             models,
             random_walk_sigma: rw,
             map: &map,
+            ranging: None,
             peer: None,
         };
         let coop_setup = PairSetup {
             peer: Some((peer_cal.model, &readings)),
             ..base
+        };
+        let rtt_base = PairSetup {
+            random_walk_sigma: rtt_rw,
+            ranging: Some(ranging),
+            ..base
+        };
+        let rtt_coop = PairSetup {
+            peer: Some((peer_cal.model, &readings)),
+            ..rtt_base
         };
         // Diagnostic only (it fits on the evaluated circle): the peer P0 and σ refitted on this
         // circle's own readings, to tell a gain from the readings' information from one that
@@ -1043,10 +1114,14 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
         let mut individual = Vec::new();
         let mut cooperative = Vec::new();
         let mut refitted = Vec::new();
+        let mut rtt_individual = Vec::new();
+        let mut rtt_cooperative = Vec::new();
         for r in 0..opts.runs {
             let seed = opts.seed + u64::from(r);
             individual.push(rtt_pair_filters(w, &base, seed)?);
             cooperative.push(rtt_pair_filters(w, &coop_setup, seed)?);
+            rtt_individual.push(rtt_pair_filters(w, &rtt_base, seed)?);
+            rtt_cooperative.push(rtt_pair_filters(w, &rtt_coop, seed)?);
             if let Some(s) = &refit_setup {
                 refitted.push(rtt_pair_filters(w, s, seed)?);
             }
@@ -1116,6 +1191,8 @@ fn eval_rtt(opts: &EvalOptions) -> Result<EvalReport> {
             }
             acc.add(&walk, &groups, RSS_INDIVIDUAL, "filter", &ind);
             acc.add(&walk, &groups, RSS_COOPERATIVE, "filter", &coop);
+            acc.add(&walk, &groups, RTT_INDIVIDUAL, "filter", &scored(&rtt_individual));
+            acc.add(&walk, &groups, RTT_COOPERATIVE, "filter", &scored(&rtt_cooperative));
             let diag = scored(&refitted);
             if !diag.is_empty() {
                 diagnostic.add(&walk, &groups, RSS_COOPERATIVE_REFIT, "filter", &diag);
@@ -1354,6 +1431,7 @@ mod tests {
             models: [MODEL; 2],
             random_walk_sigma: [0.1; 2],
             map: &map,
+            ranging: None,
             peer: None,
         };
         let coop = PairSetup {

@@ -97,7 +97,7 @@ fn rtt_two_phones_walk_end_to_end() {
     assert!(wc.p50_m < 3.0, "{wc:?}");
 
     let map = rtt_map(&aps, &[&c1, &c2]).expect("bounds");
-    let pts = rtt_rss_filter(&c2.m2, &aps, cal.rss.model, &map, 0.1, 1).expect("runs");
+    let pts = rtt_rss_filter(&c2.m2, &aps, cal.rss.model, None, &map, 0.1, 1).expect("runs");
     let e = error_stats(&pts.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>());
     assert_eq!(e.samples, 687);
     // Measured 1.42 / 2.29 m (median of 5 seeds).
@@ -175,6 +175,7 @@ fn rtt_two_phones_cooperative_walk() {
         models: [cal[0].rss.model, cal[1].rss.model],
         random_walk_sigma: [1.0, 0.1],
         map: &map,
+        ranging: None,
         peer: None,
     };
     let individual = rtt_pair_filters(&c5, &base, 1).expect("runs");

@@ -323,6 +323,10 @@ mod tests {
                 peers: vec![PeerSpec { user: 2, tag: 102 }],
             }),
             delivery: Delivery::default(),
+            ranging: Some(RangeModel {
+                bias_m: 0.75,
+                sigma_m: 1.1,
+            }),
         }
     }
 
