@@ -5,6 +5,7 @@ pub mod crlb;
 pub mod datasets;
 pub mod eval;
 pub mod experiment;
+pub mod export;
 pub mod metrics;
 pub mod multiprocess;
 pub mod output;

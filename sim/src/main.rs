@@ -44,6 +44,10 @@ enum Command {
         /// Comma-separated subset of individual,centralized,decentralized.
         #[arg(long, value_delimiter = ',')]
         modes: Option<Vec<Mode>>,
+        /// Also write every simulated user's sensor streams, per run, as GetSensorData
+        /// logfiles (`runR-seedS-userU.txt`) into DIR.
+        #[arg(long, value_name = "DIR")]
+        export_logs: Option<PathBuf>,
         #[command(flatten)]
         agents: AgentRunArgs,
     },
@@ -103,8 +107,9 @@ fn real_main() -> Result<()> {
             jobs,
             variants,
             modes,
+            export_logs,
             agents,
-        } => run(scenario, runs, seed, out, jobs, variants, modes, agents),
+        } => run(scenario, runs, seed, out, jobs, variants, modes, export_logs, agents),
         Command::Agent(args) => std::process::exit(i32::from(coloc_agent::node::cli::status(&args))),
         Command::Eval {
             dataset,
@@ -245,6 +250,7 @@ fn run(
     jobs: Option<usize>,
     variants: Option<Vec<Variant>>,
     modes: Option<Vec<Mode>>,
+    export_logs: Option<PathBuf>,
     agents: AgentRunArgs,
 ) -> Result<()> {
     let sc = Scenario::load(&path)?;
@@ -281,6 +287,10 @@ fn run(
         ProgressStyle::with_template("{bar:40} {pos}/{len} mode-variant runs  {elapsed} (eta {eta})")
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
     );
+    if let Some(dir) = &export_logs {
+        let files = coloc_sim::export::export_logs(&sc, opts.seed, opts.runs, dir)?;
+        println!("wrote {} GetSensorData logfiles to {}", files.len(), dir.display());
+    }
     let report = experiment::run_with(&sc, &opts, &exec, &|| bar.inc(1))?;
     bar.finish_and_clear();
     let s = &report.summary;
