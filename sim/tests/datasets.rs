@@ -4,7 +4,7 @@
 //! The bands are generous margins around what `coloc-sim eval` measured (see the report in the
 //! README's "Real data" section): they catch a broken reader, frame or filter, not a 10 % drift.
 
-use coloc_agent::Variant;
+use coloc_agent::{RangeModel, Variant};
 use coloc_agent::geometry::dist_m;
 use coloc_sim::datasets::baselines::{
     calibrate_phone, rtt_multilateration, score_at_waypoints, weighted_centroid, xyz10_dead_reckoning,
@@ -102,6 +102,18 @@ fn rtt_two_phones_walk_end_to_end() {
     assert_eq!(e.samples, 687);
     // Measured 1.42 / 2.29 m (median of 5 seeds).
     assert!(e.p50_m < 2.8 && e.p90_m < 5.0, "{e:?}");
+
+    // With the RTT ranges too (bias and spread from circle 1, the random walk `coloc-sim eval`
+    // chooses on circle 1 for this filter).
+    let ranging = RangeModel {
+        bias_m: cal.rtt_bias_m,
+        sigma_m: cal.rtt_sigma_m.max(0.3),
+    };
+    let pts = rtt_rss_filter(&c2.m2, &aps, cal.rss.model, Some(ranging), &map, 0.4, 1).expect("runs");
+    let e = error_stats(&pts.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>());
+    // The bar for filters that use RTT is a 1.3 m median; measured 0.94 / 1.59 m on this
+    // walk in `coloc-sim eval` (5 seeds).
+    assert!(e.p50_m < 1.3 && e.p90_m < 2.5, "{e:?}");
 }
 
 fn fit<'a>(fits: &'a [FitRow], name: &str) -> &'a FitRow {
