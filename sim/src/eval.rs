@@ -257,10 +257,20 @@ const XYZ10_TICK_NS: u64 = 250_000_000;
 /// on partial arcs passes the agent's coverage check yet bends the heading (measured with it on,
 /// 3 seeds: `pdr (rv)` 5.0 / 16.9 m and `pdr-map (mag)` 2.4 / 9.0 m pooled, against 4.6 / 9.5 m
 /// for the raw heading without the map).
+///
+/// The motion noise is the one the agent had when this evaluation was built (step length
+/// 0.1 m, heading 0.15 rad, jitter 0.05 m per step). The agent's defaults were widened later for
+/// the simulated world, whose phone sways and whose yaw lags the walk (coverage there was
+/// 0.35–0.45 with these values); a real rotation-vector yaw is steadier. With the wider defaults
+/// the map matching loses the third walk (measured, 5 seeds: `pdr-map (rv)` 2.51 / 14.68 m
+/// pooled, that walk 12.6 m median), so xyz10 keeps the values it was first measured with.
 pub fn xyz10_filter() -> FilterConfig {
     FilterConfig {
         particles: 20_000,
         compass_min_samples: 1_000_000,
+        step_length_sigma_m: 0.1,
+        heading_sigma_rad: 0.15,
+        step_jitter_sigma_m: 0.05,
         ..FilterConfig::default()
     }
 }
