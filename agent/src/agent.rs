@@ -559,7 +559,12 @@ impl Agent {
             out.unused_readings += 1;
             return;
         };
-        self.filter.weight(0, |p| l.ln(r.range_m, dist_m(p, anchor)), r.stamp_ns, &mut out.recoveries);
+        self.filter.weight(
+            0,
+            |p| l.ln(r.range_m, dist_m(p, anchor)),
+            r.stamp_ns,
+            &mut out.recoveries,
+        );
         out.range_updates += 1;
     }
 

@@ -24,9 +24,9 @@ pub mod rng;
 pub use agent::{
     Agent, AgentConfig, AgentInput, AgentOutput, Cooperation, DoubleCounting, FilterConfig, RangeReading, Variant,
 };
-pub use likelihood::RangeModel;
 pub use belief::{BeliefSummary, SummaryCluster};
 pub use clustering::Cluster;
 pub use floor_map::FloorMap;
 pub use ids::{TagId, UserId};
+pub use likelihood::RangeModel;
 pub use path_loss::PathLossModel;

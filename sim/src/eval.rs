@@ -19,7 +19,9 @@
 //!   1..5): path loss and RTT bias fitted on circle 1 per phone, evaluated on circles 2–5 for
 //!   both phones: RSS weighted centroid, RSS least-squares multilateration, RTT multilateration
 //!   with the constant bias removed, the same smoothed by a constant-velocity Kalman filter, and
-//!   the agent's `rss` variant (AP RSS only, random-walk motion). Scans that repeat the previous
+//!   the agent's `rss` variant (AP RSS only, random-walk motion: the phones' IMU is logged at
+//!   2–5 Hz, too slow to see a step's bounce), and the same filter also fusing the RTT ranges
+//!   (bias and σ from circle 1, its own random-walk σ chosen on circle 1). Scans that repeat the previous
 //!   scan's AP values are dropped; every remaining scan is scored once, against the ground truth
 //!   of that row. The random-walk σ of the filter and the Kalman's process noise are chosen on
 //!   circle 1 (the calibration circle) from a fixed candidate list, never on circles 2–5.
@@ -52,8 +54,8 @@ use coloc_agent::floor_map::FloorMap;
 use coloc_agent::geometry::{P2, dist_m};
 use coloc_agent::path_loss::fit_path_loss;
 use coloc_agent::{
-    Agent, AgentConfig, BeliefSummary, Cooperation, FilterConfig, PathLossModel, RangeModel, RangeReading, TagId, UserId,
-    Variant,
+    Agent, AgentConfig, BeliefSummary, Cooperation, FilterConfig, PathLossModel, RangeModel, RangeReading, TagId,
+    UserId, Variant,
 };
 use serde::Serialize;
 use std::fmt::Write as _;

@@ -52,8 +52,11 @@ mod tests {
 
     #[test]
     fn exported_logs_read_back_as_the_simulated_samples() {
-        let sc = Scenario::load(Path::new(concat!(env!("CARGO_MANIFEST_DIR"), "/../tests/scenarios/small.toml")))
-            .expect("valid scenario");
+        let sc = Scenario::load(Path::new(concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../tests/scenarios/small.toml"
+        )))
+        .expect("valid scenario");
         let dir = std::env::temp_dir().join(format!("coloc-export-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         let files = export_logs(&sc, 3, 2, &dir).expect("written");

@@ -803,7 +803,13 @@ fn pump(slot: &mut Slot, now_ns: u64) -> Result<()> {
 fn wait_slots(slots: &[Slot], timeout: Duration) -> Result<()> {
     let subs: Vec<&dyn Subscriber> = slots
         .iter()
-        .flat_map(|s| [Some(s.control.inner()), Some(s.estimates.inner()), s.beliefs.as_ref().map(|b| b.inner())])
+        .flat_map(|s| {
+            [
+                Some(s.control.inner()),
+                Some(s.estimates.inner()),
+                s.beliefs.as_ref().map(|b| b.inner()),
+            ]
+        })
         .flatten()
         .collect();
     wait_any(&subs, timeout)?;
@@ -876,7 +882,11 @@ fn free_ticks(
             if let Some(h) = fleet.handles[i].as_mut()
                 && !h.alive()
             {
-                eprintln!("warning: run {run_id}: agent {} ended ({}): marked lost", s.user, h.status());
+                eprintln!(
+                    "warning: run {run_id}: agent {} ended ({}): marked lost",
+                    s.user,
+                    h.status()
+                );
                 s.state = State::Lost;
                 s.outage = Some(outages.len());
                 outages.push(Outage {
@@ -905,8 +915,7 @@ fn free_ticks(
         }
         let outstanding = slots.iter().any(|s| {
             s.state == State::Active
-                && s
-                    .free
+                && s.free
                     .as_ref()
                     .is_some_and(|f| f.sent.iter().zip(&f.got).any(|(a, b)| a.is_some() && b.is_none()))
         });
@@ -1085,7 +1094,16 @@ pub(crate) fn run_over_transport(
     let mut barrier_timeouts = 0;
     let mut free_running = None;
     if let Some(speedup) = exec.realtime {
-        let ticks_behind = free_ticks(&mut slots, &mut fleet, world, grid, sc.run.tick_s, speedup, &mut outages, &run_id)?;
+        let ticks_behind = free_ticks(
+            &mut slots,
+            &mut fleet,
+            world,
+            grid,
+            sc.run.tick_s,
+            speedup,
+            &mut outages,
+            &run_id,
+        )?;
         let mut f = FreeRunOutcome {
             speedup,
             ticks_behind,
@@ -1123,144 +1141,146 @@ pub(crate) fn run_over_transport(
         }
         free_running = Some(f);
     } else {
-    for (k, (t_s, windows)) in grid.iter().enumerate() {
-        let tick = k as u64;
-        let now_ns = stamp_ns(*t_s);
-        let start_s = t_s - sc.run.tick_s;
-        // Faults due before this tick.
-        for (i, s) in slots.iter_mut().enumerate() {
-            let due_kill = exec
-                .kills
-                .iter()
-                .any(|kl| kl.user == s.user && s.killed_at_s.is_none() && start_s + 1e-9 >= kl.at_s);
-            if due_kill && let Some(h) = fleet.handles[i].as_mut() {
-                h.kill();
-                s.killed_at_s = Some(start_s);
-            }
-            if let (Some(after), Some(killed), State::Lost) = (exec.restart_after_s, s.killed_at_s, s.state)
-                && !s.restarted
-                && start_s + 1e-9 >= killed + after
-            {
-                s.hello = false;
-                s.restarted = true;
-                s.state = State::Rejoining;
-                fleet.handles[i] = Some(spawner.spawn(&specs[i], s.spec_path.as_deref(), true)?);
-                if let Some(o) = s.outage {
-                    outages[o].restarted_at_s = Some(start_s);
+        for (k, (t_s, windows)) in grid.iter().enumerate() {
+            let tick = k as u64;
+            let now_ns = stamp_ns(*t_s);
+            let start_s = t_s - sc.run.tick_s;
+            // Faults due before this tick.
+            for (i, s) in slots.iter_mut().enumerate() {
+                let due_kill = exec
+                    .kills
+                    .iter()
+                    .any(|kl| kl.user == s.user && s.killed_at_s.is_none() && start_s + 1e-9 >= kl.at_s);
+                if due_kill && let Some(h) = fleet.handles[i].as_mut() {
+                    h.kill();
+                    s.killed_at_s = Some(start_s);
                 }
-                // Simulated time stands still until the new process says Hello, so it joins at
-                // this very tick whatever the machine's speed.
-                let deadline = Instant::now() + exec.startup_timeout;
-                while !s.hello && Instant::now() < deadline && fleet.handles[i].as_mut().is_some_and(Handle::alive) {
-                    pump(s, now_ns)?;
-                    let subs: Vec<&dyn Subscriber> = vec![s.control.inner()];
-                    wait_any(&subs, Duration::from_millis(20))?;
+                if let (Some(after), Some(killed), State::Lost) = (exec.restart_after_s, s.killed_at_s, s.state)
+                    && !s.restarted
+                    && start_s + 1e-9 >= killed + after
+                {
+                    s.hello = false;
+                    s.restarted = true;
+                    s.state = State::Rejoining;
+                    fleet.handles[i] = Some(spawner.spawn(&specs[i], s.spec_path.as_deref(), true)?);
+                    if let Some(o) = s.outage {
+                        outages[o].restarted_at_s = Some(start_s);
+                    }
+                    // Simulated time stands still until the new process says Hello, so it joins at
+                    // this very tick whatever the machine's speed.
+                    let deadline = Instant::now() + exec.startup_timeout;
+                    while !s.hello && Instant::now() < deadline && fleet.handles[i].as_mut().is_some_and(Handle::alive)
+                    {
+                        pump(s, now_ns)?;
+                        let subs: Vec<&dyn Subscriber> = vec![s.control.inner()];
+                        wait_any(&subs, Duration::from_millis(20))?;
+                    }
+                    if !s.hello {
+                        eprintln!(
+                            "warning: run {run_id}: the restarted agent {} did not say Hello",
+                            s.user
+                        );
+                    }
                 }
-                if !s.hello {
-                    eprintln!(
-                        "warning: run {run_id}: the restarted agent {} did not say Hello",
-                        s.user
-                    );
+                pump(s, now_ns)?;
+                if s.state == State::Rejoining && s.hello {
+                    s.state = State::Active;
+                    if let Some(o) = s.outage {
+                        outages[o].rejoined_at_s = Some(*t_s);
+                    }
                 }
             }
-            pump(s, now_ns)?;
-            if s.state == State::Rejoining && s.hello {
-                s.state = State::Active;
-                if let Some(o) = s.outage {
-                    outages[o].rejoined_at_s = Some(*t_s);
-                }
-            }
-        }
-        // This tick's batches.
-        for (i, s) in slots.iter_mut().enumerate() {
-            if s.state != State::Active {
-                continue;
-            }
-            s.estimate = None;
-            let batch = batch_for(world, i, tick, windows[i], now_ns);
-            s.sensors.send(&Message::Sensors(batch), now_ns)?;
-        }
-        // The barrier: Done (and the estimate) from every live agent.
-        let tick_started = Instant::now();
-        let mut next_check = tick_started;
-        loop {
-            let mut waiting = false;
+            // This tick's batches.
             for (i, s) in slots.iter_mut().enumerate() {
                 if s.state != State::Active {
                     continue;
                 }
-                pump(s, now_ns)?;
-                let complete = s.done.is_some_and(|d| d >= tick) && (windows[i].is_none() || s.estimate.is_some());
-                waiting |= !complete;
+                s.estimate = None;
+                let batch = batch_for(world, i, tick, windows[i], now_ns);
+                s.sensors.send(&Message::Sensors(batch), now_ns)?;
             }
-            if !waiting {
-                break;
-            }
-            let now = Instant::now();
-            let timed_out = now.duration_since(tick_started) >= exec.barrier_timeout;
-            if now >= next_check || timed_out {
-                next_check = now + Duration::from_millis(20);
+            // The barrier: Done (and the estimate) from every live agent.
+            let tick_started = Instant::now();
+            let mut next_check = tick_started;
+            loop {
+                let mut waiting = false;
                 for (i, s) in slots.iter_mut().enumerate() {
                     if s.state != State::Active {
                         continue;
                     }
+                    pump(s, now_ns)?;
                     let complete = s.done.is_some_and(|d| d >= tick) && (windows[i].is_none() || s.estimate.is_some());
-                    if complete {
-                        continue;
-                    }
-                    let exited = fleet.handles[i].as_mut().is_none_or(|h| !h.alive());
-                    if exited || timed_out {
-                        let detected_by = if exited { "process exited" } else { "barrier timeout" };
-                        if !exited {
-                            barrier_timeouts += 1;
-                            eprintln!(
-                                "warning: run {run_id}: agent {} sent nothing for tick {tick} within {:.1} s: marked lost",
-                                s.user,
-                                exec.barrier_timeout.as_secs_f64()
-                            );
-                        } else if s.killed_at_s.is_none() {
-                            let status = fleet.handles[i].as_mut().map_or("gone".into(), Handle::status);
-                            eprintln!("warning: run {run_id}: agent {} ended ({status}): marked lost", s.user);
-                        }
-                        if let Some(h) = fleet.handles[i].as_mut() {
-                            h.kill();
-                        }
-                        s.state = State::Lost;
-                        s.estimate = None;
-                        s.outage = Some(outages.len());
-                        outages.push(Outage {
-                            user: s.user,
-                            killed_at_s: s.killed_at_s,
-                            lost_at_s: *t_s,
-                            detected_by,
-                            restarted_at_s: None,
-                            rejoined_at_s: None,
-                            ticks_without_estimate: 0,
-                        });
-                    }
+                    waiting |= !complete;
                 }
-                continue;
-            }
-            wait_slots(
-                &slots,
-                next_check.saturating_duration_since(now).max(Duration::from_millis(1)),
-            )?;
-        }
-        // Score, in user order, like the in-process runner.
-        for (i, s) in slots.iter_mut().enumerate() {
-            if windows[i].is_none() {
-                continue;
-            }
-            let Some(e) = s.estimate.take() else {
-                if let Some(o) = s.outage {
-                    outages[o].ticks_without_estimate += 1;
+                if !waiting {
+                    break;
                 }
-                continue;
-            };
-            score_estimate(&mut out, e, run, &world.users[i], *t_s, bound[i][k]);
+                let now = Instant::now();
+                let timed_out = now.duration_since(tick_started) >= exec.barrier_timeout;
+                if now >= next_check || timed_out {
+                    next_check = now + Duration::from_millis(20);
+                    for (i, s) in slots.iter_mut().enumerate() {
+                        if s.state != State::Active {
+                            continue;
+                        }
+                        let complete =
+                            s.done.is_some_and(|d| d >= tick) && (windows[i].is_none() || s.estimate.is_some());
+                        if complete {
+                            continue;
+                        }
+                        let exited = fleet.handles[i].as_mut().is_none_or(|h| !h.alive());
+                        if exited || timed_out {
+                            let detected_by = if exited { "process exited" } else { "barrier timeout" };
+                            if !exited {
+                                barrier_timeouts += 1;
+                                eprintln!(
+                                    "warning: run {run_id}: agent {} sent nothing for tick {tick} within {:.1} s: marked lost",
+                                    s.user,
+                                    exec.barrier_timeout.as_secs_f64()
+                                );
+                            } else if s.killed_at_s.is_none() {
+                                let status = fleet.handles[i].as_mut().map_or("gone".into(), Handle::status);
+                                eprintln!("warning: run {run_id}: agent {} ended ({status}): marked lost", s.user);
+                            }
+                            if let Some(h) = fleet.handles[i].as_mut() {
+                                h.kill();
+                            }
+                            s.state = State::Lost;
+                            s.estimate = None;
+                            s.outage = Some(outages.len());
+                            outages.push(Outage {
+                                user: s.user,
+                                killed_at_s: s.killed_at_s,
+                                lost_at_s: *t_s,
+                                detected_by,
+                                restarted_at_s: None,
+                                rejoined_at_s: None,
+                                ticks_without_estimate: 0,
+                            });
+                        }
+                    }
+                    continue;
+                }
+                wait_slots(
+                    &slots,
+                    next_check.saturating_duration_since(now).max(Duration::from_millis(1)),
+                )?;
+            }
+            // Score, in user order, like the in-process runner.
+            for (i, s) in slots.iter_mut().enumerate() {
+                if windows[i].is_none() {
+                    continue;
+                }
+                let Some(e) = s.estimate.take() else {
+                    if let Some(o) = s.outage {
+                        outages[o].ticks_without_estimate += 1;
+                    }
+                    continue;
+                };
+                score_estimate(&mut out, e, run, &world.users[i], *t_s, bound[i][k]);
+            }
+            out.ticks += 1;
         }
-        out.ticks += 1;
-    }
     } // lockstep
 
     phase("ticks done");

@@ -142,7 +142,8 @@ impl Percentiles {
 
 fn free_run_entry(runs: &[&FreeRunOutcome]) -> Option<FreeRunEntry> {
     let first = runs.first()?;
-    let pool = |f: fn(&FreeRunOutcome) -> &Vec<f64>| -> Vec<f64> { runs.iter().flat_map(|r| f(r).iter().copied()).collect() };
+    let pool =
+        |f: fn(&FreeRunOutcome) -> &Vec<f64>| -> Vec<f64> { runs.iter().flat_map(|r| f(r).iter().copied()).collect() };
     Some(FreeRunEntry {
         speedup: first.speedup,
         estimates_expected: runs.iter().map(|r| r.estimates_expected).sum(),

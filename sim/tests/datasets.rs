@@ -4,8 +4,8 @@
 //! The bands are generous margins around what `coloc-sim eval` measured (see the report in the
 //! README's "Real data" section): they catch a broken reader, frame or filter, not a 10 % drift.
 
-use coloc_agent::{RangeModel, Variant};
 use coloc_agent::geometry::dist_m;
+use coloc_agent::{RangeModel, Variant};
 use coloc_sim::datasets::baselines::{
     calibrate_phone, rtt_multilateration, score_at_waypoints, weighted_centroid, xyz10_dead_reckoning,
 };

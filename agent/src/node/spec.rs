@@ -34,8 +34,8 @@ use crate::agent::{Agent, AgentConfig, ConfigError, Cooperation, FilterConfig, V
 use crate::floor_map::{FloorMap, MapError};
 use crate::geometry::P2;
 use crate::ids::{TagId, UserId};
-use crate::node::inbox::Delivery;
 use crate::likelihood::RangeModel;
+use crate::node::inbox::Delivery;
 use crate::path_loss::PathLossModel;
 
 /// A fixed anchor tag.
