@@ -85,6 +85,48 @@ fn run_writes_every_output_and_no_progress_bar_when_piped() {
 }
 
 #[test]
+fn export_logs_writes_one_readable_logfile_per_user_and_run() {
+    let dir = std::env::temp_dir().join(format!("coloc-cli-export-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let logs = dir.join("logs");
+    let out = coloc_sim()
+        .args(["run", "../tests/scenarios/small.toml", "--runs", "2", "--seed", "4"])
+        .args([
+            "--variants",
+            "rss",
+            "--modes",
+            "individual",
+            "--transport",
+            "in-process",
+        ])
+        .arg("--export-logs")
+        .arg(&logs)
+        .arg("--out")
+        .arg(dir.join("out"))
+        .output()
+        .expect("runs");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(stdout.contains("wrote 4 GetSensorData logfiles"), "{stdout}");
+    for (run, seed) in [(0, 4), (1, 5)] {
+        for user in [1, 2] {
+            let path = logs.join(format!("run{run}-seed{seed}-user{user}.txt"));
+            let log = coloc_sim::datasets::getsensordata::read_logfile(&path).expect("reads back");
+            assert!(
+                !log.accel.is_empty() && !log.mag.is_empty() && !log.rfid.is_empty(),
+                "{path:?}"
+            );
+            assert!(!log.posi.is_empty(), "{path:?}: the true track");
+        }
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
 fn calibrate_reports_the_fit_beside_the_truth() {
     let out = coloc_sim()
         .args(["calibrate", "../tests/scenarios/small.toml"])

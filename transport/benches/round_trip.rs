@@ -1,6 +1,9 @@
 //! Round-trip latency of a belief summary (8 clusters, encoded + sent + echoed + received +
 //! decoded) per backend: mem (echo on another thread of this process), iceoryx2 (event-driven,
 //! echo in a `coloc-transport-peer` process) and zenoh (TCP loopback, echo in a peer process).
+//! Beside them, side by side in the same run, the **raw iceoryx2** round trip of the same bytes:
+//! iceoryx2's own pub/sub and event services, no codec and none of this crate, the echo being
+//! this bench binary re-executed (`--raw-echo`). The ratio of the two is what coloc adds.
 //!
 //! `cargo bench -p coloc-transport --bench round_trip`
 
@@ -16,7 +19,7 @@ use coloc_transport::mem::MemTransport;
 use coloc_transport::wire::{BeliefSummary, WireCluster};
 use coloc_transport::zenoh::{ZenohOptions, ZenohTransport, loopback_endpoint};
 use coloc_transport::{MAX_DEPTH, Publisher, Stream, Subscriber, Topic, Transport, recv_timeout, wait_for_subscribers};
-use criterion::{Criterion, criterion_group, criterion_main};
+use criterion::{Criterion, criterion_group};
 
 fn summary() -> Message {
     Message::Belief(BeliefSummary {
@@ -100,8 +103,117 @@ fn measure(c: &mut Criterion, name: &str, (mut publisher, mut sub): Ports) {
     publisher.send(&[]).unwrap();
 }
 
+/// Raw iceoryx2: a `[u8]` pub/sub service plus an event service per direction, the same
+/// event-driven wake-up coloc uses (listener wait, no spinning).
+mod raw {
+    use ::iceoryx2::port::listener::Listener;
+    use ::iceoryx2::port::notifier::Notifier;
+    use ::iceoryx2::port::publisher::Publisher;
+    use ::iceoryx2::port::subscriber::Subscriber;
+    use ::iceoryx2::prelude::*;
+    use std::time::Duration;
+
+    pub struct Ends {
+        _node: Node<ipc::Service>,
+        publisher: Publisher<ipc::Service, [u8], ()>,
+        notifier: Notifier<ipc::Service>,
+        subscriber: Subscriber<ipc::Service, [u8], ()>,
+        listener: Listener<ipc::Service>,
+    }
+
+    pub fn ends(send: &str, recv: &str) -> Ends {
+        let node = NodeBuilder::new()
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .unwrap();
+        let name = |s: &str| -> ServiceName { s.try_into().unwrap() };
+        let out = node
+            .service_builder(&name(send))
+            .publish_subscribe::<[u8]>()
+            .open_or_create()
+            .unwrap();
+        let out_event = node.service_builder(&name(send)).event().open_or_create().unwrap();
+        let inn = node
+            .service_builder(&name(recv))
+            .publish_subscribe::<[u8]>()
+            .open_or_create()
+            .unwrap();
+        let in_event = node.service_builder(&name(recv)).event().open_or_create().unwrap();
+        Ends {
+            publisher: out.publisher_builder().initial_max_slice_len(4096).create().unwrap(),
+            notifier: out_event.notifier_builder().create().unwrap(),
+            subscriber: inn.subscriber_builder().create().unwrap(),
+            listener: in_event.listener_builder().create().unwrap(),
+            _node: node,
+        }
+    }
+
+    impl Ends {
+        pub fn send(&self, bytes: &[u8]) {
+            let sample = self.publisher.loan_slice_uninit(bytes.len()).unwrap();
+            sample.write_from_slice(bytes).send().unwrap();
+            self.notifier.notify().unwrap();
+        }
+
+        /// The next message (copied out), or `None` after 2 s without one.
+        pub fn recv(&self) -> Option<Vec<u8>> {
+            for _ in 0..2000 {
+                if let Some(s) = self.subscriber.receive().unwrap() {
+                    return Some(s.payload().to_vec());
+                }
+                self.listener.timed_wait(|_| {}, Duration::from_millis(1)).unwrap();
+            }
+            None
+        }
+    }
+
+    /// The echo process: sends every message back until an empty one.
+    pub fn echo(ping: &str, pong: &str) {
+        let e = ends(pong, ping);
+        println!("READY");
+        while let Some(m) = e.recv() {
+            e.send(&m);
+            if m.is_empty() {
+                break;
+            }
+        }
+    }
+}
+
+fn raw_iceoryx2(c: &mut Criterion, pid: u32) {
+    let (ping, pong) = (
+        format!("coloc-bench-raw-{pid}/ping"),
+        format!("coloc-bench-raw-{pid}/pong"),
+    );
+    let ends = raw::ends(&ping, &pong);
+    let mut child = Command::new(std::env::current_exe().unwrap())
+        .args(["--raw-echo", &ping, &pong])
+        .stdout(Stdio::piped())
+        .stdin(Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut line = String::new();
+    BufReader::new(child.stdout.take().unwrap())
+        .read_line(&mut line)
+        .unwrap();
+    assert_eq!(line.trim(), "READY", "raw echo did not start");
+    let msg = summary();
+    let bytes = encode(&Header::for_message(&msg, 1, 0, 0), &msg).unwrap();
+    c.bench_function("round_trip/iceoryx2_raw_process", |b| {
+        b.iter(|| {
+            ends.send(&bytes);
+            let back = ends.recv().expect("raw echo lost");
+            assert_eq!(back.len(), bytes.len());
+        })
+    });
+    ends.send(&[]);
+    let _ = ends.recv();
+    let _ = child.wait();
+}
+
 fn bench(c: &mut Criterion) {
     let pid = std::process::id();
+    raw_iceoryx2(c, pid);
     {
         let run = format!("bench-mem-{pid}");
         let bus = MemTransport::new();
@@ -155,4 +267,14 @@ criterion_group! {
     config = Criterion::default().sample_size(30).measurement_time(std::time::Duration::from_secs(4)).warm_up_time(std::time::Duration::from_secs(1));
     targets = bench
 }
-criterion_main!(benches);
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    if let [_, flag, ping, pong] = args.as_slice()
+        && flag == "--raw-echo"
+    {
+        raw::echo(ping, pong);
+        return;
+    }
+    benches();
+    Criterion::default().configure_from_args().final_summary();
+}
