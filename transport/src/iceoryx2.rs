@@ -11,8 +11,10 @@
 //! - Payloads are slices: a publisher starts with room for [`INITIAL_SLICE_BYTES`] and grows its
 //!   data segment by powers of two for larger messages (up to [`crate::MAX_PAYLOAD_BYTES`]).
 //!   Shared memory per publisher ≈ max_subscribers × (depth + 1) × largest slice.
-//! - The explicit default [`Config`] is always used: iceoryx2 never reads
-//!   `./config/iceoryx2.toml` (or a user/global config file). Signal handling is disabled
+//! - The explicit default [`Config`] is used for every node and service, so no iceoryx2 config
+//!   file changes coloc's services. One exception inside iceoryx2: removing a dead node whose
+//!   details cannot be read falls back to its global config, which looks for config files and,
+//!   finding none, logs "No config file was loaded" once. Signal handling is disabled
 //!   (`SignalHandlingMode::Disabled`): the process owner decides about Ctrl-C.
 //! - Start-up cleanup: [`IceoryxTransport::new`] lists all nodes (`Node::list`) and removes the
 //!   stale resources of dead ones (a crashed or killed process), so a new run can start.
