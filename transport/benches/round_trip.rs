@@ -45,30 +45,30 @@ impl Drop for Echo {
     }
 }
 
-fn spawn_echo(run: &str, backend_args: &[String]) -> Echo {
-    let mut child = Command::new(env!("CARGO_BIN_EXE_coloc-transport-peer"))
-        .arg("echo")
-        .args(backend_args)
-        .args([
-            "--run",
-            run,
-            "--agent",
-            "1",
-            "--in-stream",
-            "belief",
-            "--out-stream",
-            "estimate",
-        ])
-        .stdout(Stdio::piped())
-        .stdin(Stdio::null())
-        .spawn()
-        .unwrap();
+/// Starts an echo process and waits for its `READY` line.
+fn start_echo(mut command: Command) -> Echo {
+    let mut child = command.stdout(Stdio::piped()).stdin(Stdio::null()).spawn().unwrap();
     let mut line = String::new();
     BufReader::new(child.stdout.take().unwrap())
         .read_line(&mut line)
         .unwrap();
     assert_eq!(line.trim(), "READY", "echo peer did not start");
     Echo(child)
+}
+
+fn spawn_echo(run: &str, backend_args: &[String]) -> Echo {
+    let mut command = Command::new(env!("CARGO_BIN_EXE_coloc-transport-peer"));
+    command.arg("echo").args(backend_args).args([
+        "--run",
+        run,
+        "--agent",
+        "1",
+        "--in-stream",
+        "belief",
+        "--out-stream",
+        "estimate",
+    ]);
+    start_echo(command)
 }
 
 type Ports = (Box<dyn Publisher>, Box<dyn Subscriber>);
@@ -186,17 +186,9 @@ fn raw_iceoryx2(c: &mut Criterion, pid: u32) {
         format!("coloc-bench-raw-{pid}/pong"),
     );
     let ends = raw::ends(&ping, &pong);
-    let mut child = Command::new(std::env::current_exe().unwrap())
-        .args(["--raw-echo", &ping, &pong])
-        .stdout(Stdio::piped())
-        .stdin(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(child.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    assert_eq!(line.trim(), "READY", "raw echo did not start");
+    let mut command = Command::new(std::env::current_exe().unwrap());
+    command.args(["--raw-echo", &ping, &pong]);
+    let _echo = start_echo(command);
     let msg = summary();
     let bytes = encode(&Header::for_message(&msg, 1, 0, 0), &msg).unwrap();
     c.bench_function("round_trip/iceoryx2_raw_process", |b| {
@@ -208,7 +200,6 @@ fn raw_iceoryx2(c: &mut Criterion, pid: u32) {
     });
     ends.send(&[]);
     let _ = ends.recv();
-    let _ = child.wait();
 }
 
 fn bench(c: &mut Criterion) {
