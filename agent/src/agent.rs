@@ -113,6 +113,11 @@ pub enum DoubleCounting {
     /// summary: all peers together count as one independent source, as covariance intersection
     /// would weigh estimates whose correlation is unknown.
     SplitAmongPeers,
+    /// Publish the belief of a second, individual filter (same steps, anchors and ranges, no
+    /// peer readings) and fuse peers into the estimate only: a summary then never holds what
+    /// its receiver told its sender, and peers' summaries are independent of each other, so
+    /// every peer reading counts in full. Costs a second filter per agent.
+    PublishIndividual,
     /// Every peer reading counts in full (no rule; for comparison).
     None,
 }
@@ -393,6 +398,8 @@ pub struct Agent {
     cfg: AgentConfig,
     motion: MotionFrontEnd,
     filter: JointFilter,
+    /// [`DoubleCounting::PublishIndividual`]: the filter whose belief is published.
+    own: Option<JointFilter>,
     anchor_rss: RssLikelihood,
     peer_rss: Option<RssLikelihood>,
     range: Option<RangeLikelihood>,
@@ -450,6 +457,12 @@ impl Agent {
                 cfg.magnetic_north_map_rad,
             ),
             filter: JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), rng),
+            own: (cfg.cooperation.is_some() && f.double_counting == DoubleCounting::PublishIndividual).then(|| {
+                // The main filter's stream: the published belief is then exactly what this
+                // user's individual filter would hold.
+                let rng = stream(cfg.seed, "filter", u64::from(cfg.user.0) << 8 | cfg.variant as u64);
+                JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), rng)
+            }),
             anchor_rss: RssLikelihood::new(cfg.path_loss, f.rss_outlier_prob),
             range: cfg.ranging.map(|m| RangeLikelihood::new(m, f.rss_outlier_prob)),
             peer_rss: cfg
@@ -494,6 +507,9 @@ impl Agent {
             resampled: false,
         };
         self.filter.init();
+        if let Some(own) = self.own.as_mut() {
+            own.init();
+        }
         let mut events: Vec<(u64, u8, Event<'_>)> =
             Vec::with_capacity(input.accel.len() + input.mag.len() + input.rfid.len());
         events.extend(input.accel.iter().map(|s| (s.stamp_ns, 0, Event::Accel(s))));
@@ -510,6 +526,9 @@ impl Agent {
                     AccelOutcome::Step(step) => {
                         out.steps += 1;
                         self.filter.step_user(0, &step, &mut out.recoveries);
+                        if let Some(own) = self.own.as_mut() {
+                            own.step_user(0, &step, &mut out.recoveries);
+                        }
                     }
                 },
                 Event::Mag(s) => {
@@ -524,21 +543,30 @@ impl Agent {
         if !self.cfg.variant.uses_pdr()
             && let Some(last) = self.last_tick_ns
         {
-            self.filter.diffuse(input.stamp_ns.saturating_sub(last) as f64 * 1e-9);
+            let dt_s = input.stamp_ns.saturating_sub(last) as f64 * 1e-9;
+            self.filter.diffuse(dt_s);
+            if let Some(own) = self.own.as_mut() {
+                own.diffuse(dt_s);
+            }
         }
         self.last_tick_ns = Some(input.stamp_ns);
         let (beliefs, resampled) = self.filter.estimate();
+        let published = self.own.as_mut().map(|own| own.estimate().0);
         if let Some(b) = beliefs.into_iter().next() {
             if let Some(best) = b.clusters.first() {
                 out.estimate_m = best.mean_m;
             }
             out.credible90_m = b.credible90_m;
+            let summarized = match published.as_ref().and_then(|p| p.first()) {
+                Some(own) => own,
+                None => &b,
+            };
             out.summary = BeliefSummary::from_belief(
                 self.cfg.user,
                 self.seq,
                 input.stamp_ns,
-                &b.clusters,
-                (b.mean_m, b.cov_m2),
+                &summarized.clusters,
+                (summarized.mean_m, summarized.cov_m2),
                 self.cfg.filter.summary_max_clusters,
             );
             out.clusters = b.clusters;
@@ -547,6 +575,14 @@ impl Agent {
         out.resampled = resampled;
         out.compass_calibrated = self.motion.compass_calibrated();
         out
+    }
+
+    /// A reading of something at a known place (anchor RSS, a range): both filters take it.
+    fn weight_known(&mut self, ln_likelihood: impl Fn(P2) -> f64, stamp_ns: u64, out: &mut AgentOutput) {
+        self.filter.weight(0, &ln_likelihood, stamp_ns, &mut out.recoveries);
+        if let Some(own) = self.own.as_mut() {
+            own.weight(0, &ln_likelihood, stamp_ns, &mut out.recoveries);
+        }
     }
 
     fn on_range(&mut self, r: &RangeReading, out: &mut AgentOutput) {
@@ -559,12 +595,7 @@ impl Agent {
             out.unused_readings += 1;
             return;
         };
-        self.filter.weight(
-            0,
-            |p| l.ln(r.range_m, dist_m(p, anchor)),
-            r.stamp_ns,
-            &mut out.recoveries,
-        );
+        self.weight_known(|p| l.ln(r.range_m, dist_m(p, anchor)), r.stamp_ns, out);
         out.range_updates += 1;
     }
 
@@ -576,12 +607,7 @@ impl Agent {
         let Some(rss) = r.mean_rss_dbm() else { return };
         if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
             let l = self.anchor_rss;
-            self.filter.weight(
-                0,
-                |p| l.ln_known(rss, dist_m(p, anchor)),
-                r.stamp_ns,
-                &mut out.recoveries,
-            );
+            self.weight_known(|p| l.ln_known(rss, dist_m(p, anchor)), r.stamp_ns, out);
             out.rss_updates += 1;
             return;
         }
@@ -603,7 +629,7 @@ impl Agent {
         };
         let omega = match f.double_counting {
             DoubleCounting::SplitAmongPeers => 1.0 / peers.iter().filter(fresh).count().max(1) as f64,
-            DoubleCounting::None => 1.0,
+            DoubleCounting::PublishIndividual | DoubleCounting::None => 1.0,
         };
         self.filter.weight(
             0,
@@ -808,6 +834,53 @@ mod tests {
             }
         }
         assert_eq!(total, (30, 10));
+    }
+
+    #[test]
+    fn publish_individual_sends_exactly_the_individual_belief_and_fuses_peers_into_the_estimate() {
+        use crate::belief::SummaryCluster;
+        let model = PathLossModel {
+            p0_dbm: -50.0,
+            exponent: 2.0,
+            sigma_db: 3.0,
+        };
+        let alone_cfg = agent(Variant::PdrMap, vec![], [0.0, 0.0, 40.0, 40.0]).cfg;
+        let mut coop_cfg = alone_cfg.clone();
+        coop_cfg.filter.double_counting = DoubleCounting::PublishIndividual;
+        coop_cfg.cooperation = Some(Cooperation {
+            path_loss: model,
+            peer_tags: vec![(TagId(102), UserId(2))],
+        });
+        let mut alone = Agent::new(alone_cfg).expect("valid");
+        let mut coop = Agent::new(coop_cfg).expect("valid");
+        let mut estimates_differ = false;
+        for k in 0..30u64 {
+            let mut input = tick(k, true);
+            input.rfid.push(RfidReading {
+                stamp_ns: input.stamp_ns,
+                tag: TagId(102),
+                rss_dbm: [Some(model.expected_rss_dbm(3.0)), None],
+            });
+            input.peers = vec![BeliefSummary {
+                user: UserId(2),
+                seq: k,
+                stamp_ns: input.stamp_ns,
+                clusters: vec![SummaryCluster {
+                    weight: 1.0,
+                    mean_m: [30.0, 30.0],
+                    cov_m2: [0.5, 0.0, 0.5],
+                }],
+            }];
+            let (a, c) = (alone.step(&input), coop.step(&input));
+            assert_eq!(a.unused_readings, 1);
+            assert_eq!(c.peer_updates, 1);
+            assert_eq!(
+                a.summary, c.summary,
+                "tick {k}: the published belief is the individual one"
+            );
+            estimates_differ |= a.estimate_m != c.estimate_m;
+        }
+        assert!(estimates_differ, "the peer readings reach the estimate");
     }
 
     #[test]
