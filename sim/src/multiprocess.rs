@@ -1,5 +1,5 @@
 //! The multi-process simulator: the world in this process drives one agent per user over a
-//! transport, in lockstep.
+//! transport, in lockstep (or free-running, `--realtime`: see [`free_ticks`]).
 //!
 //! - `--transport iceoryx2` (the default of `coloc-sim run`) or `zenoh`: one `coloc-agent`
 //!   process per user ([`AgentProgram`]); `mem`: the same agent loop
@@ -30,6 +30,11 @@
 //!   leaves within about a second: its loop checks that the world's control topic still has
 //!   a publisher (and gives up after 30 s of silence in any case). iceoryx2 resources of dead
 //!   processes are removed when a transport starts and again when a run ends.
+//! - **Free-running** (`--realtime SPEEDUP`): agents without `--lockstep`; the world sends each
+//!   tick's batches at its wall-clock time and records every estimate as it arrives (and each
+//!   agent's summaries, through one more subscription, for their latency); a tick's estimate
+//!   that never comes back is counted missing. Latencies use the envelope stamps, which every
+//!   process of a run takes from the same host clock.
 //! - **Run ids**: `c<pid>-<n>-r<run>-<mode>-<variant>` (`n` counts the runs of this process),
 //!   so concurrent seeds (`--jobs`), concurrent library callers and concurrent simulators never
 //!   share a topic or a spec directory.
