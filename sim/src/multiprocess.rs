@@ -1,5 +1,5 @@
 //! The multi-process simulator: the world in this process drives one agent per user over a
-//! transport, in lockstep (or free-running, `--realtime`: see [`free_ticks`]).
+//! transport, in lockstep (or free-running with `--realtime`, below).
 //!
 //! - `--transport iceoryx2` (the default of `coloc-sim run`) or `zenoh`: one `coloc-agent`
 //!   process per user ([`AgentProgram`]); `mem`: the same agent loop
