@@ -328,10 +328,6 @@ impl Exec {
                 !self.transport.is_in_process(),
                 "--realtime needs agents over a transport: use --transport iceoryx2, zenoh or mem"
             );
-            ensure!(
-                self.kills.is_empty(),
-                "--kill is supported in lockstep runs only (drop --realtime)"
-            );
         }
         if let Some(s) = self.restart_after_s {
             ensure!(s.is_finite() && s > 0.0, "--restart-after must be positive, got {s}");
@@ -850,19 +846,25 @@ fn score_estimate(out: &mut ModeOutcome, e: wire::Estimate, run: u32, rec: &User
 }
 
 /// Free-running ticks (`--realtime`): each tick's batches leave at their wall-clock time
-/// (tick length / speedup) with no barrier; estimates are recorded as they arrive. An agent
-/// whose process ended is marked lost. Returns the ticks sent more than a period late.
+/// (tick length / speedup) with no barrier; estimates are recorded as they arrive. `--kill`
+/// kills a process before the first tick starting at or after its time; an agent whose process
+/// ended is marked lost; `--restart-after` starts a new process, which gets batches again once
+/// it subscribes to them and publishes estimates (a free-running agent needs no rejoin
+/// protocol: it starts a fresh filter on its first batch). Returns the ticks sent more than a
+/// period late.
 #[allow(clippy::too_many_arguments)]
 fn free_ticks(
     slots: &mut [Slot],
     fleet: &mut Fleet,
+    spawner: &Spawner<'_>,
+    specs: &[AgentSpec],
     world: &World,
     grid: &[(f64, Vec<Option<u64>>)],
     tick_s: f64,
     speedup: f64,
     outages: &mut Vec<Outage>,
-    run_id: &str,
 ) -> Result<usize> {
+    let (exec, run_id) = (spawner.exec, spawner.run_id);
     let period = Duration::from_secs_f64(tick_s / speedup);
     let t0 = Instant::now();
     let mut behind = 0;
@@ -880,23 +882,54 @@ fn free_ticks(
             wait_slots(slots, due - now)?;
         }
         let now_ns = stamp_ns(*t_s);
+        let start_s = t_s - tick_s;
         for (i, s) in slots.iter_mut().enumerate() {
+            let due_kill = exec
+                .kills
+                .iter()
+                .any(|kl| kl.user == s.user && s.killed_at_s.is_none() && start_s + 1e-9 >= kl.at_s);
+            if due_kill && let Some(h) = fleet.handles[i].as_mut() {
+                h.kill();
+                s.killed_at_s = Some(start_s);
+            }
+            if let (Some(after), Some(killed), State::Lost) = (exec.restart_after_s, s.killed_at_s, s.state)
+                && !s.restarted
+                && start_s + 1e-9 >= killed + after
+            {
+                s.restarted = true;
+                s.state = State::Rejoining;
+                fleet.handles[i] = Some(spawner.spawn(&specs[i], s.spec_path.as_deref(), false)?);
+                if let Some(o) = s.outage {
+                    outages[o].restarted_at_s = Some(start_s);
+                }
+            }
+            if s.state == State::Rejoining
+                && s.sensors.inner().has_subscribers()?
+                && s.estimates.inner_mut().publishers()? > 0
+            {
+                s.state = State::Active;
+                if let Some(o) = s.outage {
+                    outages[o].rejoined_at_s = Some(*t_s);
+                }
+            }
             if s.state != State::Active {
                 continue;
             }
             if let Some(h) = fleet.handles[i].as_mut()
                 && !h.alive()
             {
-                eprintln!(
-                    "warning: run {run_id}: agent {} ended ({}): marked lost",
-                    s.user,
-                    h.status()
-                );
+                if s.killed_at_s.is_none() {
+                    eprintln!(
+                        "warning: run {run_id}: agent {} ended ({}): marked lost",
+                        s.user,
+                        h.status()
+                    );
+                }
                 s.state = State::Lost;
                 s.outage = Some(outages.len());
                 outages.push(Outage {
                     user: s.user,
-                    killed_at_s: None,
+                    killed_at_s: s.killed_at_s,
                     lost_at_s: *t_s,
                     detected_by: "process exited",
                     restarted_at_s: None,
@@ -1102,12 +1135,13 @@ pub(crate) fn run_over_transport(
         let ticks_behind = free_ticks(
             &mut slots,
             &mut fleet,
+            &spawner,
+            &specs,
             world,
             grid,
             sc.run.tick_s,
             speedup,
             &mut outages,
-            &run_id,
         )?;
         let mut f = FreeRunOutcome {
             speedup,
@@ -1117,18 +1151,21 @@ pub(crate) fn run_over_transport(
         for (k, (t_s, windows)) in grid.iter().enumerate() {
             for (i, s) in slots.iter_mut().enumerate() {
                 let Some(log) = s.free.as_mut() else { continue };
-                if windows[i].is_none() || log.sent[k].is_none() {
+                if windows[i].is_none() {
+                    continue;
+                }
+                if log.sent[k].is_none() {
+                    // No batch went out: the agent was lost (or not back yet) at this tick.
+                    let down = |o: &Outage| o.lost_at_s <= *t_s && o.rejoined_at_s.is_none_or(|r| *t_s < r);
+                    if let Some(o) = outages.iter_mut().filter(|o| o.user == s.user).find(|o| down(o)) {
+                        o.ticks_without_estimate += 1;
+                    }
                     continue;
                 }
                 f.estimates_expected += 1;
                 match log.got[k].take() {
                     Some(e) => score_estimate(&mut out, e, run, &world.users[i], *t_s, bound[i][k]),
-                    None => {
-                        f.estimates_missing += 1;
-                        if let Some(o) = s.outage {
-                            outages[o].ticks_without_estimate += 1;
-                        }
-                    }
+                    None => f.estimates_missing += 1,
                 }
             }
             out.ticks += 1;

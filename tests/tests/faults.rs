@@ -28,6 +28,16 @@ fn user_errors(dir: &Path, user: u32) -> Vec<(f64, f64)> {
 }
 
 fn run(transport: TransportChoice, kills: Vec<Kill>, restart_after_s: Option<f64>, name: &str) -> PathBuf {
+    run_paced(transport, kills, restart_after_s, None, name)
+}
+
+fn run_paced(
+    transport: TransportChoice,
+    kills: Vec<Kill>,
+    restart_after_s: Option<f64>,
+    realtime: Option<f64>,
+    name: &str,
+) -> PathBuf {
     let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
     let dir = out_dir(name);
     let opts = RunOptions {
@@ -42,6 +52,7 @@ fn run(transport: TransportChoice, kills: Vec<Kill>, restart_after_s: Option<f64
         program: Some(AgentProgram::next_to_current_exe().unwrap_or_else(|e| panic!("{e:#}"))),
         kills,
         restart_after_s,
+        realtime,
         ..Exec::with_transport(transport)
     };
     run_with(&sc, &opts, &exec, &|| {}).unwrap_or_else(|e| panic!("{name}: {e:#}"));
@@ -123,5 +134,39 @@ fn a_killed_agent_without_restart_over_zenoh() {
     );
     let u1 = user_errors(&dir, 1);
     assert!(u1.iter().any(|(t, _)| *t >= 59.0), "user 1 runs to the end");
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn a_killed_free_running_agent_is_restarted_and_scored_again() {
+    let dir = run_paced(
+        TransportChoice::Iceoryx2,
+        vec![Kill { user: 1, at_s: 20.0 }],
+        Some(10.0),
+        Some(10.0),
+        "kill-realtime",
+    );
+    let o = outages(&dir);
+    assert_eq!(o.len(), 1, "{o:?}");
+    let o = &o[0];
+    assert_eq!((o["user"].as_u64(), o["killed_at_s"].as_f64()), (Some(1), Some(20.0)));
+    assert_eq!(o["detected_by"], "process exited");
+    assert_eq!(o["restarted_at_s"], 30.0);
+    // Free-running, the new process is back once it has subscribed: a few ticks of wall time.
+    let rejoined = o["rejoined_at_s"].as_f64().expect("rejoined");
+    assert!((30.0..=40.0).contains(&rejoined), "rejoined at {rejoined}");
+    let missing = o["ticks_without_estimate"].as_u64().expect("count");
+    assert!((19..=40).contains(&missing), "{missing} ticks without an estimate");
+    let u1 = user_errors(&dir, 1);
+    assert!(
+        !u1.iter().any(|(t, _)| *t > 20.5 && *t < rejoined),
+        "no estimate while down"
+    );
+    assert!(
+        u1.iter().any(|(t, _)| *t > rejoined + 5.0),
+        "estimates again after the restart"
+    );
+    let u2 = user_errors(&dir, 2);
+    assert!(u2.iter().any(|(t, _)| *t >= 59.0), "user 2 runs to the end");
     let _ = std::fs::remove_dir_all(dir);
 }
