@@ -118,10 +118,6 @@ pub enum DoubleCounting {
     /// its receiver told its sender, and peers' summaries are independent of each other, so
     /// every peer reading counts in full. Costs a second filter per agent.
     PublishIndividual,
-    /// `SplitAmongPeers`, and also across time: a peer's position error persists from one
-    /// summary to the next, so the readings of that peer within `peer_max_age_s` share it, and
-    /// its variance term is scaled by their number.
-    SplitAndShare,
     /// Every peer reading counts in full (no rule; for comparison).
     None,
 }
@@ -407,8 +403,6 @@ pub struct Agent {
     anchor_rss: RssLikelihood,
     peer_rss: Option<RssLikelihood>,
     range: Option<RangeLikelihood>,
-    /// [`DoubleCounting::SplitAndShare`]: each peer's recent reading times.
-    peer_readings_ns: Vec<(UserId, std::collections::VecDeque<u64>)>,
     last_tick_ns: Option<u64>,
     seq: u64,
 }
@@ -475,7 +469,6 @@ impl Agent {
                 .cooperation
                 .as_ref()
                 .map(|c| RssLikelihood::new(c.path_loss, f.rss_outlier_prob)),
-            peer_readings_ns: Vec::new(),
             cfg,
             last_tick_ns: None,
             seq: 0,
@@ -630,32 +623,12 @@ impl Agent {
             out.unused_readings += 1;
             return;
         };
-        let shared_by = if f.double_counting == DoubleCounting::SplitAndShare {
-            let window_ns = (f.peer_max_age_s * 1e9) as u64;
-            let times = match self.peer_readings_ns.iter().position(|(u, _)| *u == summary.user) {
-                Some(i) => &mut self.peer_readings_ns[i].1,
-                None => {
-                    self.peer_readings_ns.push((summary.user, Default::default()));
-                    &mut self.peer_readings_ns.last_mut().expect("just pushed").1
-                }
-            };
-            times.push_back(r.stamp_ns);
-            while times.front().is_some_and(|t| r.stamp_ns.saturating_sub(*t) > window_ns) {
-                times.pop_front();
-            }
-            times.len() as f64
-        } else {
-            1.0
-        };
         let spread = PeerSpread {
             drift_sigma_m_per_sqrt_s: f.peer_drift_sigma_m_per_sqrt_s,
             age_s: age_s(summary),
-            shared_by,
         };
         let omega = match f.double_counting {
-            DoubleCounting::SplitAmongPeers | DoubleCounting::SplitAndShare => {
-                1.0 / peers.iter().filter(fresh).count().max(1) as f64
-            }
+            DoubleCounting::SplitAmongPeers => 1.0 / peers.iter().filter(fresh).count().max(1) as f64,
             DoubleCounting::PublishIndividual | DoubleCounting::None => 1.0,
         };
         self.filter.weight(

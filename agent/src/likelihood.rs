@@ -110,7 +110,7 @@ impl RssLikelihood {
             let d2 = (dx * dx + dy * dy).max(MIN_DIST_M * MIN_DIST_M);
             let [sxx, sxy, syy] = c.cov_m2.map(f64::from);
             let u_sigma_u = (dx * dx * (sxx + grow) + 2.0 * dx * dy * sxy + dy * dy * (syy + grow)) / d2;
-            let var = sigma2 + spread.shared_by.max(1.0) * k * u_sigma_u.max(0.0) / d2;
+            let var = sigma2 + k * u_sigma_u.max(0.0) / d2;
             let r = rss_dbm - self.model.expected_rss_dbm(d2.sqrt());
             p += f64::from(c.weight) * (-0.5 * r * r / var).exp() / (TAU * var).sqrt();
         }
@@ -124,9 +124,6 @@ pub struct PeerSpread {
     /// The peer's random-walk drift since the summary was issued.
     pub drift_sigma_m_per_sqrt_s: f64,
     pub age_s: f64,
-    /// How many readings share the peer's position error (≥ 1): its variance term is scaled by
-    /// this, so that N such readings together carry `σ²/N + position variance`, not `/N` of both.
-    pub shared_by: f64,
 }
 
 impl PeerSpread {
@@ -190,7 +187,6 @@ mod tests {
         let spread = PeerSpread {
             drift_sigma_m_per_sqrt_s: 0.0,
             age_s: 0.0,
-            shared_by: 1.0,
         };
         let reader = [0.0, 0.0];
         for (mean, cov) in [
@@ -228,7 +224,6 @@ mod tests {
         let fresh = PeerSpread {
             drift_sigma_m_per_sqrt_s: 1.0,
             age_s: 0.0,
-            shared_by: 1.0,
         };
         let old = PeerSpread { age_s: 30.0, ..fresh };
         // A reading far from what the mean predicts is more plausible when the peer may have moved.
