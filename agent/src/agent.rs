@@ -446,7 +446,7 @@ impl Agent {
             }
         }
         let f = &cfg.filter;
-        let rng = stream(cfg.seed, "filter", u64::from(cfg.user.0) << 8 | cfg.variant as u64);
+        let filter_rng = || stream(cfg.seed, "filter", u64::from(cfg.user.0) << 8 | cfg.variant as u64);
         Ok(Agent {
             motion: MotionFrontEnd::new(
                 cfg.variant,
@@ -456,13 +456,11 @@ impl Agent {
                 f.compass_min_samples,
                 cfg.magnetic_north_map_rad,
             ),
-            filter: JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), rng),
-            own: (cfg.cooperation.is_some() && f.double_counting == DoubleCounting::PublishIndividual).then(|| {
-                // The main filter's stream: the published belief is then exactly what this
-                // user's individual filter would hold.
-                let rng = stream(cfg.seed, "filter", u64::from(cfg.user.0) << 8 | cfg.variant as u64);
-                JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), rng)
-            }),
+            filter: JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), filter_rng()),
+            // The main filter's stream: the published belief is then exactly what this user's
+            // individual filter would hold.
+            own: (cfg.cooperation.is_some() && f.double_counting == DoubleCounting::PublishIndividual)
+                .then(|| JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), filter_rng())),
             anchor_rss: RssLikelihood::new(cfg.path_loss, f.rss_outlier_prob),
             range: cfg.ranging.map(|m| RangeLikelihood::new(m, f.rss_outlier_prob)),
             peer_rss: cfg
@@ -881,6 +879,57 @@ mod tests {
             estimates_differ |= a.estimate_m != c.estimate_m;
         }
         assert!(estimates_differ, "the peer readings reach the estimate");
+    }
+
+    #[test]
+    fn ranges_pull_the_estimate_and_bad_or_unusable_ones_are_counted() {
+        let mut cfg = agent(Variant::Rss, vec![], [0.0, 0.0, 30.0, 30.0]).cfg;
+        cfg.anchors = vec![(TagId(1), [0.0, 0.0]), (TagId(2), [30.0, 0.0]), (TagId(3), [0.0, 30.0])];
+        cfg.ranging = Some(RangeModel {
+            bias_m: 1.0,
+            sigma_m: 0.5,
+        });
+        let mut without_model = cfg.clone();
+        without_model.ranging = None;
+        let (mut a, mut plain) = (
+            Agent::new(cfg).expect("valid"),
+            Agent::new(without_model).expect("valid"),
+        );
+        let truth = [10.0, 12.0];
+        let mut last = None;
+        for k in 1..=20u64 {
+            let stamp_ns = k * 500_000_000;
+            let mut ranges: Vec<RangeReading> = [(1, [0.0, 0.0]), (2, [30.0, 0.0]), (3, [0.0, 30.0])]
+                .iter()
+                .map(|&(tag, at)| RangeReading {
+                    stamp_ns,
+                    tag: TagId(tag),
+                    range_m: dist_m(truth, at) + 1.0,
+                })
+                .collect();
+            ranges.push(RangeReading {
+                stamp_ns,
+                tag: TagId(1),
+                range_m: f64::NAN,
+            });
+            ranges.push(RangeReading {
+                stamp_ns,
+                tag: TagId(99),
+                range_m: 5.0,
+            });
+            let input = AgentInput {
+                stamp_ns,
+                ranges,
+                ..AgentInput::default()
+            };
+            let o = a.step(&input);
+            assert_eq!((o.range_updates, o.rejected_samples, o.unused_readings), (3, 1, 1));
+            let p = plain.step(&input);
+            assert_eq!((p.range_updates, p.rejected_samples, p.unused_readings), (0, 1, 4));
+            last = Some(o);
+        }
+        let o = last.expect("stepped");
+        assert!(dist_m(o.estimate_m, truth) < 1.0, "{:?}", o.estimate_m);
     }
 
     #[test]
