@@ -254,7 +254,9 @@ fn run(
     agents: AgentRunArgs,
 ) -> Result<()> {
     let sc = Scenario::load(&path)?;
-    let exec = agents.exec()?;
+    let mut exec = agents.exec()?;
+    // Bad options fail before anything is printed or written (run_with checks them again).
+    exec.prepare(&sc.users.iter().map(|u| u.id).collect::<Vec<_>>())?;
     let opts = RunOptions {
         runs: runs.unwrap_or(sc.run.runs).max(1),
         seed: seed.unwrap_or(sc.run.seed),
