@@ -845,6 +845,43 @@ fn score_estimate(out: &mut ModeOutcome, e: wire::Estimate, run: u32, rec: &User
     out.score(run, rec, t_s, e.position_m, e.credible90_m, bound_m);
 }
 
+/// Applies the faults due before a tick starting at `start_s`: kills the agent's process when
+/// its `--kill` time has come, and starts a new one (`rejoin`: with `--rejoin`, for lockstep)
+/// once `--restart-after` has passed since. Returns whether it restarted the agent.
+fn faults_due(
+    s: &mut Slot,
+    handle: &mut Option<Handle>,
+    spawner: &Spawner<'_>,
+    spec: &AgentSpec,
+    outages: &mut [Outage],
+    start_s: f64,
+    rejoin: bool,
+) -> Result<bool> {
+    let exec = spawner.exec;
+    let due_kill = exec
+        .kills
+        .iter()
+        .any(|kl| kl.user == s.user && s.killed_at_s.is_none() && start_s + 1e-9 >= kl.at_s);
+    if due_kill && let Some(h) = handle.as_mut() {
+        h.kill();
+        s.killed_at_s = Some(start_s);
+    }
+    let (Some(after), Some(killed), State::Lost) = (exec.restart_after_s, s.killed_at_s, s.state) else {
+        return Ok(false);
+    };
+    if s.restarted || start_s + 1e-9 < killed + after {
+        return Ok(false);
+    }
+    s.hello = false;
+    s.restarted = true;
+    s.state = State::Rejoining;
+    *handle = Some(spawner.spawn(spec, s.spec_path.as_deref(), rejoin)?);
+    if let Some(o) = s.outage {
+        outages[o].restarted_at_s = Some(start_s);
+    }
+    Ok(true)
+}
+
 /// Free-running ticks (`--realtime`): each tick's batches leave at their wall-clock time
 /// (tick length / speedup) with no barrier; estimates are recorded as they arrive. `--kill`
 /// kills a process before the first tick starting at or after its time; an agent whose process
@@ -864,7 +901,7 @@ fn free_ticks(
     speedup: f64,
     outages: &mut Vec<Outage>,
 ) -> Result<usize> {
-    let (exec, run_id) = (spawner.exec, spawner.run_id);
+    let run_id = spawner.run_id;
     let period = Duration::from_secs_f64(tick_s / speedup);
     let t0 = Instant::now();
     let mut behind = 0;
@@ -884,25 +921,7 @@ fn free_ticks(
         let now_ns = stamp_ns(*t_s);
         let start_s = t_s - tick_s;
         for (i, s) in slots.iter_mut().enumerate() {
-            let due_kill = exec
-                .kills
-                .iter()
-                .any(|kl| kl.user == s.user && s.killed_at_s.is_none() && start_s + 1e-9 >= kl.at_s);
-            if due_kill && let Some(h) = fleet.handles[i].as_mut() {
-                h.kill();
-                s.killed_at_s = Some(start_s);
-            }
-            if let (Some(after), Some(killed), State::Lost) = (exec.restart_after_s, s.killed_at_s, s.state)
-                && !s.restarted
-                && start_s + 1e-9 >= killed + after
-            {
-                s.restarted = true;
-                s.state = State::Rejoining;
-                fleet.handles[i] = Some(spawner.spawn(&specs[i], s.spec_path.as_deref(), false)?);
-                if let Some(o) = s.outage {
-                    outages[o].restarted_at_s = Some(start_s);
-                }
-            }
+            faults_due(s, &mut fleet.handles[i], spawner, &specs[i], outages, start_s, false)?;
             if s.state == State::Rejoining
                 && s.sensors.inner().has_subscribers()?
                 && s.estimates.inner_mut().publishers()? > 0
@@ -1189,25 +1208,15 @@ pub(crate) fn run_over_transport(
             let start_s = t_s - sc.run.tick_s;
             // Faults due before this tick.
             for (i, s) in slots.iter_mut().enumerate() {
-                let due_kill = exec
-                    .kills
-                    .iter()
-                    .any(|kl| kl.user == s.user && s.killed_at_s.is_none() && start_s + 1e-9 >= kl.at_s);
-                if due_kill && let Some(h) = fleet.handles[i].as_mut() {
-                    h.kill();
-                    s.killed_at_s = Some(start_s);
-                }
-                if let (Some(after), Some(killed), State::Lost) = (exec.restart_after_s, s.killed_at_s, s.state)
-                    && !s.restarted
-                    && start_s + 1e-9 >= killed + after
-                {
-                    s.hello = false;
-                    s.restarted = true;
-                    s.state = State::Rejoining;
-                    fleet.handles[i] = Some(spawner.spawn(&specs[i], s.spec_path.as_deref(), true)?);
-                    if let Some(o) = s.outage {
-                        outages[o].restarted_at_s = Some(start_s);
-                    }
+                if faults_due(
+                    s,
+                    &mut fleet.handles[i],
+                    &spawner,
+                    &specs[i],
+                    &mut outages,
+                    start_s,
+                    true,
+                )? {
                     // Simulated time stands still until the new process says Hello, so it joins at
                     // this very tick whatever the machine's speed.
                     let deadline = Instant::now() + exec.startup_timeout;
@@ -1323,7 +1332,7 @@ pub(crate) fn run_over_transport(
             }
             out.ticks += 1;
         }
-    } // lockstep
+    }
 
     phase("ticks done");
     // Shutdown: every agent still running says Bye and exits.
