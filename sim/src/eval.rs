@@ -44,7 +44,7 @@ use crate::datasets::baselines::{
     self, PhoneCalibration, Track, calibrate_phone, cv_kalman, rss_multilateration, rtt_multilateration, track_at,
     weighted_centroid,
 };
-use crate::datasets::rtt_two_phones::{self, PhoneLog, PhoneScan, Walk};
+use crate::datasets::rtt_two_phones::{self, ApObs, PhoneLog, PhoneScan, Walk};
 use crate::datasets::xyz10::{self, FloorPlan, Xyz10Trace};
 use crate::metrics::quantile;
 use crate::plots::{ErrorSeries, MapPlot, Track as PlotTrack, write_error_cdf_svg, write_map_svg};
@@ -606,36 +606,33 @@ fn fix_errors(fixes: &[(u64, Option<P2>, P2)]) -> ScoredRun {
     (errs, pts)
 }
 
-/// The AP readings of one scan (AP k is tag k).
-fn scan_readings(s: &PhoneScan) -> Vec<RfidReading> {
+/// One value per AP heard in a scan, from (scan stamp, the AP's tag: AP k is tag k, the AP's
+/// observation).
+fn per_ap<T>(s: &PhoneScan, f: impl Fn(u64, TagId, &ApObs) -> T) -> Vec<T> {
     let t = s.stamp_ns();
     s.aps
         .iter()
         .enumerate()
-        .filter_map(|(k, o)| {
-            o.map(|o| RfidReading {
-                stamp_ns: t,
-                tag: TagId(k as u32 + 1),
-                rss_dbm: [Some(o.rss_dbm), None],
-            })
-        })
+        .filter_map(|(k, o)| o.as_ref().map(|o| f(t, TagId(k as u32 + 1), o)))
         .collect()
 }
 
-/// The RTT ranges of one scan (AP k is tag k, like its RSS).
+/// The AP RSS readings of one scan.
+fn scan_readings(s: &PhoneScan) -> Vec<RfidReading> {
+    per_ap(s, |stamp_ns, tag, o| RfidReading {
+        stamp_ns,
+        tag,
+        rss_dbm: [Some(o.rss_dbm), None],
+    })
+}
+
+/// The RTT ranges of one scan.
 fn scan_ranges(s: &PhoneScan) -> Vec<RangeReading> {
-    let t = s.stamp_ns();
-    s.aps
-        .iter()
-        .enumerate()
-        .filter_map(|(k, o)| {
-            o.map(|o| RangeReading {
-                stamp_ns: t,
-                tag: TagId(k as u32 + 1),
-                range_m: o.rtt_dist_m,
-            })
-        })
-        .collect()
+    per_ap(s, |stamp_ns, tag, o| RangeReading {
+        stamp_ns,
+        tag,
+        range_m: o.rtt_dist_m,
+    })
 }
 
 fn rtt_filter_config(random_walk_sigma: f64) -> FilterConfig {
