@@ -152,10 +152,22 @@ impl JointFilter {
         stamp_ns: u64,
         recoveries: &mut Vec<Recovery>,
     ) {
+        self.weight_indexed(u, |_, pos| ln_likelihood(pos), stamp_ns, recoveries);
+    }
+
+    /// Adds `ln_likelihood(particle index, position of user u)`: for a likelihood that also
+    /// depends on something paired with each particle (another filter's particle, say).
+    pub fn weight_indexed(
+        &mut self,
+        u: usize,
+        ln_likelihood: impl Fn(usize, P2) -> f64,
+        stamp_ns: u64,
+        recoveries: &mut Vec<Recovery>,
+    ) {
         let Some(set) = self.set.as_mut() else { return };
         let users = set.users;
         for (p, w) in set.log_w.iter_mut().enumerate() {
-            *w += ln_likelihood(set.pos_m[p * users + u]);
+            *w += ln_likelihood(p, set.pos_m[p * users + u]);
         }
         self.ensure_alive(stamp_ns, recoveries);
     }

@@ -7,6 +7,7 @@
 
 use crate::geometry::P2;
 use rand::Rng;
+use rand::seq::SliceRandom;
 use rand_distr::{Distribution, StandardNormal};
 
 #[derive(Debug, Clone)]
@@ -121,6 +122,15 @@ impl ParticleSet {
         self.pos_m = gather_tuples(&self.pos_m, &ancestors, users);
         self.heading_bias_rad = gather_tuples(&self.heading_bias_rad, &ancestors, users);
         self.log_w.iter_mut().for_each(|w| *w = 0.0);
+    }
+
+    /// As many particle indices as `weights`, drawn from them, in random order: a sample of this
+    /// set's belief to pair with another set's particles. Systematic draws (low variance), then
+    /// shuffled, because systematic draws come out sorted and would pair neighbours.
+    pub fn sample_indices<R: Rng>(weights: &[f64], rng: &mut R) -> Vec<usize> {
+        let mut idx = systematic_ancestors(weights, rng);
+        idx.shuffle(rng);
+        idx
     }
 }
 

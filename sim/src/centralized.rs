@@ -2,15 +2,42 @@
 //! particles are tuples of every user's position. It sees every user's steps and readings; a
 //! reading of a worn tag weights each tuple by the distance between the two users *within* it.
 //! This is the reference the decentralized agents are measured against.
+//!
+//! Two ways to resample the tuples ([`CentralResampling`]): the paper's, whole tuples by the
+//! product of every user's weights; and per user (the default), each user's positions by that
+//! user's own weights, which keeps the filter usable when several users share one tuple.
 
+use coloc_agent::agent::Recovery;
 use coloc_agent::agent::{AccelSample, ConfigError, MagSample, RfidReading, validate_filter};
-use coloc_agent::geometry::dist_m;
+use coloc_agent::geometry::{P2, dist_m};
 use coloc_agent::joint::{JointFilter, UserBelief};
 use coloc_agent::likelihood::RssLikelihood;
-use coloc_agent::motion::{AccelOutcome, MotionFrontEnd};
+use coloc_agent::motion::{AccelOutcome, MotionFrontEnd, StepEvent};
+use coloc_agent::particles::ParticleSet;
 use coloc_agent::rng::Stream;
-use coloc_agent::{AgentInput, FilterConfig, FloorMap, PathLossModel, TagId, Variant};
+use coloc_agent::{AgentInput, DoubleCounting, FilterConfig, FloorMap, PathLossModel, TagId, Variant};
+use serde::Deserialize;
 use std::sync::Arc;
+
+/// How the centralized filter resamples its tuples.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum CentralResampling {
+    /// Each user's positions by that user's own weights: one filter per user, and tuple p is
+    /// every user's particle p, re-paired at random (from each peer's weights) for every reading
+    /// between two users, which weights both users' particles against their partners in it.
+    /// This is a block particle filter (Rebeschini & van Handel, Ann. Appl. Probab. 2015) with
+    /// one block per user. A wall crossed by one user kills that user's hypothesis, not its
+    /// partners'. It forgets the correlation between users that readings build, and in exchange
+    /// its weights do not degenerate with the number of users: with the paper's whole tuples,
+    /// one wall crossing by any of four users kills the tuple, and the product of four users'
+    /// weights leaves few tuples alive.
+    #[default]
+    PerUser,
+    /// The paper's (§2.2): whole tuples, by the product of every user's weights, so a tuple dies
+    /// when any of its users crosses a wall.
+    Joint,
+}
 
 #[derive(Debug, Clone)]
 pub struct CentralConfig {
@@ -24,6 +51,7 @@ pub struct CentralConfig {
     pub user_tags: Vec<TagId>,
     pub map: Arc<FloorMap>,
     pub magnetic_north_map_rad: f64,
+    pub resampling: CentralResampling,
 }
 
 /// One user's share of a tick.
@@ -34,6 +62,7 @@ pub struct CentralOutput {
     pub rss_updates: u32,
     pub peer_updates: u32,
     pub rejected_samples: u32,
+    /// Re-seeds that touched this user (with joint resampling, every collapse is everyone's).
     pub recoveries: u32,
 }
 
@@ -41,10 +70,156 @@ pub struct CentralOutput {
 pub struct CentralFilter {
     cfg: CentralConfig,
     motion: Vec<MotionFrontEnd>,
-    filter: JointFilter,
+    filter: Engine,
     anchor_rss: RssLikelihood,
     peer_rss: RssLikelihood,
     last_tick_ns: Option<u64>,
+    reseeds: usize,
+}
+
+/// The particle engine behind either resampling scheme.
+#[derive(Debug)]
+#[allow(clippy::large_enum_variant, reason = "one per filter, built once")]
+enum Engine {
+    Joint(JointFilter),
+    PerUser { filters: Vec<JointFilter>, pairing: Stream },
+}
+
+impl Engine {
+    fn new(cfg: &CentralConfig, rng: Stream) -> Self {
+        let users = cfg.user_tags.len();
+        let filter = |users, rng| {
+            JointFilter::new(
+                users,
+                cfg.filter.clone(),
+                Arc::clone(&cfg.map),
+                cfg.variant.uses_map(),
+                rng,
+            )
+        };
+        match cfg.resampling {
+            CentralResampling::Joint => Engine::Joint(filter(users, rng)),
+            CentralResampling::PerUser => {
+                // ChaCha's independent streams under one key: user 0 keeps the given stream, so
+                // one user is the individual filter under either scheme.
+                let on_stream = |k: u64| {
+                    let mut r = rng.clone();
+                    r.set_stream(rng.get_stream().wrapping_add(k));
+                    r
+                };
+                Engine::PerUser {
+                    filters: (0..users as u64).map(|u| filter(1, on_stream(u))).collect(),
+                    pairing: on_stream(users as u64),
+                }
+            }
+        }
+    }
+
+    fn init(&mut self) {
+        match self {
+            Engine::Joint(f) => f.init(),
+            Engine::PerUser { filters, .. } => filters.iter_mut().for_each(JointFilter::init),
+        }
+    }
+
+    /// Each operation returns the re-seeds it caused and adds them to `reseeded[user]` of every
+    /// user they touched.
+    fn step_user(&mut self, u: usize, step: &StepEvent, reseeded: &mut [u32]) -> usize {
+        let mut r = Vec::new();
+        match self {
+            Engine::Joint(f) => {
+                f.step_user(u, step, &mut r);
+                count_all(&r, reseeded)
+            }
+            Engine::PerUser { filters, .. } => {
+                filters[u].step_user(0, step, &mut r);
+                count_one(&r, u, reseeded)
+            }
+        }
+    }
+
+    fn weight(&mut self, u: usize, ln_likelihood: impl Fn(P2) -> f64, stamp_ns: u64, reseeded: &mut [u32]) -> usize {
+        let mut r = Vec::new();
+        match self {
+            Engine::Joint(f) => {
+                f.weight(u, ln_likelihood, stamp_ns, &mut r);
+                count_all(&r, reseeded)
+            }
+            Engine::PerUser { filters, .. } => {
+                filters[u].weight(0, ln_likelihood, stamp_ns, &mut r);
+                count_one(&r, u, reseeded)
+            }
+        }
+    }
+
+    /// A reading at user `u` of user `v`'s tag, as `ln_likelihood(their distance)`. The per-user
+    /// filters weigh it by `omega` (the agents' double-counting rule: they forget the correlation
+    /// between users as the agents do); whole tuples keep that correlation and count it in full.
+    fn weight_pair(
+        &mut self,
+        u: usize,
+        v: usize,
+        ln_likelihood: impl Fn(f64) -> f64,
+        omega: f64,
+        stamp_ns: u64,
+        reseeded: &mut [u32],
+    ) -> usize {
+        let mut r = Vec::new();
+        match self {
+            Engine::Joint(f) => {
+                f.weight_pair(u, v, ln_likelihood, stamp_ns, &mut r);
+                count_all(&r, reseeded)
+            }
+            Engine::PerUser { filters, pairing } => {
+                // The reader's filter only, as an agent fuses what its own reader hears: the
+                // wearer's filter gets the reading its own reader makes of the reader's tag.
+                let partners = partners(&filters[v], pairing);
+                filters[u].weight_indexed(
+                    0,
+                    |p, pos| omega * ln_likelihood(dist_m(pos, partners[p])),
+                    stamp_ns,
+                    &mut r,
+                );
+                count_one(&r, u, reseeded)
+            }
+        }
+    }
+
+    fn diffuse(&mut self, dt_s: f64) {
+        match self {
+            Engine::Joint(f) => f.diffuse(dt_s),
+            Engine::PerUser { filters, .. } => filters.iter_mut().for_each(|f| f.diffuse(dt_s)),
+        }
+    }
+
+    fn estimate(&mut self) -> Vec<UserBelief> {
+        match self {
+            Engine::Joint(f) => f.estimate().0,
+            Engine::PerUser { filters, .. } => filters.iter_mut().flat_map(|f| f.estimate().0).collect(),
+        }
+    }
+}
+
+/// A collapse of the joint set is everyone's.
+fn count_all(recoveries: &[Recovery], reseeded: &mut [u32]) -> usize {
+    reseeded.iter_mut().for_each(|c| *c += recoveries.len() as u32);
+    recoveries.len()
+}
+
+fn count_one(recoveries: &[Recovery], u: usize, reseeded: &mut [u32]) -> usize {
+    reseeded[u] += recoveries.len() as u32;
+    recoveries.len()
+}
+
+/// A sample of `filter`'s belief, one position per particle, in random order.
+fn partners(filter: &JointFilter, rng: &mut Stream) -> Vec<P2> {
+    let Some(set) = filter.particles() else {
+        return Vec::new();
+    };
+    ParticleSet::sample_indices(&set.weights(), rng)
+        .into_iter()
+        .map(|i| set.pos_m[i])
+        .collect()
 }
 
 enum Event<'a> {
@@ -72,19 +247,19 @@ impl CentralFilter {
             })
             .collect();
         Ok(CentralFilter {
-            filter: JointFilter::new(
-                cfg.user_tags.len(),
-                f.clone(),
-                Arc::clone(&cfg.map),
-                cfg.variant.uses_map(),
-                rng,
-            ),
+            filter: Engine::new(&cfg, rng),
             anchor_rss: RssLikelihood::new(cfg.anchor_path_loss, f.rss_outlier_prob),
             peer_rss: RssLikelihood::new(cfg.peer_path_loss, f.rss_outlier_prob),
             motion,
             cfg,
             last_tick_ns: None,
+            reseeds: 0,
         })
+    }
+
+    /// Re-seeds so far: one per collapse of the joint set, or per user's collapse.
+    pub fn reseeds(&self) -> usize {
+        self.reseeds
     }
 
     /// One tick for everyone: `inputs[u]` is user u's batch, `None` while the user is not in the
@@ -119,7 +294,13 @@ impl CentralFilter {
             events.extend(input.rfid.iter().map(|s| (s.stamp_ns, 2, u, Event::Rfid(s))));
         }
         events.sort_by_key(|e| (e.0, e.1, e.2));
-        let mut recoveries = Vec::new();
+        let mut reseeded = vec![0u32; users];
+        let present = inputs.iter().take(users).flatten().count();
+        let omega = match self.cfg.filter.double_counting {
+            DoubleCounting::SplitAmongPeers => 1.0 / present.saturating_sub(1).max(1) as f64,
+            // Every filter here is fused with peers: the individual one to publish does not exist.
+            DoubleCounting::PublishIndividual | DoubleCounting::None => 1.0,
+        };
         for (_, _, u, ev) in events {
             let Some(out) = outs[u].as_mut() else { continue };
             match ev {
@@ -129,7 +310,7 @@ impl CentralFilter {
                     AccelOutcome::StepOnly => out.steps += 1,
                     AccelOutcome::Step(step) => {
                         out.steps += 1;
-                        self.filter.step_user(u, &step, &mut recoveries);
+                        self.reseeds += self.filter.step_user(u, &step, &mut reseeded);
                     }
                 },
                 Event::Mag(s) => {
@@ -145,25 +326,20 @@ impl CentralFilter {
                     let Some(rss) = r.mean_rss_dbm() else { continue };
                     if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
                         let l = self.anchor_rss;
-                        self.filter
-                            .weight(u, |p| l.ln_known(rss, dist_m(p, anchor)), r.stamp_ns, &mut recoveries);
+                        self.reseeds +=
+                            self.filter
+                                .weight(u, |p| l.ln_known(rss, dist_m(p, anchor)), r.stamp_ns, &mut reseeded);
                         out.rss_updates += 1;
                     } else if let Some(v) = self.cfg.user_tags.iter().position(|t| *t == r.tag)
                         && v != u
                     {
                         let l = self.peer_rss;
-                        self.filter
-                            .weight_pair(u, v, |d| l.ln_known(rss, d), r.stamp_ns, &mut recoveries);
+                        self.reseeds +=
+                            self.filter
+                                .weight_pair(u, v, |d| l.ln_known(rss, d), omega, r.stamp_ns, &mut reseeded);
                         out.peer_updates += 1;
                     }
                 }
-            }
-            // A collapse of the joint set is everyone's: count it for each user present.
-            if !recoveries.is_empty() {
-                for o in outs.iter_mut().flatten() {
-                    o.recoveries += recoveries.len() as u32;
-                }
-                recoveries.clear();
             }
         }
         if !self.cfg.variant.uses_pdr()
@@ -172,12 +348,108 @@ impl CentralFilter {
             self.filter.diffuse(stamp_ns.saturating_sub(last) as f64 * 1e-9);
         }
         self.last_tick_ns = Some(stamp_ns);
-        let (beliefs, _) = self.filter.estimate();
-        for (out, belief) in outs.iter_mut().zip(beliefs) {
+        for ((out, belief), n) in outs.iter_mut().zip(self.filter.estimate()).zip(reseeded) {
             if let Some(o) = out {
                 o.belief = belief;
+                o.recoveries = n;
             }
         }
         outs
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use coloc_agent::rng::stream;
+
+    fn two_users(resampling: CentralResampling) -> Engine {
+        let cfg = CentralConfig {
+            variant: Variant::Rss,
+            filter: FilterConfig {
+                particles: 4000,
+                ..FilterConfig::default()
+            },
+            anchor_path_loss: PathLossModel {
+                p0_dbm: -40.0,
+                exponent: 2.0,
+                sigma_db: 4.0,
+            },
+            peer_path_loss: PathLossModel {
+                p0_dbm: -40.0,
+                exponent: 2.0,
+                sigma_db: 4.0,
+            },
+            anchors: Vec::new(),
+            user_tags: vec![TagId(101), TagId(102)],
+            map: Arc::new(FloorMap::new(vec![], [0.0, 0.0, 20.0, 20.0], 1.0).expect("map")),
+            magnetic_north_map_rad: 0.0,
+            resampling,
+        };
+        let mut e = Engine::new(&cfg, stream(7, "test", 0));
+        e.init();
+        e
+    }
+
+    fn gaussian(mean: f64, sigma: f64) -> impl Fn(f64) -> f64 {
+        move |x| -0.5 * ((x - mean) / sigma).powi(2)
+    }
+
+    /// User 1 is known to be at (15, 4), user 0 only to be on the line x = 5; a reading saying
+    /// they are 10 m apart leaves one place for user 0: (5, 4), found against a sample of user
+    /// 1's particles, and the wearer's belief stays where it was (the reading is the reader's).
+    /// (Whole tuples cannot run this test: the first two likelihoods leave a few tuples alive.)
+    #[test]
+    fn a_reading_between_users_places_the_reader_against_the_wearers_belief() {
+        let mut e = two_users(CentralResampling::PerUser);
+        let mut reseeded = [0u32; 2];
+        let at_wearer = gaussian(0.0, 0.3);
+        e.weight(1, |p| at_wearer(dist_m(p, [15.0, 4.0])), 0, &mut reseeded);
+        e.weight(0, |p| gaussian(5.0, 0.3)(p[0]), 0, &mut reseeded);
+        let before = e.estimate();
+        assert!(
+            (before[0].mean_m[1] - 10.0).abs() < 1.5,
+            "before the reading, user 0 is anywhere on its line: {:?}",
+            before[0].mean_m
+        );
+        for k in 1..=3 {
+            e.weight_pair(0, 1, gaussian(10.0, 0.5), 1.0, k, &mut reseeded);
+        }
+        let after = e.estimate();
+        assert_eq!(reseeded, [0, 0], "nothing collapsed");
+        let [x, y] = after[0].mean_m;
+        assert!(
+            (x - 5.0).abs() < 0.5 && (y - 4.0).abs() < 1.0,
+            "user 0 at ({x:.2}, {y:.2}), expected (5, 4)"
+        );
+        let moved = dist_m(after[1].mean_m, [15.0, 4.0]);
+        assert!(moved < 0.3, "the wearer's belief moved {moved:.2} m");
+    }
+
+    /// With per-user resampling a wall crossed by one user kills that user's hypothesis only;
+    /// whole tuples die for everyone. Checked through the weights: a user's likelihood that
+    /// kills half of its particles leaves the other user's belief untouched only per user.
+    #[test]
+    fn one_users_dead_hypotheses_spare_the_partners_only_per_user() {
+        for (resampling, spared) in [(CentralResampling::PerUser, true), (CentralResampling::Joint, false)] {
+            let mut e = two_users(resampling);
+            let mut reseeded = [0u32; 2];
+            let before = e.estimate();
+            e.weight(
+                0,
+                |p| if p[0] < 10.0 { 0.0 } else { f64::NEG_INFINITY },
+                0,
+                &mut reseeded,
+            );
+            let after = e.estimate();
+            assert!(after[0].mean_m[0] < 10.0, "{resampling:?}: user 0 kept its left half");
+            assert_eq!(
+                after[1].mean_m == before[1].mean_m,
+                spared,
+                "{resampling:?}: user 1 {:?} → {:?}",
+                before[1].mean_m,
+                after[1].mean_m
+            );
+        }
     }
 }

@@ -3,7 +3,7 @@
 //! summaries through a mailbox, the seam the transports carry across processes) and
 //! `centralized` (the paper's joint filter).
 
-use crate::centralized::{CentralConfig, CentralFilter};
+use crate::centralized::{CentralConfig, CentralFilter, CentralResampling};
 use crate::crlb::{JointCrb, PosteriorCrb, reading_information, rss_information_scale, step_noise};
 use crate::multiprocess::{self, Exec, TransportOutcome};
 use crate::scenario::Scenario;
@@ -489,10 +489,14 @@ fn run_centralized(
         user_tags: world.users.iter().map(|u| u.tag).collect(),
         map: Arc::clone(&setup.map),
         magnetic_north_map_rad: sc.floor.magnetic_north_rad,
+        resampling: sc.run.centralized_resampling,
     };
     let mut filter = CentralFilter::new(cfg, stream(seed, "central", variant as u64))?;
     let mut out = ModeOutcome::new(Mode::Centralized, variant);
-    out.particles_total = particles;
+    out.particles_total = match sc.run.centralized_resampling {
+        CentralResampling::Joint => particles,
+        CentralResampling::PerUser => particles * world.users.len(),
+    };
     for (k, (t_s, windows)) in grid.iter().enumerate() {
         let now_ns = stamp_ns(*t_s);
         let inputs: Vec<Option<AgentInput>> = world
@@ -506,8 +510,6 @@ fn run_centralized(
         let outs = filter.step(now_ns, &refs);
         out.filter_s += started.elapsed().as_secs_f64();
         out.ticks += 1;
-        // A joint collapse is reported to every user present; count it once.
-        out.recoveries += outs.iter().flatten().map(|o| o.recoveries as usize).max().unwrap_or(0);
         for (i, o) in outs.iter().enumerate() {
             let Some(o) = o else { continue };
             out.steps_detected += o.steps as usize;
@@ -524,6 +526,7 @@ fn run_centralized(
             );
         }
     }
+    out.recoveries = filter.reseeds();
     Ok(out)
 }
 

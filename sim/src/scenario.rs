@@ -1,5 +1,6 @@
 //! Scenario files: strict TOML, checked on load; every error names the file, the line and the key.
 
+use crate::centralized::CentralResampling;
 use coloc_agent::agent::{ConfigError, FilterConfig};
 use coloc_agent::floor_map::FloorMap;
 use coloc_agent::geometry::{P2, segments_intersect};
@@ -33,10 +34,13 @@ pub struct RunSection {
     pub seed: u64,
     /// Seeds `seed, seed + 1, …` when the command line does not say.
     pub runs: u32,
-    /// Joint particles of the centralized filter (default: `filter.particles`). Each holds every
-    /// user's position, so this many cost about as much CPU as one agent's filter per user.
+    /// Tuples of the centralized filter (default: `filter.particles`). Each holds every user's
+    /// position, so this many cost about as much CPU as one agent's filter per user.
     #[serde(default)]
     pub centralized_particles: Option<usize>,
+    /// `"per-user"` (default) or `"joint"` (the paper's): see [`CentralResampling`].
+    #[serde(default)]
+    pub centralized_resampling: CentralResampling,
 }
 
 #[derive(Debug, Clone, Deserialize)]

@@ -1,9 +1,10 @@
 //! The centralized joint filter with a single user is the individual filter: same seed, same
-//! particles, same inputs ⇒ the same estimate and credible radius at every tick, in every variant.
+//! particles, same inputs ⇒ the same estimate and credible radius at every tick, in every variant,
+//! with either way of resampling the tuples.
 
 use coloc_agent::rng::stream;
 use coloc_agent::{Agent, AgentConfig, AgentInput, FilterConfig, Variant};
-use coloc_sim::centralized::{CentralConfig, CentralFilter};
+use coloc_sim::centralized::{CentralConfig, CentralFilter, CentralResampling};
 use coloc_sim::runner::{anchors, calibrate};
 use coloc_sim::scenario::Scenario;
 use coloc_sim::world::{simulate, stamp_ns};
@@ -17,7 +18,8 @@ fn joint_filter_with_one_user_equals_the_agent() {
     let radio = calibrate(&sc, &map).expect("calibration");
     let world = simulate(&sc, &map, 3, sc.run.duration_s);
     let rec = &world.users[0];
-    for variant in Variant::ALL {
+    let schemes = [CentralResampling::PerUser, CentralResampling::Joint];
+    for (variant, resampling) in Variant::ALL.into_iter().flat_map(|v| schemes.map(|s| (v, s))) {
         let seed = 3;
         let mut agent = Agent::new(AgentConfig {
             user: rec.user,
@@ -42,6 +44,7 @@ fn joint_filter_with_one_user_equals_the_agent() {
                 user_tags: vec![rec.tag],
                 map: Arc::clone(&map),
                 magnetic_north_map_rad: sc.floor.magnetic_north_rad,
+                resampling,
             },
             // The agent's own stream.
             stream(seed, "filter", u64::from(rec.user.0) << 8 | variant as u64),
@@ -69,18 +72,24 @@ fn joint_filter_with_one_user_equals_the_agent() {
             let j = joint.step(now_ns, &[Some(&input)]);
             let j = j[0].as_ref().expect("the user is present");
             let best = j.belief.clusters.first().expect("a cluster");
-            assert_eq!(a.estimate_m, best.mean_m, "{variant:?} tick {k}");
-            assert_eq!(a.credible90_m, j.belief.credible90_m, "{variant:?} tick {k}");
-            assert_eq!(a.clusters, j.belief.clusters, "{variant:?} tick {k}");
+            assert_eq!(a.estimate_m, best.mean_m, "{variant:?} {resampling:?} tick {k}");
+            assert_eq!(
+                a.credible90_m, j.belief.credible90_m,
+                "{variant:?} {resampling:?} tick {k}"
+            );
+            assert_eq!(a.clusters, j.belief.clusters, "{variant:?} {resampling:?} tick {k}");
             assert_eq!(
                 (a.steps, a.rss_updates),
                 (j.steps, j.rss_updates),
-                "{variant:?} tick {k}"
+                "{variant:?} {resampling:?} tick {k}"
             );
             moved |= k > 20 && a.estimate_m != [0.0, 0.0];
             compared += 1;
             prev_ns = now_ns;
         }
-        assert!(compared > 100 && moved, "{variant:?}: {compared} ticks compared");
+        assert!(
+            compared > 100 && moved,
+            "{variant:?} {resampling:?}: {compared} ticks compared"
+        );
     }
 }

@@ -97,9 +97,17 @@ fn the_paper_table_in_three_modes() {
         );
         assert!(dec.peer_updates > 0 && alone.peer_updates == 0 && alone.unused_readings > 0);
     }
-    // The centralized filter at comparable CPU is reported, not required to win: see the README.
+    // Centralized (per-user resampling, one particle set per user as the agents have): never
+    // worse than alone either.
     for v in Variant::ALL {
-        let c = entry(Mode::Centralized, v);
-        assert!(c.peer_updates > 0 && c.particles_total == sc.run.centralized_particles.unwrap_or(2000));
+        let (alone, c) = (entry(Mode::Individual, v), entry(Mode::Centralized, v));
+        eprintln!(
+            "{}: centralized p50 {:.2}, coverage90 {:.3}",
+            v.name(),
+            c.p50_m,
+            c.coverage90
+        );
+        assert!(c.p50_m <= alone.p50_m, "{}: centralized worse than alone", v.name());
+        assert!(c.peer_updates > 0 && c.particles_total == alone.particles_total);
     }
 }
