@@ -108,6 +108,14 @@ fn the_paper_table_in_three_modes() {
             c.coverage90
         );
         assert!(c.p50_m <= alone.p50_m, "{}: centralized worse than alone", v.name());
+        let dec = entry(Mode::Decentralized, v);
+        assert!(
+            dec.p50_m <= 1.1 * c.p50_m,
+            "{}: decentralized {:.2} vs centralized {:.2}",
+            v.name(),
+            dec.p50_m,
+            c.p50_m
+        );
         assert!(c.peer_updates > 0 && c.particles_total == alone.particles_total);
     }
 }

@@ -9,7 +9,7 @@ use coloc_sim::scenario::Scenario;
 use std::path::Path;
 
 #[test]
-fn decentralized_cooperation_on_sparse_anchors() {
+fn cooperation_on_sparse_anchors() {
     let sc = Scenario::load(Path::new("../scenarios/sparse-anchors.toml")).expect("valid");
     let out = std::env::temp_dir().join(format!("coloc-sparse-anchors-{}", std::process::id()));
     let opts = RunOptions {
@@ -18,7 +18,7 @@ fn decentralized_cooperation_on_sparse_anchors() {
         out: out.clone(),
         jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
         variants: Variant::ALL.to_vec(),
-        modes: vec![Mode::Individual, Mode::Decentralized],
+        modes: Mode::ALL.to_vec(),
     };
     let report = run(&sc, &opts, &|| {}).expect("run");
     let _ = std::fs::remove_dir_all(&out);
@@ -58,6 +58,14 @@ fn decentralized_cooperation_on_sparse_anchors() {
             "{}: coverage90 {:.3}",
             v.name(),
             dec.coverage90
+        );
+        let central = entry(Mode::Centralized, v);
+        assert!(
+            dec.p50_m <= 1.1 * central.p50_m,
+            "{}: decentralized median {:.2} vs centralized {:.2}",
+            v.name(),
+            dec.p50_m,
+            central.p50_m
         );
         if v.uses_pdr() {
             assert!(
