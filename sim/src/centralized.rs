@@ -24,8 +24,8 @@ use std::sync::Arc;
 #[serde(rename_all = "kebab-case")]
 pub enum CentralResampling {
     /// Each user's positions by that user's own weights: one filter per user, and tuple p is
-    /// every user's particle p, re-paired at random (from each peer's weights) for every reading
-    /// between two users, which weights both users' particles against their partners in it.
+    /// every user's particle p, re-paired at random (from the wearer's weights) for every reading
+    /// between two users, which weights the reader's particles against their partners in it.
     /// This is a block particle filter (Rebeschini & van Handel, Ann. Appl. Probab. 2015) with
     /// one block per user. A wall crossed by one user kills that user's hypothesis, not its
     /// partners'. It forgets the correlation between users that readings build, and in exchange
@@ -174,6 +174,9 @@ impl Engine {
                 // The reader's filter only, as an agent fuses what its own reader hears: the
                 // wearer's filter gets the reading its own reader makes of the reader's tag.
                 let partners = partners(&filters[v], pairing);
+                if partners.is_empty() {
+                    return 0;
+                }
                 filters[u].weight_indexed(
                     0,
                     |p, pos| omega * ln_likelihood(dist_m(pos, partners[p])),
