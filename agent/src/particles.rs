@@ -1,9 +1,9 @@
 //! A weighted particle set in log-weights, and systematic resampling.
 //!
 //! A particle holds the positions of `users` pedestrians: one for an agent's own filter, all of
-//! them for the centralized joint filter. `pos_m` is particle-major: particle `p`, user `u` is at
-//! `pos_m[p * users + u]`. Each position carries its own compass heading bias, laid out alike
-//! (zero unless the filter draws one).
+//! them for the centralized filter's whole tuples. `pos_m` is particle-major: particle `p`, user
+//! `u` is at `pos_m[p * users + u]`. Each position carries its own compass heading bias, laid out
+//! alike (zero unless the filter draws one).
 
 use crate::geometry::P2;
 use rand::Rng;

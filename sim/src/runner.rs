@@ -1,7 +1,7 @@
 //! The in-process runner: the world and every user's filter in one process, lockstep by tick, in
 //! the three modes: `individual` (anchors only), `decentralized` (agents exchanging belief
 //! summaries through a mailbox, the seam the transports carry across processes) and
-//! `centralized` (the paper's joint filter).
+//! `centralized` (one filter over every user, `crate::centralized`).
 
 use crate::centralized::{CentralConfig, CentralFilter, CentralResampling};
 use crate::crlb::{JointCrb, PosteriorCrb, reading_information, rss_information_scale, step_noise};
@@ -172,7 +172,7 @@ pub struct ModeOutcome {
     pub rejected_samples: usize,
     /// Sum of the posterior CRB over the scored rows.
     pub crlb_sum_m: f64,
-    /// Seconds spent inside the filters (agents' `step` or the joint filter), and the ticks.
+    /// Seconds spent inside the filters (agents' `step` or the centralized filter), and the ticks.
     pub filter_s: f64,
     pub ticks: usize,
     /// Particles in all the filters together.

@@ -34,8 +34,8 @@ pub struct RunSection {
     pub seed: u64,
     /// Seeds `seed, seed + 1, …` when the command line does not say.
     pub runs: u32,
-    /// Tuples of the centralized filter (default: `filter.particles`). Each holds every user's
-    /// position, so this many cost about as much CPU as one agent's filter per user.
+    /// Particles of the centralized filter (default: `filter.particles`): per user with per-user
+    /// resampling, whole tuples with joint; either way about one agent's filter's CPU per user.
     #[serde(default)]
     pub centralized_particles: Option<usize>,
     /// `"per-user"` (default) or `"joint"` (the paper's): see [`CentralResampling`].
