@@ -122,34 +122,37 @@ impl Engine {
         }
     }
 
-    /// Each operation returns the re-seeds it caused and adds them to `reseeded[user]` of every
-    /// user they touched.
+    /// The filter holding user `u`, and `u`'s place in its particles.
+    fn holding(&mut self, u: usize) -> (&mut JointFilter, usize) {
+        match self {
+            Engine::Joint(f) => (f, u),
+            Engine::PerUser { filters, .. } => (&mut filters[u], 0),
+        }
+    }
+
+    /// Adds the re-seeds an operation on user `u` caused to every user they touched (a collapse
+    /// of the joint set is everyone's), and returns how many there were.
+    fn count(&self, recoveries: &[Recovery], u: usize, reseeded: &mut [u32]) -> usize {
+        let n = recoveries.len() as u32;
+        match self {
+            Engine::Joint(_) => reseeded.iter_mut().for_each(|c| *c += n),
+            Engine::PerUser { .. } => reseeded[u] += n,
+        }
+        recoveries.len()
+    }
+
     fn step_user(&mut self, u: usize, step: &StepEvent, reseeded: &mut [u32]) -> usize {
         let mut r = Vec::new();
-        match self {
-            Engine::Joint(f) => {
-                f.step_user(u, step, &mut r);
-                count_all(&r, reseeded)
-            }
-            Engine::PerUser { filters, .. } => {
-                filters[u].step_user(0, step, &mut r);
-                count_one(&r, u, reseeded)
-            }
-        }
+        let (f, k) = self.holding(u);
+        f.step_user(k, step, &mut r);
+        self.count(&r, u, reseeded)
     }
 
     fn weight(&mut self, u: usize, ln_likelihood: impl Fn(P2) -> f64, stamp_ns: u64, reseeded: &mut [u32]) -> usize {
         let mut r = Vec::new();
-        match self {
-            Engine::Joint(f) => {
-                f.weight(u, ln_likelihood, stamp_ns, &mut r);
-                count_all(&r, reseeded)
-            }
-            Engine::PerUser { filters, .. } => {
-                filters[u].weight(0, ln_likelihood, stamp_ns, &mut r);
-                count_one(&r, u, reseeded)
-            }
-        }
+        let (f, k) = self.holding(u);
+        f.weight(k, ln_likelihood, stamp_ns, &mut r);
+        self.count(&r, u, reseeded)
     }
 
     /// A reading at user `u` of user `v`'s tag, as `ln_likelihood(their distance)`. The per-user
@@ -166,10 +169,7 @@ impl Engine {
     ) -> usize {
         let mut r = Vec::new();
         match self {
-            Engine::Joint(f) => {
-                f.weight_pair(u, v, ln_likelihood, stamp_ns, &mut r);
-                count_all(&r, reseeded)
-            }
+            Engine::Joint(f) => f.weight_pair(u, v, ln_likelihood, stamp_ns, &mut r),
             Engine::PerUser { filters, pairing } => {
                 // The reader's filter only, as an agent fuses what its own reader hears: the
                 // wearer's filter gets the reading its own reader makes of the reader's tag.
@@ -183,9 +183,9 @@ impl Engine {
                     stamp_ns,
                     &mut r,
                 );
-                count_one(&r, u, reseeded)
             }
         }
+        self.count(&r, u, reseeded)
     }
 
     fn diffuse(&mut self, dt_s: f64) {
@@ -201,17 +201,6 @@ impl Engine {
             Engine::PerUser { filters, .. } => filters.iter_mut().flat_map(|f| f.estimate().0).collect(),
         }
     }
-}
-
-/// A collapse of the joint set is everyone's.
-fn count_all(recoveries: &[Recovery], reseeded: &mut [u32]) -> usize {
-    reseeded.iter_mut().for_each(|c| *c += recoveries.len() as u32);
-    recoveries.len()
-}
-
-fn count_one(recoveries: &[Recovery], u: usize, reseeded: &mut [u32]) -> usize {
-    reseeded[u] += recoveries.len() as u32;
-    recoveries.len()
 }
 
 /// A sample of `filter`'s belief, one position per particle, in random order.
