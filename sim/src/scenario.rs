@@ -574,6 +574,18 @@ soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
     }
 
     #[test]
+    fn the_centralized_resampling_is_per_user_unless_named() {
+        let s = Scenario::parse("x.toml", MINIMAL).expect("valid");
+        assert_eq!(s.run.centralized_resampling, CentralResampling::PerUser);
+        let joint = MINIMAL.replace("tick_s = 0.5", "tick_s = 0.5\ncentralized_resampling = \"joint\"");
+        let s = Scenario::parse("x.toml", &joint).expect("valid");
+        assert_eq!(s.run.centralized_resampling, CentralResampling::Joint);
+        let e = parse_err(&joint.replace("\"joint\"", "\"tuples\""));
+        assert_eq!(e.key.as_deref(), Some("run.centralized_resampling"), "{e}");
+        assert!(e.message.contains("expected `per-user` or `joint`"), "{e}");
+    }
+
+    #[test]
     fn semantic_errors_point_at_the_value() {
         let e = parse_err(&MINIMAL.replace("speed_mps = 1.2", "speed_mps = -1.2"));
         assert_eq!(
