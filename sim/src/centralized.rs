@@ -7,7 +7,6 @@
 //! product of every user's weights; and per user (the default), each user's positions by that
 //! user's own weights, which keeps the filter usable when several users share one tuple.
 
-use coloc_agent::agent::Recovery;
 use coloc_agent::agent::{AccelSample, ConfigError, MagSample, RfidReading, validate_filter};
 use coloc_agent::geometry::{P2, dist_m};
 use coloc_agent::joint::{JointFilter, UserBelief};
@@ -62,8 +61,6 @@ pub struct CentralOutput {
     pub rss_updates: u32,
     pub peer_updates: u32,
     pub rejected_samples: u32,
-    /// Re-seeds that touched this user (with joint resampling, every collapse is everyone's).
-    pub recoveries: u32,
 }
 
 #[derive(Debug)]
@@ -130,29 +127,19 @@ impl Engine {
         }
     }
 
-    /// Adds the re-seeds an operation on user `u` caused to every user they touched (a collapse
-    /// of the joint set is everyone's), and returns how many there were.
-    fn count(&self, recoveries: &[Recovery], u: usize, reseeded: &mut [u32]) -> usize {
-        let n = recoveries.len() as u32;
-        match self {
-            Engine::Joint(_) => reseeded.iter_mut().for_each(|c| *c += n),
-            Engine::PerUser { .. } => reseeded[u] += n,
-        }
-        recoveries.len()
-    }
-
-    fn step_user(&mut self, u: usize, step: &StepEvent, reseeded: &mut [u32]) -> usize {
+    /// Each operation returns the re-seeds it caused.
+    fn step_user(&mut self, u: usize, step: &StepEvent) -> usize {
         let mut r = Vec::new();
         let (f, k) = self.holding(u);
         f.step_user(k, step, &mut r);
-        self.count(&r, u, reseeded)
+        r.len()
     }
 
-    fn weight(&mut self, u: usize, ln_likelihood: impl Fn(P2) -> f64, stamp_ns: u64, reseeded: &mut [u32]) -> usize {
+    fn weight(&mut self, u: usize, ln_likelihood: impl Fn(P2) -> f64, stamp_ns: u64) -> usize {
         let mut r = Vec::new();
         let (f, k) = self.holding(u);
         f.weight(k, ln_likelihood, stamp_ns, &mut r);
-        self.count(&r, u, reseeded)
+        r.len()
     }
 
     /// A reading at user `u` of user `v`'s tag, as `ln_likelihood(their distance)`. The per-user
@@ -165,7 +152,6 @@ impl Engine {
         ln_likelihood: impl Fn(f64) -> f64,
         omega: f64,
         stamp_ns: u64,
-        reseeded: &mut [u32],
     ) -> usize {
         let mut r = Vec::new();
         match self {
@@ -185,7 +171,7 @@ impl Engine {
                 );
             }
         }
-        self.count(&r, u, reseeded)
+        r.len()
     }
 
     fn diffuse(&mut self, dt_s: f64) {
@@ -272,7 +258,6 @@ impl CentralFilter {
                     rss_updates: 0,
                     peer_updates: 0,
                     rejected_samples: 0,
-                    recoveries: 0,
                 })
             })
             .collect();
@@ -286,7 +271,6 @@ impl CentralFilter {
             events.extend(input.rfid.iter().map(|s| (s.stamp_ns, 2, u, Event::Rfid(s))));
         }
         events.sort_by_key(|e| (e.0, e.1, e.2));
-        let mut reseeded = vec![0u32; users];
         let present = inputs.iter().take(users).flatten().count();
         let omega = match self.cfg.filter.double_counting {
             DoubleCounting::SplitAmongPeers => 1.0 / present.saturating_sub(1).max(1) as f64,
@@ -302,7 +286,7 @@ impl CentralFilter {
                     AccelOutcome::StepOnly => out.steps += 1,
                     AccelOutcome::Step(step) => {
                         out.steps += 1;
-                        self.reseeds += self.filter.step_user(u, &step, &mut reseeded);
+                        self.reseeds += self.filter.step_user(u, &step);
                     }
                 },
                 Event::Mag(s) => {
@@ -318,17 +302,15 @@ impl CentralFilter {
                     let Some(rss) = r.mean_rss_dbm() else { continue };
                     if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
                         let l = self.anchor_rss;
-                        self.reseeds +=
-                            self.filter
-                                .weight(u, |p| l.ln_known(rss, dist_m(p, anchor)), r.stamp_ns, &mut reseeded);
+                        self.reseeds += self
+                            .filter
+                            .weight(u, |p| l.ln_known(rss, dist_m(p, anchor)), r.stamp_ns);
                         out.rss_updates += 1;
                     } else if let Some(v) = self.cfg.user_tags.iter().position(|t| *t == r.tag)
                         && v != u
                     {
                         let l = self.peer_rss;
-                        self.reseeds +=
-                            self.filter
-                                .weight_pair(u, v, |d| l.ln_known(rss, d), omega, r.stamp_ns, &mut reseeded);
+                        self.reseeds += self.filter.weight_pair(u, v, |d| l.ln_known(rss, d), omega, r.stamp_ns);
                         out.peer_updates += 1;
                     }
                 }
@@ -340,10 +322,9 @@ impl CentralFilter {
             self.filter.diffuse(stamp_ns.saturating_sub(last) as f64 * 1e-9);
         }
         self.last_tick_ns = Some(stamp_ns);
-        for ((out, belief), n) in outs.iter_mut().zip(self.filter.estimate()).zip(reseeded) {
+        for (out, belief) in outs.iter_mut().zip(self.filter.estimate()) {
             if let Some(o) = out {
                 o.belief = belief;
-                o.recoveries = n;
             }
         }
         outs
@@ -394,10 +375,9 @@ mod tests {
     #[test]
     fn a_reading_between_users_places_the_reader_against_the_wearers_belief() {
         let mut e = two_users(CentralResampling::PerUser);
-        let mut reseeded = [0u32; 2];
         let at_wearer = gaussian(0.0, 0.3);
-        e.weight(1, |p| at_wearer(dist_m(p, [15.0, 4.0])), 0, &mut reseeded);
-        e.weight(0, |p| gaussian(5.0, 0.3)(p[0]), 0, &mut reseeded);
+        let mut reseeds = e.weight(1, |p| at_wearer(dist_m(p, [15.0, 4.0])), 0);
+        reseeds += e.weight(0, |p| gaussian(5.0, 0.3)(p[0]), 0);
         let before = e.estimate();
         assert!(
             (before[0].mean_m[1] - 10.0).abs() < 1.5,
@@ -405,10 +385,10 @@ mod tests {
             before[0].mean_m
         );
         for k in 1..=3 {
-            e.weight_pair(0, 1, gaussian(10.0, 0.5), 1.0, k, &mut reseeded);
+            reseeds += e.weight_pair(0, 1, gaussian(10.0, 0.5), 1.0, k);
         }
         let after = e.estimate();
-        assert_eq!(reseeded, [0, 0], "nothing collapsed");
+        assert_eq!(reseeds, 0, "nothing collapsed");
         let [x, y] = after[0].mean_m;
         assert!(
             (x - 5.0).abs() < 0.5 && (y - 4.0).abs() < 1.0,
@@ -425,14 +405,8 @@ mod tests {
     fn one_users_dead_hypotheses_spare_the_partners_only_per_user() {
         for (resampling, spared) in [(CentralResampling::PerUser, true), (CentralResampling::Joint, false)] {
             let mut e = two_users(resampling);
-            let mut reseeded = [0u32; 2];
             let before = e.estimate();
-            e.weight(
-                0,
-                |p| if p[0] < 10.0 { 0.0 } else { f64::NEG_INFINITY },
-                0,
-                &mut reseeded,
-            );
+            e.weight(0, |p| if p[0] < 10.0 { 0.0 } else { f64::NEG_INFINITY }, 0);
             let after = e.estimate();
             assert!(after[0].mean_m[0] < 10.0, "{resampling:?}: user 0 kept its left half");
             assert_eq!(
