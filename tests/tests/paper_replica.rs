@@ -2,33 +2,16 @@
 //! individual ordering and bands, and what cooperation must deliver.
 
 use coloc_agent::Variant;
-use coloc_sim::experiment::{RunOptions, run};
 use coloc_sim::output::ResultEntry;
 use coloc_sim::runner::Mode;
-use coloc_sim::scenario::Scenario;
+use coloc_tests::{assert_decentralized_near_centralized, ten_seeds_every_mode};
 use std::path::Path;
 
 #[test]
 fn the_paper_table_in_three_modes() {
-    let sc = Scenario::load(Path::new("../scenarios/paper-replica.toml")).expect("valid");
-    let out = std::env::temp_dir().join(format!("coloc-paper-replica-{}", std::process::id()));
-    let opts = RunOptions {
-        runs: 10,
-        seed: 1,
-        out: out.clone(),
-        jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        variants: Variant::ALL.to_vec(),
-        modes: Mode::ALL.to_vec(),
-    };
-    let report = run(&sc, &opts, &|| {}).expect("run");
-    let _ = std::fs::remove_dir_all(&out);
+    let report = ten_seeds_every_mode(Path::new("../scenarios/paper-replica.toml"));
     let entry = |m: Mode, v: Variant| -> &ResultEntry {
-        let e = report
-            .summary
-            .results
-            .iter()
-            .find(|e| e.variant == v.name() && e.mode == m.name())
-            .expect("every mode and variant reported");
+        let e = coloc_tests::entry(&report, m, v);
         assert_eq!(e.non_finite_estimates, 0, "{} {}: NaN estimates", e.mode, e.variant);
         assert_eq!(
             e.samples,
@@ -108,14 +91,7 @@ fn the_paper_table_in_three_modes() {
             c.coverage90
         );
         assert!(c.p50_m <= alone.p50_m, "{}: centralized worse than alone", v.name());
-        let dec = entry(Mode::Decentralized, v);
-        assert!(
-            dec.p50_m <= 1.1 * c.p50_m,
-            "{}: decentralized {:.2} vs centralized {:.2}",
-            v.name(),
-            dec.p50_m,
-            c.p50_m
-        );
+        assert_decentralized_near_centralized(&report, v);
         assert!(c.peer_updates > 0 && c.particles_total == alone.particles_total);
     }
 }

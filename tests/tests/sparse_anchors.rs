@@ -2,34 +2,14 @@
 //! most of the information (bands in scenarios/README.md).
 
 use coloc_agent::Variant;
-use coloc_sim::experiment::{RunOptions, run};
-use coloc_sim::output::ResultEntry;
 use coloc_sim::runner::Mode;
-use coloc_sim::scenario::Scenario;
+use coloc_tests::{assert_decentralized_near_centralized, entry, ten_seeds_every_mode};
 use std::path::Path;
 
 #[test]
 fn cooperation_on_sparse_anchors() {
-    let sc = Scenario::load(Path::new("../scenarios/sparse-anchors.toml")).expect("valid");
-    let out = std::env::temp_dir().join(format!("coloc-sparse-anchors-{}", std::process::id()));
-    let opts = RunOptions {
-        runs: 10,
-        seed: 1,
-        out: out.clone(),
-        jobs: std::thread::available_parallelism().map_or(1, |n| n.get()),
-        variants: Variant::ALL.to_vec(),
-        modes: Mode::ALL.to_vec(),
-    };
-    let report = run(&sc, &opts, &|| {}).expect("run");
-    let _ = std::fs::remove_dir_all(&out);
-    let entry = |m: Mode, v: Variant| -> &ResultEntry {
-        report
-            .summary
-            .results
-            .iter()
-            .find(|e| e.variant == v.name() && e.mode == m.name())
-            .expect("every mode and variant reported")
-    };
+    let report = ten_seeds_every_mode(Path::new("../scenarios/sparse-anchors.toml"));
+    let entry = |m: Mode, v: Variant| entry(&report, m, v);
     for v in Variant::ALL {
         let (alone, dec) = (entry(Mode::Individual, v), entry(Mode::Decentralized, v));
         eprintln!(
@@ -59,14 +39,7 @@ fn cooperation_on_sparse_anchors() {
             v.name(),
             dec.coverage90
         );
-        let central = entry(Mode::Centralized, v);
-        assert!(
-            dec.p50_m <= 1.1 * central.p50_m,
-            "{}: decentralized median {:.2} vs centralized {:.2}",
-            v.name(),
-            dec.p50_m,
-            central.p50_m
-        );
+        assert_decentralized_near_centralized(&report, v);
         if v.uses_pdr() {
             assert!(
                 dec.p50_m < alone.p50_m,
