@@ -44,8 +44,8 @@ use ::iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use ::iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use crate::{
-    BackendKind, GapCounter, IceoryxOptions, MAX_DEPTH, Publisher, Qos, Subscriber, Topic, Transport, TransportError,
-    WaitHandle, WaitInner, check_depth, check_payload,
+    BackendKind, Encoding, GapCounter, IceoryxOptions, MAX_DEPTH, Publisher, Qos, Subscriber, Topic, Transport,
+    TransportError, WaitHandle, WaitInner, check_depth, check_payload,
 };
 
 /// The listener type [`crate::wait_any`] blocks on.
@@ -321,7 +321,7 @@ impl Publisher for IcePublisher {
         &self.topic
     }
 
-    fn send(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+    fn send_as(&mut self, bytes: &[u8], _encoding: Encoding) -> Result<(), TransportError> {
         check_payload(bytes)?;
         let mut sample = self.port.loan_slice_uninit(bytes.len()).map_err(ice(format!(
             "loan of {} bytes on {}",

@@ -74,6 +74,17 @@ pub enum Qos {
     Latest,
 }
 
+/// What a message's bytes are, for receivers that can be told (zenoh carries it as the sample's
+/// `Encoding`; mem and iceoryx2 carry no metadata, and receivers there tell the formats apart by
+/// their first bytes).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Encoding {
+    /// coloc's binary envelope (zenoh: `application/octet-stream`).
+    Binary,
+    /// UTF-8 JSON (zenoh: `application/json`).
+    Json,
+}
+
 /// Largest subscriber queue depth any backend accepts.
 pub const MAX_DEPTH: usize = 32;
 
@@ -212,7 +223,11 @@ pub trait Publisher: std::fmt::Debug {
     /// The topic.
     fn topic(&self) -> &Topic;
     /// Sends one message to every current subscriber. Never blocks on a slow subscriber.
-    fn send(&mut self, bytes: &[u8]) -> Result<(), TransportError>;
+    fn send(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+        self.send_as(bytes, Encoding::Binary)
+    }
+    /// [`Publisher::send`], saying what the bytes are (see [`Encoding`]).
+    fn send_as(&mut self, bytes: &[u8], encoding: Encoding) -> Result<(), TransportError>;
     /// Whether at least one subscriber is currently known to this publisher.
     fn has_subscribers(&self) -> Result<bool, TransportError>;
 }

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, Weak};
 
 use crate::{
-    BackendKind, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError, WaitHandle, WaitInner,
+    BackendKind, Encoding, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError, WaitHandle, WaitInner,
     check_depth, check_payload,
 };
 
@@ -103,7 +103,7 @@ impl Publisher for MemPublisher {
         &self.topic
     }
 
-    fn send(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+    fn send_as(&mut self, bytes: &[u8], _encoding: Encoding) -> Result<(), TransportError> {
         check_payload(bytes)?;
         let mut subs = self.state.subscribers.lock().unwrap_or_else(|e| e.into_inner());
         subs.retain(|w| w.strong_count() > 0);

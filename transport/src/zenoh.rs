@@ -36,8 +36,8 @@ use ::zenoh::qos::CongestionControl;
 use ::zenoh::sample::{Sample, SampleKind};
 
 use crate::{
-    BackendKind, GapCounter, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError, WaitHandle,
-    WaitInner, ZenohOptions, check_depth, check_payload,
+    BackendKind, Encoding, GapCounter, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError,
+    WaitHandle, WaitInner, ZenohOptions, check_depth, check_payload,
 };
 
 /// A zenoh failure while doing `context`.
@@ -298,13 +298,17 @@ impl Publisher for ZPublisher {
         &self.topic
     }
 
-    fn send(&mut self, bytes: &[u8]) -> Result<(), TransportError> {
+    fn send_as(&mut self, bytes: &[u8], encoding: Encoding) -> Result<(), TransportError> {
         check_payload(bytes)?;
         let mut attachment = Vec::with_capacity(16);
         attachment.extend_from_slice(&self.id.to_le_bytes());
         attachment.extend_from_slice(&self.seq.to_le_bytes());
         self.publisher
             .put(bytes.to_vec())
+            .encoding(match encoding {
+                Encoding::Binary => ::zenoh::bytes::Encoding::APPLICATION_OCTET_STREAM,
+                Encoding::Json => ::zenoh::bytes::Encoding::APPLICATION_JSON,
+            })
             .attachment(attachment)
             .wait()
             .map_err(zen(format!("put on {}", self.topic)))?;

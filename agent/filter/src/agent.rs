@@ -36,6 +36,8 @@ pub struct Agent {
     heard: std::collections::BTreeMap<coloc_types::UserId, u64>,
     /// When each tag was last heard, for the readings' shadowing correlation.
     links: LinkMemory,
+    /// The compass heading of the last step (dead-reckoning variants).
+    heading_rad: Option<f64>,
 }
 
 impl Agent {
@@ -83,6 +85,7 @@ impl Agent {
             seq: 0,
             heard: std::collections::BTreeMap::new(),
             links: LinkMemory::default(),
+            heading_rad: None,
         })
     }
 
@@ -152,6 +155,9 @@ impl Agent {
                         continue;
                     };
                     self.filter.step_user(0, &step, &mut out.recoveries);
+                    if self.cfg.variant.uses_pdr() {
+                        self.heading_rad = Some(step.heading_rad);
+                    }
                     if let Some(own) = self.own.as_mut() {
                         own.step_user(0, &step, &mut out.recoveries);
                     }
@@ -197,6 +203,8 @@ impl Agent {
         }
         self.seq += 1;
         out.resampled = resampled;
+        out.ess_fraction = self.filter.ess_fraction();
+        out.heading_rad = self.heading_rad;
         out.compass_calibrated = self.motion.compass_calibrated();
         out
     }

@@ -86,6 +86,8 @@ pub struct JointFilter {
     /// The anchor readings' evidence that fresh particles are drawn from (one user, lost-track
     /// detection on).
     evidence: Option<EvidenceGrid>,
+    /// Effective sample size over the particle count at the last estimate.
+    ess_fraction: f64,
 }
 
 impl JointFilter {
@@ -102,7 +104,14 @@ impl JointFilter {
             last_local_reseed_ns: vec![None; users],
             health: TrackHealth::default(),
             evidence,
+            ess_fraction: 1.0,
         }
+    }
+
+    /// Effective sample size over the particle count at the last [`JointFilter::estimate`],
+    /// before resampling (1 before the first).
+    pub fn ess_fraction(&self) -> f64 {
+        self.ess_fraction
     }
 
     pub fn particles(&self) -> Option<&ParticleSet> {
@@ -398,7 +407,9 @@ impl JointFilter {
                 cov_m2,
             });
         }
-        let resampled = ParticleSet::ess(&weights) < f.resample_ess_fraction * set.len() as f64;
+        let ess = ParticleSet::ess(&weights);
+        self.ess_fraction = if ess.is_finite() { ess / set.len() as f64 } else { 0.0 };
+        let resampled = ess < f.resample_ess_fraction * set.len() as f64;
         if resampled {
             if self.users == 1 && f.kld_max_particles > 0 {
                 let kld = Kld {

@@ -57,6 +57,11 @@ pub struct AgentOutput {
     pub compass_calibrated: bool,
     /// Whether the particles were resampled.
     pub resampled: bool,
+    /// Effective sample size over the particle count before resampling (1: all weights equal).
+    pub ess_fraction: f64,
+    /// The compass heading of the last step, rad, counter-clockwise from the map's x axis
+    /// (`None`: no step yet, or a variant without dead reckoning).
+    pub heading_rad: Option<f64>,
 }
 
 impl AgentOutput {
@@ -82,6 +87,8 @@ impl AgentOutput {
             rejected_samples: 0,
             compass_calibrated: false,
             resampled: false,
+            ess_fraction: 1.0,
+            heading_rad: None,
         }
     }
 }

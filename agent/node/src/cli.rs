@@ -235,6 +235,7 @@ pub fn run(args: &AgentArgs) -> Result<NodeReport, CliError> {
         rejoin: args.rejoin,
         incarnation: std::process::id(),
         field,
+        frame: site.as_ref().map(Site::frame_id).unwrap_or_default(),
         stop,
     };
     check_run(&run).map_err(CliError::Run)?;

@@ -13,6 +13,7 @@
 
 mod cli;
 mod clock;
+mod field;
 mod floor_plan;
 mod report;
 mod runtime;

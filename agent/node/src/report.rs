@@ -14,6 +14,7 @@ pub fn estimate_report(user: UserId, o: &AgentOutput, summary_bytes: usize, filt
             stamp_ns: o.stamp_ns,
             position_m: o.estimate_m,
             credible90_m: o.credible90_m,
+            heading_rad: o.heading_rad,
             clusters: o.summary.clusters.clone(),
         },
         steps: o.steps,

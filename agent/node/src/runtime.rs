@@ -41,7 +41,10 @@
 //! first, when the spec asks for it); no barrier, no `Done`. A field agent
 //! ([`NodeOptions::field`]) has no world at all: nothing vanishes or goes silent; it runs until
 //! [`NodeOptions::stop`] is raised (SIGINT / SIGTERM in `coloc-agent --site`), then sends `Bye`
-//! with its statistics and stays 300 ms for zenoh to deliver it.
+//! with its statistics and stays 300 ms for zenoh to deliver it. It takes binary or JSON
+//! batches, writes its estimates and control messages as JSON, publishes a
+//! [`coloc_proto::Status`] on `coloc/RUN/ID/status` once a second, and moves its peers'
+//! summaries onto its own sensor clock before fusing them (`field.rs`).
 //!
 //! # Leaving
 //!
@@ -64,6 +67,7 @@ use coloc_types::{BeliefSummary, UserId};
 use thiserror::Error;
 
 use crate::clock::Clock;
+use crate::field::Field;
 use crate::report::estimate_report;
 use crate::spec::{AgentSpec, SpecError};
 
@@ -91,6 +95,8 @@ pub struct NodeOptions {
     /// The field: no world (no `Shutdown` to wait for, no world to vanish); the agent runs until
     /// `stop` is raised.
     pub field: bool,
+    /// The floor frame a field agent's JSON estimates name.
+    pub frame: String,
     /// Raised (by a signal handler, a test) to end the loop: the agent says `Bye` and returns
     /// [`ExitReason::Stopped`].
     pub stop: Option<Arc<AtomicBool>>,
@@ -108,16 +114,19 @@ impl NodeOptions {
             rejoin: false,
             incarnation: std::process::id(),
             field: false,
+            frame: String::new(),
             stop: None,
         }
     }
 
-    /// A field agent of `run`: free-running, no world, until `stop` is raised.
-    pub fn field(run: &str, stop: Arc<AtomicBool>) -> Self {
+    /// A field agent of `run`: free-running, no world, until `stop` is raised; its estimates
+    /// are in the floor frame `frame`.
+    pub fn field(run: &str, stop: Arc<AtomicBool>, frame: &str) -> Self {
         NodeOptions {
             lockstep: false,
             world_timeout: None,
             field: true,
+            frame: frame.to_string(),
             stop: Some(stop),
             ..Self::lockstep(run)
         }
@@ -230,6 +239,8 @@ struct Node<'a> {
     /// Messages that decoded but were of the wrong kind or sender.
     mismatched: u64,
     last_ping: Option<Duration>,
+    /// A field agent's status and clocks, with its status publisher.
+    field: Option<(Field, MessagePublisher)>,
 }
 
 /// Runs the agent of `spec` over `transport` until the world shuts it down or vanishes; every
@@ -294,6 +305,15 @@ impl<'a> Node<'a> {
             Some(_) => Some(MessagePublisher::open(t, run, mine, Stream::Belief, mine)?),
             None => None,
         };
+        // A field agent speaks JSON to phones, scripts and monitors; peers keep the binary form.
+        let out = |stream| -> Result<MessagePublisher, NodeError> {
+            let p = MessagePublisher::open(t, run, mine, stream, mine)?;
+            Ok(if opts.field { p.json(me, &opts.frame) } else { p })
+        };
+        let field = match opts.field {
+            true => Some((Field::new(clock.now(), &peer_ids), out(Stream::Status)?)),
+            false => None,
+        };
         Ok(Node {
             me,
             opts,
@@ -305,8 +325,8 @@ impl<'a> Node<'a> {
             sensors,
             peers,
             belief,
-            estimate: MessagePublisher::open(t, run, mine, Stream::Estimate, mine)?,
-            control: MessagePublisher::open(t, run, mine, Stream::Control, mine)?,
+            estimate: out(Stream::Estimate)?,
+            control: out(Stream::Control)?,
             batches: VecDeque::new(),
             held: VecDeque::new(),
             shutdown: false,
@@ -317,6 +337,7 @@ impl<'a> Node<'a> {
             stats: NodeStats::default(),
             mismatched: 0,
             last_ping: None,
+            field,
         })
     }
 
@@ -417,11 +438,23 @@ impl<'a> Node<'a> {
                 _ => self.mismatched += 1,
             }
         }
-        while let Some((_, m)) = self.sensors.try_recv()? {
+        while let Some((h, m)) = self.sensors.try_recv()? {
             self.heard_world();
-            match m {
-                Message::Sensors(b) => self.batches.push_back(b),
-                _ => self.mismatched += 1,
+            let refused = match (&m, h.sender) {
+                (Message::Sensors(_), Origin::Agent(u)) if u != self.me => Some("wrong-agent"),
+                (Message::Sensors(_), _) => None,
+                _ => Some("wrong-kind"),
+            };
+            match (m, refused, self.field.as_mut()) {
+                (_, Some(reason), Some((f, _))) => f.reject(reason),
+                (_, Some(_), None) => self.mismatched += 1,
+                (Message::Sensors(b), None, f) => {
+                    if let Some((f, _)) = f {
+                        f.on_batch(self.clock.now(), self.clock.wall_ns(), &b.batch);
+                    }
+                    self.batches.push_back(b);
+                }
+                (_, None, _) => {}
             }
         }
         let received = self.pump_peers()?;
@@ -457,9 +490,12 @@ impl<'a> Node<'a> {
                     continue;
                 }
                 match m {
-                    Message::Belief(b) if b.user == p.user => {
+                    Message::Belief(mut b) if b.user == p.user => {
                         p.heard = true;
                         p.lost = false;
+                        if let Some((f, _)) = self.field.as_mut() {
+                            b.stamp_ns = f.on_summary(self.clock.now(), p.user, h.stamp_ns, b.stamp_ns);
+                        }
                         received.push(b);
                     }
                     Message::Control(Control::Hello { agent, incarnation }) if agent == p.user => {
@@ -506,6 +542,7 @@ impl<'a> Node<'a> {
             {
                 return Ok(ExitReason::WorldSilent);
             }
+            self.publish_status()?;
             if now >= next_liveness {
                 next_liveness = now + LIVENESS_EVERY;
                 if !self.opts.field && self.world_seen && self.world.inner_mut().publishers()? == 0 {
@@ -522,6 +559,29 @@ impl<'a> Node<'a> {
             };
             self.wait(wait)?;
         }
+    }
+
+    /// A field agent's status, when one is due, with its peers' presence as the bus sees it.
+    fn publish_status(&mut self) -> Result<(), NodeError> {
+        let now = self.clock.now();
+        let Some((f, publisher)) = self.field.as_mut().filter(|(f, _)| f.status_due(now)) else {
+            return Ok(());
+        };
+        let mut decoding = std::collections::BTreeMap::new();
+        for sub in [&self.world, &self.sensors]
+            .into_iter()
+            .chain(self.peers.iter().map(|p| &p.sub))
+        {
+            for (reason, n) in sub.rejected_by_reason() {
+                *decoding.entry(*reason).or_insert(0) += n;
+            }
+        }
+        for p in &mut self.peers {
+            f.set_alive(p.user, p.sub.inner_mut().publishers()? > 0);
+        }
+        let status = f.status(now, &decoding);
+        publisher.send(&Message::Status(status), self.clock.wall_ns())?;
+        Ok(())
     }
 
     /// Lockstep: waits until every peer not marked lost has delivered a summary stamped at
@@ -601,6 +661,9 @@ impl<'a> Node<'a> {
                 Some(p) => p.send(&Message::Belief(o.summary.clone()), self.clock.wall_ns())?,
                 None => 0,
             };
+            if let Some((f, _)) = self.field.as_mut() {
+                f.on_step(&o);
+            }
             let e = estimate_report(self.me, &o, summary_bytes, filter_ns);
             self.estimate.send(&Message::Estimate(e), self.clock.wall_ns())?;
         } else if let Some(p) = self.belief.as_mut() {

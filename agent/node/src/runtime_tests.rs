@@ -238,3 +238,113 @@ fn a_world_that_vanishes_ends_the_agent() {
     let report = s.node.take().unwrap().join().unwrap().unwrap();
     assert_eq!(report.exit, ExitReason::WorldVanished);
 }
+
+/// A field agent over `mem`: the test plays the phone (raw bytes, JSON and binary) and the peer.
+mod field {
+    use super::*;
+    use coloc_transport::{Qos, Transport};
+
+    fn json_batch(seq: u64, stamp_ns: u64) -> Vec<u8> {
+        format!(
+            r#"{{"type":"sensors","version":1,"agent":1,"seq":{seq},"sent_ns":{stamp_ns},
+               "batch":{{"stamp_ns":{stamp_ns},"accel":[],"mag":[],"ranges":[],
+               "rfid":[{{"stamp_ns":{stamp_ns},"tag":1,"rss_dbm":[-55.0,null]}}]}}}}"#
+        )
+        .into_bytes()
+    }
+
+    /// The next message of `sub` that `pick` accepts, within 5 s of real time.
+    fn next<T>(sub: &mut MessageSubscriber, mut pick: impl FnMut(&coloc_proto::Header, Message) -> Option<T>) -> T {
+        let deadline = Instant::now() + SOON;
+        loop {
+            if let Some((h, m)) = sub.recv_timeout(Duration::from_millis(10)).unwrap()
+                && let Some(t) = pick(&h, m)
+            {
+                return t;
+            }
+            assert!(Instant::now() < deadline, "nothing of the kind came");
+        }
+    }
+
+    #[test]
+    fn bad_input_is_counted_by_reason_on_the_status_and_the_next_valid_batch_is_used() {
+        let bus = MemTransport::new();
+        let clock = Arc::new(ManualClock::new());
+        clock.advance(Duration::from_secs(1_765_950_000));
+        let me = Origin::Agent(ME);
+        let topic = coloc_proto::topic(RUN, me, Stream::Sensors).unwrap();
+        let mut phone = bus.publisher(&topic, Qos::Reliable).unwrap();
+        let mut estimates = MessageSubscriber::open(&bus, RUN, me, Stream::Estimate, 32).unwrap();
+        let mut status = MessageSubscriber::open(&bus, RUN, me, Stream::Status, 32).unwrap();
+        let mut control = MessageSubscriber::open(&bus, RUN, me, Stream::Control, 32).unwrap();
+        let mut peer =
+            MessagePublisher::open(&bus, RUN, Origin::Agent(PEER), Stream::Belief, Origin::Agent(PEER)).unwrap();
+        let stop = Arc::new(AtomicBool::new(false));
+        let opts = NodeOptions::field(RUN, Arc::clone(&stop), "rt/floor");
+        let (c, b) = (Arc::clone(&clock), bus.clone());
+        let node = std::thread::spawn(move || run_node(&spec(), &b, &opts, c.as_ref()));
+        next(&mut control, |_, m| {
+            matches!(m, Message::Control(Control::Hello { .. })).then_some(())
+        });
+        let t0 = clock.wall_ns();
+        let good = json_batch(0, t0);
+        let text = String::from_utf8(good.clone()).unwrap();
+        let bad: [Vec<u8>; 5] = [
+            b"\x00\x01garbage".to_vec(),
+            text.replace("\"version\":1", "\"version\":7").into_bytes(),
+            good[..40].to_vec(),
+            text.replace("-55.0", "NaN").into_bytes(),
+            text.replace("\"agent\":1", "\"agent\":5").into_bytes(),
+        ];
+        for b in &bad {
+            phone.send(b).unwrap();
+        }
+        phone.send(&good).unwrap();
+        let e = next(&mut estimates, |h, m| match m {
+            Message::Estimate(e) => Some((h.version, e)),
+            _ => None,
+        });
+        assert_eq!(e.0, coloc_proto::JSON_VERSION, "a field agent's estimates are JSON");
+        assert_eq!(e.1.estimate.stamp_ns, t0);
+        assert!(e.1.estimate.position_m.iter().all(|v| v.is_finite()));
+        // A peer whose phone runs 30 s ahead of ours: reported once both clocks are known.
+        peer.send(
+            &Message::Belief(BeliefSummary {
+                user: PEER,
+                seq: 0,
+                stamp_ns: t0 + 30_000_000_000,
+                clusters: vec![],
+            }),
+            t0,
+        )
+        .unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+        clock.advance(Duration::from_secs(1));
+        let st = next(&mut status, |_, m| match m {
+            Message::Status(s) if s.peers.first().is_some_and(|p| p.summaries > 0) => Some(s),
+            _ => None,
+        });
+        for reason in [
+            "not-coloc",
+            "unsupported-version",
+            "truncated",
+            "non-finite",
+            "wrong-agent",
+        ] {
+            assert_eq!(st.rejected.get(reason), Some(&1), "{reason}: {:?}", st.rejected);
+        }
+        assert_eq!(st.inputs.batches, 1);
+        assert_eq!(st.filter.steps, 1);
+        let offset = st.peers[0].clock_offset_s.expect("both clocks known");
+        assert!((offset - 30.0).abs() < 1e-6, "{offset}");
+        assert!(st.peers[0].alive);
+        stop.store(true, Ordering::Relaxed);
+        let stats = next(&mut control, |_, m| match m {
+            Message::Control(Control::Bye { stats, .. }) => Some(stats),
+            _ => None,
+        });
+        assert_eq!(stats.steps, 1);
+        let report = node.join().unwrap().unwrap();
+        assert_eq!(report.exit, ExitReason::Stopped);
+    }
+}

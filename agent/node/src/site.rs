@@ -273,6 +273,12 @@ impl Site {
         self.users.iter().find(|u| u.id == id)
     }
 
+    /// The name of the frame the site's positions are in, as estimates give it: `<name>/floor`,
+    /// metres (x east and y north of `wgs84_origin_deg` when the site has one).
+    pub fn frame_id(&self) -> String {
+        format!("{}/floor", self.name)
+    }
+
     /// Whether agents of this site can cooperate: a peer radio model and the users' tags.
     pub fn can_cooperate(&self) -> bool {
         self.radio.peer.is_some() && self.users.len() >= 2

@@ -136,6 +136,9 @@ pub struct Estimate {
     pub position_m: P2,
     /// Radius around the estimate holding 90 % of the belief, m (infinite: no belief).
     pub credible90_m: f64,
+    /// Direction of walking, rad, counter-clockwise from the map's x axis (`None`: not known,
+    /// e.g. no step yet or a filter without dead reckoning).
+    pub heading_rad: Option<f64>,
     /// The belief the estimate came from, as published (heaviest first).
     pub clusters: Vec<SummaryCluster>,
 }

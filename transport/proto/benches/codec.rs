@@ -74,6 +74,7 @@ fn messages() -> Vec<(&'static str, Message)> {
                     stamp_ns: t0,
                     position_m: [12.25, 4.5],
                     credible90_m: 3.5,
+                    heading_rad: Some(0.5),
                     clusters: (0..3).map(cluster).collect(),
                 },
                 steps: 1,

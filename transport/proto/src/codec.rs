@@ -12,7 +12,8 @@
 //! | 19 | 8 | timestamp, ns (when the sender encoded it) |
 //! | 27 | .. | payload: the message (`messages.rs`, the vocabulary's types), bincode 2 `standard()` (varint) |
 //!
-//! Decoding never panics. Every failure is a [`CodecError`]: short input, wrong magic, another
+//! A JSON message (the field's language-neutral contract, `json.rs`) is told apart by its first
+//! byte and decoded there. Decoding never panics. Every failure is a [`CodecError`]: short input, wrong magic, another
 //! schema version, an unknown kind, more than [`MAX_MESSAGE_BYTES`], bytes after the payload, or
 //! a payload that does not decode. The payload must also be the canonical encoding of the value
 //! it decodes to (bincode accepts over-long varints; we do not), so every accepted buffer is
@@ -29,8 +30,9 @@ use crate::topics::Origin;
 /// First four bytes of every envelope.
 pub const MAGIC: [u8; 4] = *b"CLOC";
 /// The schema version this build writes and the only one it reads (2: the samples are the
-/// vocabulary's types; an RFID reading no longer carries a reader number).
-pub const SCHEMA_VERSION: u16 = 2;
+/// vocabulary's types; an RFID reading no longer carries a reader number; 3: an estimate
+/// carries a heading, and agents publish a status).
+pub const SCHEMA_VERSION: u16 = 3;
 /// Size of the fixed envelope header in bytes.
 pub const HEADER_LEN: usize = 27;
 /// Largest accepted envelope (header + payload), bytes. Also the bincode decode limit.
@@ -52,24 +54,28 @@ pub enum MessageKind {
     Estimate = 3,
     /// [`crate::Control`].
     Control = 4,
+    /// [`crate::Status`].
+    Status = 5,
 }
 
 impl MessageKind {
     /// Every kind, in byte order.
-    pub const ALL: [MessageKind; 4] = [Self::Sensors, Self::Belief, Self::Estimate, Self::Control];
+    pub const ALL: [MessageKind; 5] = [Self::Sensors, Self::Belief, Self::Estimate, Self::Control, Self::Status];
 
     /// The kind for an envelope byte, if any.
     pub fn from_byte(byte: u8) -> Option<Self> {
         Self::ALL.into_iter().find(|k| *k as u8 == byte)
     }
 
-    /// Lower-case name (`sensors`, `belief`, `estimate`, `control`).
+    /// Lower-case name (`sensors`, `belief`, `estimate`, `control`, `status`): also the
+    /// `type` of a JSON message.
     pub fn name(self) -> &'static str {
         match self {
             Self::Sensors => "sensors",
             Self::Belief => "belief",
             Self::Estimate => "estimate",
             Self::Control => "control",
+            Self::Status => "status",
         }
     }
 }
@@ -88,6 +94,7 @@ impl Message {
             Self::Belief(_) => MessageKind::Belief,
             Self::Estimate(_) => MessageKind::Estimate,
             Self::Control(_) => MessageKind::Control,
+            Self::Status(_) => MessageKind::Status,
         }
     }
 }
@@ -95,7 +102,8 @@ impl Message {
 /// The envelope header.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Header {
-    /// Schema version; [`SCHEMA_VERSION`] for everything this build encodes or accepts.
+    /// Schema version: [`SCHEMA_VERSION`] for every binary envelope this build encodes or
+    /// accepts, [`crate::JSON_VERSION`] for a decoded JSON message.
     pub version: u16,
     /// Kind of the payload.
     pub kind: MessageKind,
@@ -176,6 +184,32 @@ pub enum CodecError {
         /// Kind found.
         got: MessageKind,
     },
+    /// A JSON message whose `type` names no message kind.
+    #[error("unknown message type {0:?}")]
+    UnknownType(String),
+    /// A JSON message holding `NaN` or `Infinity` (not JSON; a sensor with no value sends no
+    /// sample).
+    #[error("non-finite number (NaN or Infinity) in a JSON message")]
+    NonFinite,
+    /// A message that cannot be written as JSON (a lockstep control message).
+    #[error("a {0} message has no JSON form")]
+    NoJsonForm(&'static str),
+}
+
+impl CodecError {
+    /// A short stable name for the reason, as counted on an agent's status topic.
+    pub fn reason(&self) -> &'static str {
+        match self {
+            Self::Truncated { .. } => "truncated",
+            Self::BadMagic { .. } => "not-coloc",
+            Self::UnsupportedVersion { .. } => "unsupported-version",
+            Self::UnknownKind(_) | Self::UnknownType(_) => "unknown-type",
+            Self::Oversized { .. } => "oversized",
+            Self::TrailingBytes { .. } | Self::Malformed(_) | Self::NonCanonical | Self::NoJsonForm(_) => "malformed",
+            Self::KindMismatch { .. } => "wrong-kind",
+            Self::NonFinite => "non-finite",
+        }
+    }
 }
 
 fn write_header(h: &Header, out: &mut Vec<u8>) {
@@ -199,6 +233,7 @@ fn encode_payload(msg: &Message, out: &mut Vec<u8>) -> Result<(), CodecError> {
         Message::Belief(v) => encode_body(v, out),
         Message::Estimate(v) => encode_body(v, out),
         Message::Control(v) => encode_body(v, out),
+        Message::Status(v) => encode_body(v, out),
     }
 }
 
@@ -253,6 +288,7 @@ pub fn encoded_len(msg: &Message) -> Result<usize, CodecError> {
         Message::Belief(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
         Message::Estimate(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
         Message::Control(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
+        Message::Status(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
     };
     r.map_err(|e| CodecError::Malformed(e.to_string()))?;
     Ok(HEADER_LEN + sizer.bytes_written)
@@ -327,8 +363,12 @@ fn decode_body<T: DeserializeOwned + Serialize>(payload: &[u8]) -> Result<T, Cod
     Ok(value)
 }
 
-/// Decodes one envelope.
+/// Decodes one message: a binary envelope, or a JSON message ([`crate::json`]) when the first
+/// byte that is not white space is `{`.
 pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
+    if crate::json::looks_like_json(bytes) {
+        return crate::json::decode(bytes);
+    }
     let header = decode_header(bytes)?;
     let payload = bytes
         .get(HEADER_LEN..)
@@ -338,12 +378,13 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
         MessageKind::Belief => Message::Belief(decode_body(payload)?),
         MessageKind::Estimate => Message::Estimate(decode_body(payload)?),
         MessageKind::Control => Message::Control(decode_body(payload)?),
+        MessageKind::Status => Message::Status(decode_body(payload)?),
     };
     Ok((header, msg))
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::messages::{Control, EstimateReport, NodeStats, Sensors};
     use coloc_types::{
@@ -359,6 +400,40 @@ mod tests {
             weight: 0.125,
             mean_m: [f * 1.5, -f],
             cov_m2: [0.5 + f, 0.01 * f, 0.7],
+        }
+    }
+
+    fn status() -> crate::messages::Status {
+        use crate::messages::{FilterHealth, InputStatus, PeerStatus, Status, Versions};
+        Status {
+            uptime_s: 12.5,
+            versions: Versions {
+                coloc: "0.1.0".into(),
+                json: 1,
+                binary: SCHEMA_VERSION,
+            },
+            inputs: InputStatus {
+                batches: 25,
+                batches_per_s: 2.0,
+                samples_per_s: 104.0,
+                last_batch_age_s: Some(0.25),
+            },
+            rejected: [("truncated".to_string(), 2), ("not-coloc".to_string(), 1)].into(),
+            peers: vec![PeerStatus {
+                agent: UserId(3),
+                alive: true,
+                summaries: 20,
+                last_summary_age_s: Some(0.5),
+                clock_offset_s: Some(-30.0),
+            }],
+            filter: FilterHealth {
+                steps: 25,
+                ess_fraction: 0.625,
+                recoveries: 1,
+                peer_updates: 7,
+                radius90_m: None,
+            },
+            sensor_clock_offset_s: Some(0.125),
         }
     }
 
@@ -419,6 +494,7 @@ mod tests {
                     stamp_ns: 123,
                     position_m: [12.5, -3.25],
                     credible90_m: 4.5,
+                    heading_rad: Some(-1.25),
                     clusters: (0..3).map(cluster).collect(),
                 },
                 steps: 1000,
@@ -433,6 +509,7 @@ mod tests {
                 agent: UserId(2),
                 incarnation: 4242,
             }),
+            Message::Status(status()),
             Message::Control(Control::Tick {
                 stamp_ns: 1 << 40,
                 tick: 300,
@@ -491,7 +568,7 @@ mod tests {
         )
         .unwrap();
         assert_eq!(&bytes[..4], b"CLOC");
-        assert_eq!(&bytes[4..6], &[2, 0]);
+        assert_eq!(&bytes[4..6], &[3, 0]);
         assert_eq!(bytes[6], 4);
         assert_eq!(&bytes[7..11], &[4, 3, 2, 1]);
         assert_eq!(bytes[11], 5);
@@ -514,10 +591,10 @@ mod tests {
         let mut v7 = good.clone();
         v7[4] = 7;
         let err = decode(&v7).unwrap_err();
-        assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 2 });
+        assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 3 });
         assert_eq!(
             err.to_string(),
-            "schema version 7 is not supported (this build speaks 2)"
+            "schema version 7 is not supported (this build speaks 3)"
         );
         let mut k = good.clone();
         k[6] = 9;

@@ -6,6 +6,9 @@
 //! - The envelope and its codec ([`encode`], [`decode`]): magic, schema version, kind, sender,
 //!   sequence number and timestamp around a bincode payload, with a size limit; bad bytes give
 //!   a [`CodecError`], never a panic. `codec.rs` is the only file that names bincode.
+//! - The JSON contract (`json.rs`, schemas in `schemas/`): the same messages as JSON objects, for
+//!   phones, scripts and monitors in any language; [`decode`] takes either form, a
+//!   [`MessagePublisher::json`] writes JSON.
 //! - The topic scheme ([`topic`]): `coloc/<run>/<agent>/<stream>`, `coloc/<run>/world/control`,
 //!   and each stream's quality of service.
 //! - Typed ports ([`MessagePublisher`], [`MessageSubscriber`]): encode on send, decode (skipping
@@ -14,6 +17,7 @@
 #![deny(missing_docs)]
 
 mod codec;
+mod json;
 mod messages;
 mod ports;
 mod topics;
@@ -22,7 +26,10 @@ pub use codec::{
     CodecError, HEADER_LEN, Header, MAGIC, MAX_MESSAGE_BYTES, MessageKind, SCHEMA_VERSION, decode, decode_header,
     encode, encode_into, encoded_len,
 };
-pub use messages::{Control, EstimateReport, Message, NodeStats, Sensors};
+pub use json::{JSON_VERSION, looks_like_json};
+pub use messages::{
+    Control, EstimateReport, FilterHealth, InputStatus, Message, NodeStats, PeerStatus, Sensors, Status, Versions,
+};
 pub use ports::{MessagePublisher, MessageSubscriber};
 pub use topics::{Origin, Stream, check_agent_id, check_run, topic};
 

@@ -3,6 +3,8 @@
 //! (`coloc-types`); this module adds only what the protocol itself needs (tick numbers,
 //! per-step counters, control). Encoded only by [`crate::codec`].
 
+use std::collections::BTreeMap;
+
 use coloc_types::{BeliefSummary, Estimate, SensorBatch, UserId};
 use serde::{Deserialize, Serialize};
 
@@ -100,6 +102,84 @@ pub enum Control {
     Shutdown,
 }
 
+/// A field agent's health, published once a second on its `status` topic.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct Status {
+    /// Seconds since the agent started.
+    pub uptime_s: f64,
+    /// What this agent speaks.
+    pub versions: Versions,
+    /// The sensor input.
+    pub inputs: InputStatus,
+    /// Messages and samples refused since the start, by reason (`not-coloc`, `truncated`,
+    /// `unsupported-version`, `malformed`, `non-finite`, `wrong-kind`, `wrong-agent`,
+    /// `unknown-type`, `oversized`, `rejected-samples`…): never a crash, never silent.
+    pub rejected: BTreeMap<String, u64>,
+    /// Every peer of the site.
+    pub peers: Vec<PeerStatus>,
+    /// The filter.
+    pub filter: FilterHealth,
+    /// This agent's sensor clock minus its wall clock, s (from the batches' arrival; `None`
+    /// before the first batch).
+    pub sensor_clock_offset_s: Option<f64>,
+}
+
+/// The versions an agent speaks.
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct Versions {
+    /// The coloc release.
+    pub coloc: String,
+    /// The JSON contract's version.
+    pub json: u16,
+    /// The binary envelope's schema version.
+    pub binary: u16,
+}
+
+/// The sensor input of a field agent.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct InputStatus {
+    /// Batches taken since the start.
+    pub batches: u64,
+    /// Batches per second over the last status period.
+    pub batches_per_s: f64,
+    /// Samples (accelerometer, magnetometer, RFID, ranges) per second over the last period.
+    pub samples_per_s: f64,
+    /// Seconds since the last batch (`None`: none yet).
+    pub last_batch_age_s: Option<f64>,
+}
+
+/// What an agent knows of one peer.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct PeerStatus {
+    /// The peer.
+    pub agent: UserId,
+    /// Whether the peer's belief publisher is present (its liveliness token, over zenoh).
+    pub alive: bool,
+    /// Summaries received from it.
+    pub summaries: u64,
+    /// Seconds since its last summary arrived (`None`: never).
+    pub last_summary_age_s: Option<f64>,
+    /// Its sensor clock minus this agent's, s, estimated from the summaries' send and belief
+    /// stamps (`None`: not yet). Its summaries are moved onto this agent's clock before they are
+    /// fused, so a phone whose clock is off still cooperates.
+    pub clock_offset_s: Option<f64>,
+}
+
+/// A filter's health.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct FilterHealth {
+    /// Steps taken.
+    pub steps: u64,
+    /// Effective sample size over the particle count at the last step (1: all particles equal).
+    pub ess_fraction: f64,
+    /// Recoveries (re-seeds) since the start.
+    pub recoveries: u64,
+    /// Peer readings fused since the start.
+    pub peer_updates: u64,
+    /// Radius holding 90 % of the belief at the last step, m (`None`: no belief).
+    pub radius90_m: Option<f64>,
+}
+
 /// A decoded or to-be-encoded message body.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Message {
@@ -111,4 +191,6 @@ pub enum Message {
     Estimate(EstimateReport),
     /// A lockstep control message.
     Control(Control),
+    /// A field agent's status.
+    Status(Status),
 }

@@ -3,17 +3,24 @@
 
 use std::time::{Duration, Instant};
 
-use coloc_transport::{Publisher, Subscriber, Transport, wait_any};
+use std::collections::BTreeMap;
+
+use coloc_transport::{Encoding, Publisher, Subscriber, Transport, wait_any};
+use coloc_types::UserId;
 
 use crate::codec::{self, CodecError, Header};
+use crate::json::encode_json_into;
 use crate::topics::{Origin, Stream, topic};
 use crate::{Message, ProtoError};
 
-/// Sends [`Message`]s on one topic with consecutive sequence numbers (from 0).
+/// Sends [`Message`]s on one topic with consecutive sequence numbers (from 0): binary
+/// envelopes, or JSON ([`MessagePublisher::json`]).
 #[derive(Debug)]
 pub struct MessagePublisher {
     inner: Box<dyn Publisher>,
     sender: Origin,
+    /// JSON: the agent whose topic this is, and the floor frame of estimates.
+    json: Option<(UserId, String)>,
     next_seq: u64,
     buf: Vec<u8>,
     bytes_sent: u64,
@@ -39,6 +46,7 @@ impl MessagePublisher {
         Self {
             inner,
             sender,
+            json: None,
             next_seq: 0,
             buf: Vec::with_capacity(512),
             bytes_sent: 0,
@@ -46,12 +54,27 @@ impl MessagePublisher {
         }
     }
 
+    /// From now on, sends the JSON form of the messages (`crate::json`, encoding
+    /// `application/json`) on the topic of `agent`, estimates in the floor frame `frame`.
+    pub fn json(mut self, agent: UserId, frame: &str) -> Self {
+        self.json = Some((agent, frame.to_string()));
+        self
+    }
+
     /// Encodes `msg` (envelope timestamp `stamp_ns`) and sends it; returns the encoded size.
     pub fn send(&mut self, msg: &Message, stamp_ns: u64) -> Result<usize, ProtoError> {
         let header = Header::for_message(msg, self.sender, self.next_seq, stamp_ns);
         self.buf.clear();
-        codec::encode_into(&header, msg, &mut self.buf)?;
-        self.inner.send(&self.buf)?;
+        match &self.json {
+            Some((agent, frame)) => {
+                encode_json_into(&header, msg, *agent, frame, &mut self.buf)?;
+                self.inner.send_as(&self.buf, Encoding::Json)?;
+            }
+            None => {
+                codec::encode_into(&header, msg, &mut self.buf)?;
+                self.inner.send(&self.buf)?;
+            }
+        }
         self.next_seq += 1;
         self.messages_sent += 1;
         self.bytes_sent += self.buf.len() as u64;
@@ -74,12 +97,14 @@ impl MessagePublisher {
     }
 }
 
-/// Receives [`Message`]s on one topic. Messages that do not decode are skipped and counted
-/// ([`MessageSubscriber::rejected`], [`MessageSubscriber::last_error`]), never a panic.
+/// Receives [`Message`]s on one topic, binary or JSON. Messages that do not decode are skipped
+/// and counted ([`MessageSubscriber::rejected`], by reason in
+/// [`MessageSubscriber::rejected_by_reason`], [`MessageSubscriber::last_error`]), never a panic.
 #[derive(Debug)]
 pub struct MessageSubscriber {
     inner: Box<dyn Subscriber>,
     rejected: u64,
+    by_reason: BTreeMap<&'static str, u64>,
     last_error: Option<CodecError>,
 }
 
@@ -101,6 +126,7 @@ impl MessageSubscriber {
         Self {
             inner,
             rejected: 0,
+            by_reason: BTreeMap::new(),
             last_error: None,
         }
     }
@@ -112,6 +138,7 @@ impl MessageSubscriber {
                 Ok(m) => return Ok(Some(m)),
                 Err(e) => {
                     self.rejected += 1;
+                    *self.by_reason.entry(e.reason()).or_default() += 1;
                     self.last_error = Some(e);
                 }
             }
@@ -136,6 +163,11 @@ impl MessageSubscriber {
     /// Messages that arrived but did not decode.
     pub fn rejected(&self) -> u64 {
         self.rejected
+    }
+
+    /// The messages that did not decode, by [`CodecError::reason`].
+    pub fn rejected_by_reason(&self) -> &BTreeMap<&'static str, u64> {
+        &self.by_reason
     }
 
     /// Why the last rejected message did not decode.

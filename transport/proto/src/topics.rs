@@ -64,11 +64,13 @@ pub enum Stream {
     /// Lockstep control: [`crate::Control`] (agent → world on the agent's topic, world →
     /// agents on the world's).
     Control,
+    /// A field agent's [`crate::Status`], once a second.
+    Status,
 }
 
 impl Stream {
     /// Every stream.
-    pub const ALL: [Stream; 4] = [Self::Sensors, Self::Belief, Self::Estimate, Self::Control];
+    pub const ALL: [Stream; 5] = [Self::Sensors, Self::Belief, Self::Estimate, Self::Control, Self::Status];
 
     /// The key chunk.
     pub fn name(self) -> &'static str {
@@ -77,14 +79,16 @@ impl Stream {
             Self::Belief => "belief",
             Self::Estimate => "estimate",
             Self::Control => "control",
+            Self::Status => "status",
         }
     }
 
     /// Block rather than drop under congestion for control, sensors and estimates; drop belief
-    /// summaries (a newer one supersedes a lost one; losses are still counted by subscribers).
+    /// summaries and statuses (a newer one supersedes a lost one; losses are still counted by
+    /// subscribers).
     pub fn qos(self) -> Qos {
         match self {
-            Self::Belief => Qos::Latest,
+            Self::Belief | Self::Status => Qos::Latest,
             Self::Sensors | Self::Estimate | Self::Control => Qos::Reliable,
         }
     }
