@@ -1,18 +1,20 @@
 //! `coloc-sim feed SITE LOG…`: GetSensorData logfiles played as live phones over zenoh, one
 //! field agent (`coloc-agent --site SITE --id U`) per file: each user's batches on the site's
 //! tick grid (the rule of `run` and `eval getsensordata`), sent in real time or `--speed` times
-//! faster on `coloc/RUN/U/sensors`; the agents' estimates are collected as they come and scored
-//! against the logs' `POSI` track when the logs end.
+//! faster on `coloc/RUN/U/sensors`, stamped as a phone would: Unix time, ns (the log's first
+//! tick is the moment the feed starts), plus the user's `--clock-offset-s`. The `POSI` points are
+//! published as they are passed on `coloc/RUN/U/truth` (JSON); the agents' estimates are
+//! collected as they come and scored against them when the logs end.
 
 use anyhow::{Context, Result, bail};
 use coloc_agent::Site;
 use coloc_datasets::eval::getsensordata::{UserLog, estimate_at, load_logs, tick_grid};
 use coloc_datasets::eval::p50_p90;
 use coloc_filter::dist_m;
-use coloc_proto::{Message, MessagePublisher, MessageSubscriber, Origin, Sensors, Stream, check_run};
+use coloc_proto::{Message, MessagePublisher, MessageSubscriber, Origin, Sensors, Status, Stream, Truth, check_run};
 use coloc_transport::zenoh::ZenohTransport;
 use coloc_transport::{MAX_DEPTH, ZenohOptions, wait_for_subscribers};
-use coloc_types::P2;
+use coloc_types::{P2, SensorBatch};
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -39,13 +41,69 @@ pub struct FeedArgs {
     /// How long to wait for every user's agent to subscribe before starting.
     #[arg(long, default_value_t = 60.0)]
     wait_agents_s: f64,
+    /// `USER=SECONDS`: that user's phone clock runs this far ahead of the others (repeatable; a
+    /// phone whose clock is off, for trying the agents' clock-offset handling).
+    #[arg(long, value_name = "USER=SECONDS")]
+    clock_offset_s: Vec<String>,
+    /// The Unix time, s, at which the logs' time 0 plays (default: when the feed starts).
+    /// Feeders of one recording given the same value play in step; one started later joins
+    /// the recording where it is then (a phone switched on late).
+    #[arg(long)]
+    log_zero_unix_s: Option<f64>,
+}
+
+/// The `--clock-offset-s` values, ns per user.
+fn clock_offsets(given: &[String]) -> Result<Vec<(u32, i64)>> {
+    given
+        .iter()
+        .map(|g| {
+            let parsed = g
+                .split_once('=')
+                .and_then(|(u, s)| Some((u.parse::<u32>().ok()?, s.parse::<f64>().ok()?)));
+            match parsed {
+                Some((u, s)) if s.is_finite() && s.abs() < 1e6 => Ok((u, (s * 1e9).round() as i64)),
+                _ => bail!("--clock-offset-s {g:?}: expected USER=SECONDS, e.g. 2=30"),
+            }
+        })
+        .collect()
+}
+
+/// `t_ns` of the log on a phone clock that reads `epoch_ns` at the log's time 0.
+fn on_phone(epoch_ns: i128, t_ns: u64) -> u64 {
+    u64::try_from(epoch_ns + i128::from(t_ns)).unwrap_or(0)
+}
+
+/// `batch` with every stamp on the phone clock.
+fn stamped(mut b: SensorBatch, epoch_ns: i128) -> SensorBatch {
+    b.stamp_ns = on_phone(epoch_ns, b.stamp_ns);
+    b.accel
+        .iter_mut()
+        .for_each(|s| s.stamp_ns = on_phone(epoch_ns, s.stamp_ns));
+    b.mag
+        .iter_mut()
+        .for_each(|s| s.stamp_ns = on_phone(epoch_ns, s.stamp_ns));
+    b.rfid
+        .iter_mut()
+        .for_each(|s| s.stamp_ns = on_phone(epoch_ns, s.stamp_ns));
+    b.ranges
+        .iter_mut()
+        .for_each(|s| s.stamp_ns = on_phone(epoch_ns, s.stamp_ns));
+    b
 }
 
 /// One user's phone: its log, ports and the estimates received.
 struct Phone {
     log: UserLog,
     sensors: MessagePublisher,
+    truth: MessagePublisher,
     estimates: MessageSubscriber,
+    status: MessageSubscriber,
+    /// The agent's last status.
+    last_status: Option<Status>,
+    /// The phone clock at the log's time 0, ns (set when the feed starts).
+    epoch_ns: i128,
+    offset_ns: i64,
+    /// Estimates on the log's clock.
     track: Vec<(u64, P2)>,
     /// Peer readings the agent fused against a summary, summed over its estimates.
     peer_updates: u64,
@@ -55,12 +113,40 @@ impl Phone {
     fn drain(&mut self) -> Result<()> {
         while let Some((_, m)) = self.estimates.try_recv()? {
             if let Message::Estimate(e) = m {
-                self.track.push((e.estimate.stamp_ns, e.estimate.position_m));
+                let log_ns = i128::from(e.estimate.stamp_ns) - self.epoch_ns;
+                self.track
+                    .push((u64::try_from(log_ns).unwrap_or(0), e.estimate.position_m));
                 self.peer_updates += u64::from(e.peer_updates);
+            }
+        }
+        while let Some((_, m)) = self.status.try_recv()? {
+            if let Message::Status(s) = m {
+                self.last_status = Some(s);
             }
         }
         Ok(())
     }
+}
+
+/// One line of an agent's last status: its peers (summaries, clock offset) and its refusals.
+fn status_line(st: &Status) -> String {
+    let peers: Vec<String> = st
+        .peers
+        .iter()
+        .map(|p| {
+            let offset = p.clock_offset_s.map_or("?".to_string(), |o| format!("{o:+.1} s"));
+            let alive = if p.alive { "" } else { ", gone" };
+            format!("peer {} {} summaries clock {offset}{alive}", p.agent.0, p.summaries)
+        })
+        .collect();
+    format!(
+        "{} batches, ess {:.2}, {} recoveries; {}; refused {:?}",
+        st.inputs.batches,
+        st.filter.ess_fraction,
+        st.filter.recoveries,
+        peers.join("; "),
+        st.rejected
+    )
 }
 
 fn wall_ns() -> u64 {
@@ -93,12 +179,23 @@ pub fn feed(args: FeedArgs) -> Result<()> {
     })
     .context("opening zenoh")?;
     let grid = tick_grid(&site, &logs);
+    let offsets = clock_offsets(&args.clock_offset_s)?;
+    for (u, _) in &offsets {
+        if !logs.iter().any(|l| l.user.0 == *u) {
+            bail!("--clock-offset-s: no logfile is user {u}");
+        }
+    }
     let mut phones = Vec::new();
     for log in logs {
         let me = Origin::Agent(log.user);
         phones.push(Phone {
             sensors: MessagePublisher::open(&t, &run, me, Stream::Sensors, Origin::World)?,
+            truth: MessagePublisher::open(&t, &run, me, Stream::Truth, Origin::World)?.json(log.user, &site.frame_id()),
             estimates: MessageSubscriber::open(&t, &run, me, Stream::Estimate, MAX_DEPTH)?,
+            status: MessageSubscriber::open(&t, &run, me, Stream::Status, MAX_DEPTH)?,
+            last_status: None,
+            epoch_ns: 0,
+            offset_ns: offsets.iter().find(|(u, _)| *u == log.user.0).map_or(0, |o| o.1),
             track: Vec::new(),
             peer_updates: 0,
             log,
@@ -124,8 +221,26 @@ pub fn feed(args: FeedArgs) -> Result<()> {
         }
     }
     let started = Instant::now();
-    for (k, &(prev_ns, now_ns)) in grid.iter().enumerate() {
-        let due = Duration::from_secs_f64(now_ns as f64 * 1e-9 / args.speed);
+    let start_ns = i128::from(wall_ns());
+    let zero_ns = match args.log_zero_unix_s {
+        Some(s) if s.is_finite() && s > 0.0 => (s * 1e9).round() as i128,
+        Some(s) => bail!("--log-zero-unix-s must be a positive Unix time, got {s}"),
+        None => start_ns,
+    };
+    for p in &mut phones {
+        p.epoch_ns = zero_ns + i128::from(p.offset_ns);
+    }
+    // Wall ns after the start at which the tick ending at log time `t_ns` is due.
+    let due_ns = |t_ns: u64| zero_ns + (t_ns as f64 / args.speed) as i128 - start_ns;
+    let skipped = grid.iter().take_while(|g| due_ns(g.1) < 0).count();
+    if skipped > 0 {
+        println!(
+            "joining the recording at {:.1} s (log time; {skipped} ticks already played)",
+            grid[skipped - 1].1 as f64 * 1e-9
+        );
+    }
+    for (k, &(prev_ns, now_ns)) in grid.iter().enumerate().skip(skipped) {
+        let due = Duration::from_nanos(u64::try_from(due_ns(now_ns)).unwrap_or(0));
         if let Some(sleep) = due.checked_sub(started.elapsed()) {
             std::thread::sleep(sleep);
         }
@@ -134,9 +249,17 @@ pub fn feed(args: FeedArgs) -> Result<()> {
                 let msg = Message::Sensors(Sensors {
                     tick: k as u64 + 1,
                     active: true,
-                    batch,
+                    batch: stamped(batch, p.epoch_ns),
                 });
                 p.sensors.send(&msg, wall_ns())?;
+            }
+            for &(t_ns, position_m) in p.log.truth.iter().filter(|(t, _)| (prev_ns..now_ns).contains(t)) {
+                let truth = Truth {
+                    user: p.log.user,
+                    stamp_ns: on_phone(p.epoch_ns, t_ns),
+                    position_m,
+                };
+                p.truth.send(&Message::Truth(truth), wall_ns())?;
             }
             p.drain()?;
         }
@@ -176,6 +299,12 @@ pub fn feed(args: FeedArgs) -> Result<()> {
     }
     let (p50, p90) = p50_p90(&all);
     println!("{:<10} {:>9} {:>8.2} {:>8.2} {:>8}", "all", "", p50, p90, all.len());
+    for p in &phones {
+        match &p.last_status {
+            Some(st) => println!("{} status: {}", p.log.label(), status_line(st)),
+            None => println!("{} status: none received", p.log.label()),
+        }
+    }
     println!("{:.1} s wall", started.elapsed().as_secs_f64());
     Ok(())
 }

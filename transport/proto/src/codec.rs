@@ -56,11 +56,20 @@ pub enum MessageKind {
     Control = 4,
     /// [`crate::Status`].
     Status = 5,
+    /// [`crate::Truth`].
+    Truth = 6,
 }
 
 impl MessageKind {
     /// Every kind, in byte order.
-    pub const ALL: [MessageKind; 5] = [Self::Sensors, Self::Belief, Self::Estimate, Self::Control, Self::Status];
+    pub const ALL: [MessageKind; 6] = [
+        Self::Sensors,
+        Self::Belief,
+        Self::Estimate,
+        Self::Control,
+        Self::Status,
+        Self::Truth,
+    ];
 
     /// The kind for an envelope byte, if any.
     pub fn from_byte(byte: u8) -> Option<Self> {
@@ -76,6 +85,7 @@ impl MessageKind {
             Self::Estimate => "estimate",
             Self::Control => "control",
             Self::Status => "status",
+            Self::Truth => "truth",
         }
     }
 }
@@ -95,6 +105,7 @@ impl Message {
             Self::Estimate(_) => MessageKind::Estimate,
             Self::Control(_) => MessageKind::Control,
             Self::Status(_) => MessageKind::Status,
+            Self::Truth(_) => MessageKind::Truth,
         }
     }
 }
@@ -234,6 +245,7 @@ fn encode_payload(msg: &Message, out: &mut Vec<u8>) -> Result<(), CodecError> {
         Message::Estimate(v) => encode_body(v, out),
         Message::Control(v) => encode_body(v, out),
         Message::Status(v) => encode_body(v, out),
+        Message::Truth(v) => encode_body(v, out),
     }
 }
 
@@ -289,6 +301,7 @@ pub fn encoded_len(msg: &Message) -> Result<usize, CodecError> {
         Message::Estimate(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
         Message::Control(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
         Message::Status(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
+        Message::Truth(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
     };
     r.map_err(|e| CodecError::Malformed(e.to_string()))?;
     Ok(HEADER_LEN + sizer.bytes_written)
@@ -379,6 +392,7 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
         MessageKind::Estimate => Message::Estimate(decode_body(payload)?),
         MessageKind::Control => Message::Control(decode_body(payload)?),
         MessageKind::Status => Message::Status(decode_body(payload)?),
+        MessageKind::Truth => Message::Truth(decode_body(payload)?),
     };
     Ok((header, msg))
 }
@@ -510,6 +524,11 @@ pub(crate) mod tests {
                 incarnation: 4242,
             }),
             Message::Status(status()),
+            Message::Truth(crate::messages::Truth {
+                user: UserId(2),
+                stamp_ns: 77,
+                position_m: [1.5, -2.25],
+            }),
             Message::Control(Control::Tick {
                 stamp_ns: 1 << 40,
                 tick: 300,

@@ -9,8 +9,8 @@
 //!  "batch": {"stamp_ns": 1765950000100000000, "accel": [...], "mag": [...], "rfid": [...], "ranges": []}}
 //! ```
 //!
-//! - `type`: `sensors` (in), `estimate`, `status`, `control` (out), `belief` (agent to agent;
-//!   binary on the hot path, JSON accepted);
+//! - `type`: `sensors` (in), `estimate`, `status`, `control` (out), `truth` (a feeder's
+//!   recorded positions), `belief` (agent to agent; binary on the hot path, JSON accepted);
 //! - `version`: [`JSON_VERSION`]; any other is refused (`unsupported-version`);
 //! - `agent`: the agent the topic belongs to (for `sensors`, the agent the batch is for);
 //! - `seq`: the sender's counter on that topic; `sent_ns`: when it was sent, Unix ns.
@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::codec::{CodecError, Header, MAX_MESSAGE_BYTES, MessageKind};
-use crate::messages::{Control, EstimateReport, Message, Sensors, Status};
+use crate::messages::{Control, EstimateReport, Message, Sensors, Status, Truth};
 use crate::topics::Origin;
 use coloc_types::{BeliefSummary, Estimate, SensorBatch, SummaryCluster, UserId};
 
@@ -80,6 +80,13 @@ struct ControlBody {
     control: Control,
 }
 
+#[derive(Debug, Serialize, Deserialize)]
+struct TruthBody {
+    stamp_ns: u64,
+    frame: String,
+    position_m: [f64; 2],
+}
+
 /// Nested: a summary's own `seq` is not the topic's.
 #[derive(Debug, Serialize, Deserialize)]
 struct BeliefBody {
@@ -121,6 +128,15 @@ pub fn encode_json_into(
         Message::Belief(b) => write(out, &head, BeliefBody { belief: b.clone() }),
         Message::Estimate(e) => write(out, &head, estimate_body(e, frame)),
         Message::Status(s) => write(out, &head, s),
+        Message::Truth(t) => write(
+            out,
+            &head,
+            TruthBody {
+                stamp_ns: t.stamp_ns,
+                frame: frame.to_string(),
+                position_m: t.position_m,
+            },
+        ),
         Message::Control(c @ (Control::Hello { .. } | Control::Bye { .. })) => {
             write(out, &head, ControlBody { control: *c })
         }
@@ -208,6 +224,14 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
             MessageKind::Belief => Message::Belief(BeliefBody::deserialize(v)?.belief),
             MessageKind::Estimate => Message::Estimate(report(UserId(head.agent), EstimateBody::deserialize(v)?)),
             MessageKind::Status => Message::Status(Status::deserialize(v)?),
+            MessageKind::Truth => {
+                let t = TruthBody::deserialize(v)?;
+                Message::Truth(Truth {
+                    user: UserId(head.agent),
+                    stamp_ns: t.stamp_ns,
+                    position_m: t.position_m,
+                })
+            }
             MessageKind::Control => Message::Control(ControlBody::deserialize(v)?.control),
         })
     };

@@ -28,7 +28,8 @@ pub use codec::{
 };
 pub use json::{JSON_VERSION, looks_like_json};
 pub use messages::{
-    Control, EstimateReport, FilterHealth, InputStatus, Message, NodeStats, PeerStatus, Sensors, Status, Versions,
+    Control, EstimateReport, FilterHealth, InputStatus, Message, NodeStats, PeerStatus, Sensors, Status, Truth,
+    Versions,
 };
 pub use ports::{MessagePublisher, MessageSubscriber};
 pub use topics::{Origin, Stream, check_agent_id, check_run, topic};

@@ -5,7 +5,7 @@
 
 use std::collections::BTreeMap;
 
-use coloc_types::{BeliefSummary, Estimate, SensorBatch, UserId};
+use coloc_types::{BeliefSummary, Estimate, P2, SensorBatch, UserId};
 use serde::{Deserialize, Serialize};
 
 /// The sensor samples the world (or a phone) sends to one agent for one tick.
@@ -180,6 +180,18 @@ pub struct FilterHealth {
     pub radius90_m: Option<f64>,
 }
 
+/// Where a recorded user really was: a feeder replaying a log publishes it beside the sensors,
+/// for whoever scores the estimates.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Truth {
+    /// The user.
+    pub user: UserId,
+    /// When, ns (the same clock as the user's sensor stamps).
+    pub stamp_ns: u64,
+    /// Where, m (floor frame).
+    pub position_m: P2,
+}
+
 /// A decoded or to-be-encoded message body.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Message {
@@ -193,4 +205,6 @@ pub enum Message {
     Control(Control),
     /// A field agent's status.
     Status(Status),
+    /// A recorded user's true position.
+    Truth(Truth),
 }

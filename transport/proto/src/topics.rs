@@ -66,11 +66,20 @@ pub enum Stream {
     Control,
     /// A field agent's [`crate::Status`], once a second.
     Status,
+    /// Feeder → scorers: a recorded user's [`crate::Truth`].
+    Truth,
 }
 
 impl Stream {
     /// Every stream.
-    pub const ALL: [Stream; 5] = [Self::Sensors, Self::Belief, Self::Estimate, Self::Control, Self::Status];
+    pub const ALL: [Stream; 6] = [
+        Self::Sensors,
+        Self::Belief,
+        Self::Estimate,
+        Self::Control,
+        Self::Status,
+        Self::Truth,
+    ];
 
     /// The key chunk.
     pub fn name(self) -> &'static str {
@@ -80,6 +89,7 @@ impl Stream {
             Self::Estimate => "estimate",
             Self::Control => "control",
             Self::Status => "status",
+            Self::Truth => "truth",
         }
     }
 
@@ -89,7 +99,7 @@ impl Stream {
     pub fn qos(self) -> Qos {
         match self {
             Self::Belief | Self::Status => Qos::Latest,
-            Self::Sensors | Self::Estimate | Self::Control => Qos::Reliable,
+            Self::Sensors | Self::Estimate | Self::Control | Self::Truth => Qos::Reliable,
         }
     }
 }
