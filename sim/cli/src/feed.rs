@@ -110,6 +110,27 @@ struct Phone {
 }
 
 impl Phone {
+    /// Sends the batch of the tick `(prev_ns, now_ns]` (log time) and the truth passed in it.
+    fn play(&mut self, tick: u64, prev_ns: u64, now_ns: u64) -> Result<()> {
+        if let Some(batch) = self.log.batch_at(prev_ns, now_ns) {
+            let msg = Message::Sensors(Sensors {
+                tick,
+                active: true,
+                batch: stamped(batch, self.epoch_ns),
+            });
+            self.sensors.send(&msg, wall_ns())?;
+        }
+        for &(t_ns, position_m) in self.log.truth.iter().filter(|(t, _)| (prev_ns..now_ns).contains(t)) {
+            let truth = Truth {
+                user: self.log.user,
+                stamp_ns: on_phone(self.epoch_ns, t_ns),
+                position_m,
+            };
+            self.truth.send(&Message::Truth(truth), wall_ns())?;
+        }
+        Ok(())
+    }
+
     fn drain(&mut self) -> Result<()> {
         while let Some((_, m)) = self.estimates.try_recv()? {
             if let Message::Estimate(e) = m {
@@ -245,22 +266,7 @@ pub fn feed(args: FeedArgs) -> Result<()> {
             std::thread::sleep(sleep);
         }
         for p in &mut phones {
-            if let Some(batch) = p.log.batch_at(prev_ns, now_ns) {
-                let msg = Message::Sensors(Sensors {
-                    tick: k as u64 + 1,
-                    active: true,
-                    batch: stamped(batch, p.epoch_ns),
-                });
-                p.sensors.send(&msg, wall_ns())?;
-            }
-            for &(t_ns, position_m) in p.log.truth.iter().filter(|(t, _)| (prev_ns..now_ns).contains(t)) {
-                let truth = Truth {
-                    user: p.log.user,
-                    stamp_ns: on_phone(p.epoch_ns, t_ns),
-                    position_m,
-                };
-                p.truth.send(&Message::Truth(truth), wall_ns())?;
-            }
+            p.play(k as u64 + 1, prev_ns, now_ns)?;
             p.drain()?;
         }
     }
@@ -272,12 +278,19 @@ pub fn feed(args: FeedArgs) -> Result<()> {
         }
         std::thread::sleep(Duration::from_millis(20));
     }
+    report(&mut phones);
+    println!("{:.1} s wall", started.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The scores per user and pooled, and each agent's last status.
+fn report(phones: &mut [Phone]) {
     println!(
         "{:<10} {:>9} {:>8} {:>8} {:>8} {:>12}",
         "user", "estimates", "p50 [m]", "p90 [m]", "scored", "peer updates"
     );
     let mut all = Vec::new();
-    for p in &mut phones {
+    for p in phones.iter_mut() {
         p.track.sort_by_key(|e| e.0);
         let errs: Vec<f64> = p
             .log
@@ -299,12 +312,10 @@ pub fn feed(args: FeedArgs) -> Result<()> {
     }
     let (p50, p90) = p50_p90(&all);
     println!("{:<10} {:>9} {:>8.2} {:>8.2} {:>8}", "all", "", p50, p90, all.len());
-    for p in &phones {
+    for p in phones.iter() {
         match &p.last_status {
             Some(st) => println!("{} status: {}", p.log.label(), status_line(st)),
             None => println!("{} status: none received", p.log.label()),
         }
     }
-    println!("{:.1} s wall", started.elapsed().as_secs_f64());
-    Ok(())
 }
