@@ -305,3 +305,64 @@ fn field_agent_runs_from_a_site_file_until_sigterm() {
     );
     let _ = std::fs::remove_dir_all(d);
 }
+
+/// The language-neutral contract, tried with the stock Python zenoh client
+/// (`tests/python/field_client.py --check`): JSON batches in, JSON estimates, statuses and
+/// control out, every message valid against `transport/proto/schemas/`, bad input counted by
+/// reason. Needs `COLOC_PYTHON`: a Python with `tests/python/requirements.txt` (`.ci/run` makes
+/// that venv); skipped, and said so, without it.
+#[test]
+fn a_stock_python_zenoh_client_speaks_json_with_a_field_agent() {
+    let Some(python) = std::env::var_os("COLOC_PYTHON") else {
+        eprintln!(
+            "SKIPPED a_stock_python_zenoh_client_speaks_json_with_a_field_agent: set COLOC_PYTHON to a Python with tests/python/requirements.txt (.ci/run does)"
+        );
+        return;
+    };
+    let d = dir("python");
+    let site = d.join("site.toml");
+    std::fs::write(&site, SITE).unwrap();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .unwrap()
+        .port();
+    let ep = coloc_transport::loopback_endpoint(port);
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let client = Command::new(python)
+        .arg(root.join("tests/python/field_client.py"))
+        .args([
+            "--listen",
+            &ep,
+            "--site",
+            "field-test",
+            "--agent",
+            "1",
+            "--anchor-tag",
+            "1",
+            "--check",
+        ])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    std::thread::sleep(Duration::from_millis(500));
+    let mut agent = Command::new(bin())
+        .args(["--site"])
+        .arg(&site)
+        .args(["--id", "1", "--transport", "zenoh", "--zenoh-connect", &ep])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let out = client.wait_with_output().unwrap();
+    let _ = Command::new("kill").args(["-TERM", &agent.id().to_string()]).status();
+    let status = agent.wait().unwrap();
+    let (stdout, stderr) = (
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr),
+    );
+    assert!(out.status.success(), "the Python client failed:\n{stdout}\n{stderr}");
+    assert!(stdout.contains("bad input counted by reason"), "{stdout}");
+    assert!(status.success(), "{status}");
+    let _ = std::fs::remove_dir_all(d);
+}
