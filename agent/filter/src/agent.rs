@@ -275,6 +275,10 @@ impl Agent {
             &mut out.recoveries,
         );
         out.peer_updates += 1;
+        match out.peer_updates_by.iter_mut().find(|(u, _)| *u == summary.user) {
+            Some((_, n)) => *n += 1,
+            None => out.peer_updates_by.push((summary.user, 1)),
+        }
     }
 }
 

@@ -45,6 +45,8 @@ pub struct AgentOutput {
     pub range_updates: u32,
     /// Peer readings fused against a summary.
     pub peer_updates: u32,
+    /// The same, per peer (in the order first fused during the step).
+    pub peer_updates_by: Vec<(UserId, u32)>,
     /// Readings that could not be fused: tags that are not anchors (no cooperation, an unknown
     /// tag, or no recent summary of its wearer), ranges without a ranging model or to an
     /// unknown anchor.
@@ -89,6 +91,7 @@ impl AgentOutput {
             resampled: false,
             ess_fraction: 1.0,
             heading_rad: None,
+            peer_updates_by: Vec::new(),
         }
     }
 }

@@ -48,6 +48,8 @@ struct PeerClock {
     summaries: u64,
     last: Option<Duration>,
     alive: bool,
+    fused: u64,
+    last_fused: Option<Duration>,
 }
 
 /// A field agent's bookkeeping.
@@ -126,7 +128,12 @@ impl Field {
         self.peers.entry(peer).or_default().alive = alive;
     }
 
-    pub(crate) fn on_step(&mut self, o: &AgentOutput) {
+    pub(crate) fn on_step(&mut self, now: Duration, o: &AgentOutput) {
+        for &(peer, n) in &o.peer_updates_by {
+            let p = self.peers.entry(peer).or_default();
+            p.fused += u64::from(n);
+            p.last_fused = Some(now);
+        }
         let h = &mut self.health;
         h.steps += 1;
         h.ess_fraction = o.ess_fraction;
@@ -164,6 +171,8 @@ impl Field {
                 alive: p.alive,
                 summaries: p.summaries,
                 last_summary_age_s: p.last.map(|t| secs(now.saturating_sub(t))),
+                fused: p.fused,
+                last_fused_age_s: p.last_fused.map(|t| secs(now.saturating_sub(t))),
                 clock_offset_s: match (p.offset.ns(), own) {
                     (Some(theirs), Some(ours)) => Some((ours - theirs) as f64 * 1e-9),
                     _ => None,

@@ -662,7 +662,7 @@ impl<'a> Node<'a> {
                 None => 0,
             };
             if let Some((f, _)) = self.field.as_mut() {
-                f.on_step(&o);
+                f.on_step(self.clock.now(), &o);
             }
             let e = estimate_report(self.me, &o, summary_bytes, filter_ns);
             self.estimate.send(&Message::Estimate(e), self.clock.wall_ns())?;

@@ -100,6 +100,10 @@ struct Phone {
     status: MessageSubscriber,
     /// The agent's last status.
     last_status: Option<Status>,
+    /// When its status first said a peer's readings were fused, s after the logs' time 0 (wall).
+    first_fused: Vec<(u32, f64)>,
+    /// The wall time of the logs' time 0, Unix ns.
+    zero_ns: i128,
     /// The phone clock at the log's time 0, ns (set when the feed starts).
     epoch_ns: i128,
     offset_ns: i64,
@@ -142,6 +146,12 @@ impl Phone {
         }
         while let Some((_, m)) = self.status.try_recv()? {
             if let Message::Status(s) = m {
+                let at_s = (i128::from(wall_ns()) - self.zero_ns) as f64 * 1e-9;
+                for p in s.peers.iter().filter(|p| p.fused > 0) {
+                    if !self.first_fused.iter().any(|(u, _)| *u == p.agent.0) {
+                        self.first_fused.push((p.agent.0, at_s));
+                    }
+                }
                 self.last_status = Some(s);
             }
         }
@@ -157,7 +167,10 @@ fn status_line(st: &Status) -> String {
         .map(|p| {
             let offset = p.clock_offset_s.map_or("?".to_string(), |o| format!("{o:+.1} s"));
             let alive = if p.alive { "" } else { ", gone" };
-            format!("peer {} {} summaries clock {offset}{alive}", p.agent.0, p.summaries)
+            format!(
+                "peer {} {} summaries {} fused clock {offset}{alive}",
+                p.agent.0, p.summaries, p.fused
+            )
         })
         .collect();
     format!(
@@ -215,6 +228,8 @@ pub fn feed(args: FeedArgs) -> Result<()> {
             estimates: MessageSubscriber::open(&t, &run, me, Stream::Estimate, MAX_DEPTH)?,
             status: MessageSubscriber::open(&t, &run, me, Stream::Status, MAX_DEPTH)?,
             last_status: None,
+            first_fused: Vec::new(),
+            zero_ns: 0,
             epoch_ns: 0,
             offset_ns: offsets.iter().find(|(u, _)| *u == log.user.0).map_or(0, |o| o.1),
             track: Vec::new(),
@@ -250,6 +265,7 @@ pub fn feed(args: FeedArgs) -> Result<()> {
     };
     for p in &mut phones {
         p.epoch_ns = zero_ns + i128::from(p.offset_ns);
+        p.zero_ns = zero_ns;
     }
     // Wall ns after the start at which the tick ending at log time `t_ns` is due.
     let due_ns = |t_ns: u64| zero_ns + (t_ns as f64 / args.speed) as i128 - start_ns;
@@ -314,7 +330,19 @@ fn report(phones: &mut [Phone]) {
     println!("{:<10} {:>9} {:>8.2} {:>8.2} {:>8}", "all", "", p50, p90, all.len());
     for p in phones.iter() {
         match &p.last_status {
-            Some(st) => println!("{} status: {}", p.log.label(), status_line(st)),
+            Some(st) => {
+                let first: Vec<String> = p
+                    .first_fused
+                    .iter()
+                    .map(|(u, t)| format!("peer {u} at {t:.1} s"))
+                    .collect();
+                println!("{} status: {}", p.log.label(), status_line(st));
+                println!(
+                    "{} first fused (wall s after the logs' time 0): {}",
+                    p.log.label(),
+                    first.join(", ")
+                );
+            }
             None => println!("{} status: none received", p.log.label()),
         }
     }

@@ -438,6 +438,8 @@ pub(crate) mod tests {
                 alive: true,
                 summaries: 20,
                 last_summary_age_s: Some(0.5),
+                fused: 12,
+                last_fused_age_s: None,
                 clock_offset_s: Some(-30.0),
             }],
             filter: FilterHealth {

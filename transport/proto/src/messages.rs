@@ -159,6 +159,10 @@ pub struct PeerStatus {
     pub summaries: u64,
     /// Seconds since its last summary arrived (`None`: never).
     pub last_summary_age_s: Option<f64>,
+    /// Readings of its tag fused against its summaries since the start.
+    pub fused: u64,
+    /// Seconds since one was last fused (`None`: never).
+    pub last_fused_age_s: Option<f64>,
     /// Its sensor clock minus this agent's, s, estimated from the summaries' send and belief
     /// stamps (`None`: not yet). Its summaries are moved onto this agent's clock before they are
     /// fused, so a phone whose clock is off still cooperates.
