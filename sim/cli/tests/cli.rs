@@ -249,35 +249,81 @@ fn eval_getsensordata_refuses_bad_input_in_one_line() {
 /// --site`, the coloc-agent program), free-running; their estimates score like the lockstep
 /// decentralized run of the same world (within 20 % here; asynchronous fusion is not
 /// byte-identical), they fuse each other, and SIGTERM ends each with exit 0.
-#[test]
-fn feed_plays_exported_logs_to_field_agents_over_zenoh() {
-    let dir = std::env::temp_dir().join(format!("coloc-feed-cli-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
+/// `tests/scenarios/small.toml` decentralized in process, its logs exported under `dir`: the
+/// logs' folder and the lockstep run's pooled p50.
+fn exported_small(dir: &std::path::Path) -> (std::path::PathBuf, f64) {
+    let _ = std::fs::remove_dir_all(dir);
     let (logs, run_out) = (dir.join("logs"), dir.join("run"));
     run_ok(
         coloc_sim()
             .args(["run", "tests/scenarios/small.toml", "--runs", "1", "--seed", "7"])
-            .args([
-                "--transport",
-                "in-process",
-                "--modes",
-                "decentralized",
-                "--variants",
-                "pdr-map",
-            ])
-            .arg("--export-logs")
+            .args(["--transport", "in-process", "--modes", "decentralized"])
+            .args(["--variants", "pdr-map", "--export-logs"])
             .arg(&logs)
             .arg("--out")
             .arg(&run_out),
     );
     let summary: serde_json::Value =
         serde_json::from_slice(&std::fs::read(run_out.join("summary.json")).expect("summary")).expect("JSON");
-    let lockstep_p50 = summary["results"][0]["p50_m"].as_f64().expect("p50");
+    (logs, summary["results"][0]["p50_m"].as_f64().expect("p50"))
+}
+
+fn free_endpoint() -> String {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .expect("a free port")
         .port();
-    let ep = format!("tcp/127.0.0.1:{port}");
+    format!("tcp/127.0.0.1:{port}")
+}
+
+fn field_agent(site: &std::path::Path, user: u32, ep: &str, run: &str) -> std::process::Child {
+    coloc_sim()
+        .args(["agent", "--site"])
+        .arg(site)
+        .args(["--id", &user.to_string(), "--transport", "zenoh", "--zenoh-connect", ep])
+        .args(["--run", run])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("agent")
+}
+
+/// `kill -TERM`: the agent says what it did and exits 0 within 2 s.
+fn stop_field_agent(mut a: std::process::Child) {
+    let sent = std::time::Instant::now();
+    let kill = Command::new("kill")
+        .args(["-TERM", &a.id().to_string()])
+        .status()
+        .expect("kill");
+    assert!(kill.success());
+    let status = a.wait().expect("agent ends");
+    let took = sent.elapsed();
+    let mut err = String::new();
+    std::io::Read::read_to_string(&mut a.stderr.take().expect("stderr"), &mut err).expect("stderr");
+    assert!(
+        status.success() && err.contains("coloc-agent: stopped;"),
+        "{status}: {err}"
+    );
+    assert!(took < std::time::Duration::from_secs(2), "{took:?} after SIGTERM");
+}
+
+/// The whitespace-separated fields of the first line of `stdout` starting with `name`.
+fn row(stdout: &str, name: &str) -> Vec<String> {
+    let line = stdout
+        .lines()
+        .find(|l| l.starts_with(name))
+        .unwrap_or_else(|| panic!("{name}: {stdout}"));
+    line.split_whitespace().map(str::to_string).collect()
+}
+
+/// The two users' logs played by one feeder to two field agents over zenoh, user 2's phone
+/// clock 30 s ahead: the agents report the offset, still fuse each other, and score close to
+/// the lockstep run.
+#[test]
+fn feed_plays_exported_logs_to_field_agents_over_zenoh() {
+    let dir = std::env::temp_dir().join(format!("coloc-feed-cli-{}", std::process::id()));
+    let (logs, lockstep_p50) = exported_small(&dir);
+    let ep = free_endpoint();
     let site = logs.join("site.toml");
     let log = |u: u32| format!("{u}={}", logs.join(format!("run0-seed7-user{u}.txt")).display());
     let feeder = coloc_sim()
@@ -285,23 +331,12 @@ fn feed_plays_exported_logs_to_field_agents_over_zenoh() {
         .arg(&site)
         .args([log(1), log(2)])
         .args(["--speed", "4", "--zenoh-listen", &ep, "--run", "feedtest"])
+        .args(["--clock-offset-s", "2=30"])
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("feeder");
-    let agents: Vec<std::process::Child> = (1..=2)
-        .map(|u| {
-            coloc_sim()
-                .args(["agent", "--site"])
-                .arg(&site)
-                .args(["--id", &u.to_string(), "--transport", "zenoh", "--zenoh-connect", &ep])
-                .args(["--run", "feedtest"])
-                .stdout(std::process::Stdio::null())
-                .stderr(std::process::Stdio::piped())
-                .spawn()
-                .expect("agent")
-        })
-        .collect();
+    let agents: Vec<_> = (1..=2).map(|u| field_agent(&site, u, &ep, "feedtest")).collect();
     let out = feeder.wait_with_output().expect("feeder ends");
     let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
     assert!(
@@ -309,36 +344,90 @@ fn feed_plays_exported_logs_to_field_agents_over_zenoh() {
         "{stdout}\n{}",
         String::from_utf8_lossy(&out.stderr)
     );
-    for mut a in agents {
-        let kill = Command::new("kill")
-            .args(["-TERM", &a.id().to_string()])
-            .status()
-            .expect("kill");
-        assert!(kill.success());
-        let status = a.wait().expect("agent ends");
-        let mut err = String::new();
-        std::io::Read::read_to_string(&mut a.stderr.take().expect("stderr"), &mut err).expect("stderr");
-        assert!(
-            status.success() && err.contains("coloc-agent: stopped;"),
-            "{status}: {err}"
-        );
-    }
-    let row = |name: &str| -> Vec<String> {
-        let line = stdout
-            .lines()
-            .find(|l| l.starts_with(name))
-            .unwrap_or_else(|| panic!("{name}: {stdout}"));
-        line.split_whitespace().map(str::to_string).collect()
-    };
+    agents.into_iter().for_each(stop_field_agent);
     for u in ["user 1", "user 2"] {
-        let r = row(u);
-        let peer_updates: u64 = r[6].parse().expect("peer updates");
+        let peer_updates: u64 = row(&stdout, u)[6].parse().expect("peer updates");
         assert!(peer_updates > 0, "{u} fused no peer reading: {stdout}");
     }
-    let pooled: f64 = row("all")[1].parse().expect("p50");
+    // "user 1 status: … peer 2 N summaries M fused clock +30.0 s; …"
+    for (u, sign) in [("user 1 status:", 1.0), ("user 2 status:", -1.0)] {
+        let line = row(&stdout, u).join(" ");
+        let offset: f64 = line
+            .split("clock ")
+            .nth(1)
+            .and_then(|r| r.split(' ').next())
+            .and_then(|v| v.parse().ok())
+            .unwrap_or_else(|| panic!("{line}"));
+        assert!((offset - sign * 30.0).abs() < 0.2, "{line}");
+    }
+    let pooled: f64 = row(&stdout, "all")[1].parse().expect("p50");
     assert!(
         (pooled / lockstep_p50 - 1.0).abs() <= 0.2,
         "free-running p50 {pooled} m, lockstep {lockstep_p50} m\n{stdout}"
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// One feeder and field agent per user, playing in step (`--log-zero-unix-s`); user 2's phone
+/// and agent come 5 s late (10 s of the recording at ×2) and are fused by user 1 within 10 s.
+#[test]
+fn a_field_agent_that_starts_late_is_fused_within_10_s() {
+    let dir = std::env::temp_dir().join(format!("coloc-feed-late-{}", std::process::id()));
+    let (logs, _) = exported_small(&dir);
+    let ep = free_endpoint();
+    let site = logs.join("site.toml");
+    let t0 = std::time::Instant::now();
+    let now_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .expect("after 1970")
+        .as_secs_f64();
+    let zero = format!("{:.3}", now_s + 2.0);
+    let feeder = |u: u32, zenoh: [&str; 2]| {
+        coloc_sim()
+            .arg("feed")
+            .arg(&site)
+            .arg(format!(
+                "{u}={}",
+                logs.join(format!("run0-seed7-user{u}.txt")).display()
+            ))
+            .args(["--speed", "2", "--run", "late", "--log-zero-unix-s", &zero])
+            .args(zenoh)
+            .arg(if u == 1 {
+                "--wait-agents-s=60"
+            } else {
+                "--wait-agents-s=30"
+            })
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .expect("feeder")
+    };
+    let first = feeder(1, ["--zenoh-listen", &ep]);
+    let a1 = field_agent(&site, 1, &ep, "late");
+    std::thread::sleep((t0 + std::time::Duration::from_secs(7)).saturating_duration_since(std::time::Instant::now()));
+    let a2 = field_agent(&site, 2, &ep, "late");
+    let second = feeder(2, ["--zenoh-connect", &ep]);
+    let outs = [first, second].map(|f| f.wait_with_output().expect("feeder ends"));
+    [a1, a2].into_iter().for_each(stop_field_agent);
+    let stdout: Vec<String> = outs
+        .iter()
+        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
+        .collect();
+    for (o, s) in outs.iter().zip(&stdout) {
+        assert!(o.status.success(), "{s}\n{}", String::from_utf8_lossy(&o.stderr));
+    }
+    assert!(stdout[1].contains("joining the recording at"), "{}", stdout[1]);
+    // "user 1 first fused (wall s after the logs' time 0): peer 2 at 8.3 s"
+    let line = row(&stdout[0], "user 1 first fused").join(" ");
+    let at_s: f64 = line
+        .split("peer 2 at ")
+        .nth(1)
+        .and_then(|r| r.split(' ').next())
+        .and_then(|v| v.parse().ok())
+        .unwrap_or_else(|| panic!("user 1 never fused the late agent: {line}"));
+    assert!(
+        at_s - 5.0 <= 10.0,
+        "fused {at_s} s after the logs' time 0, started at 5 s: {line}"
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
