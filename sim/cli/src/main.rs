@@ -1,6 +1,7 @@
 //! `coloc-sim`: run a scenario and read the paper-style table; calibrate its radio model.
 
 mod feed;
+mod monitor;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -34,6 +35,9 @@ enum Command {
     /// Play GetSensorData logfiles as live phones over zenoh to field agents
     /// (`coloc-agent --site SITE --id U`), then score the estimates they sent back.
     Feed(feed::FeedArgs),
+    /// Watch a site's agents over zenoh: record every message (MCAP), score the estimates
+    /// against a feeder's truth, serve a live page on 127.0.0.1.
+    Monitor(monitor::MonitorArgs),
     /// Fit the path-loss model on the scenario's calibration walk and compare with the truth.
     Calibrate { scenario: PathBuf },
     /// Fit the path-loss model on a real static recording (uji-ble: the uji_ble_db folder;
@@ -119,6 +123,7 @@ fn real_main() -> Result<()> {
             Ok(())
         }
         Command::Feed(args) => feed::feed(args),
+        Command::Monitor(args) => monitor::monitor(args),
         Command::CalibrateData { kind, path, out } => {
             use coloc_datasets::calibration;
             let report =

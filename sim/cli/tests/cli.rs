@@ -431,3 +431,100 @@ fn a_field_agent_that_starts_late_is_fused_within_10_s() {
     );
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `coloc-sim monitor` beside a feeder and two field agents: its page's state shows both agents
+/// on the floor (and, when chromium is installed, the page itself says so in a headless
+/// browser), and its MCAP recording holds every kind of message, each of which decodes.
+#[test]
+fn the_monitor_records_scores_and_shows_the_agents() {
+    use std::io::{Read, Write};
+    let dir = std::env::temp_dir().join(format!("coloc-monitor-cli-{}", std::process::id()));
+    let (logs, _) = exported_small(&dir);
+    let ep = free_endpoint();
+    let http = free_endpoint().rsplit(':').next().expect("port").to_string();
+    let site = logs.join("site.toml");
+    let rec = dir.join("rec.mcap");
+    let monitor = coloc_sim()
+        .arg("monitor")
+        .arg(&site)
+        .args([
+            "--run",
+            "montest",
+            "--zenoh-listen",
+            &ep,
+            "--http-port",
+            &http,
+            "--duration-s",
+            "25",
+        ])
+        .arg("--record")
+        .arg(&rec)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("monitor");
+    std::thread::sleep(std::time::Duration::from_secs(1));
+    let log = |u: u32| format!("{u}={}", logs.join(format!("run0-seed7-user{u}.txt")).display());
+    let feeder = coloc_sim()
+        .arg("feed")
+        .arg(&site)
+        .args([log(1), log(2)])
+        .args(["--speed", "4", "--zenoh-connect", &ep, "--run", "montest"])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("feeder");
+    let agents: Vec<_> = (1..=2).map(|u| field_agent(&site, u, &ep, "montest")).collect();
+    std::thread::sleep(std::time::Duration::from_secs(10));
+    let mut conn = std::net::TcpStream::connect(format!("127.0.0.1:{http}")).expect("the page's server");
+    conn.write_all(b"GET /state.json HTTP/1.1\r\nHost: x\r\n\r\n")
+        .expect("request");
+    let mut reply = String::new();
+    conn.read_to_string(&mut reply).expect("reply");
+    let body = reply.split("\r\n\r\n").nth(1).expect("a body");
+    let state: serde_json::Value = serde_json::from_str(body).expect("state JSON");
+    let on_floor = state["agents"]
+        .as_array()
+        .expect("agents")
+        .iter()
+        .filter(|a| a["position_m"].is_array() && a["truth_m"].is_array())
+        .count();
+    assert_eq!(on_floor, 2, "{body}");
+    match Command::new("chromium")
+        .args([
+            "--headless",
+            "--no-sandbox",
+            "--disable-gpu",
+            "--virtual-time-budget=2000",
+            "--dump-dom",
+        ])
+        .arg(format!("http://127.0.0.1:{http}/"))
+        .output()
+    {
+        Ok(out) => {
+            let dom = String::from_utf8_lossy(&out.stdout);
+            assert!(dom.contains("2 of 2 agents on the floor"), "{dom}");
+        }
+        Err(e) => eprintln!("SKIPPED the headless-browser check: chromium not runnable ({e})"),
+    }
+    assert!(feeder.wait_with_output().expect("feeder").status.success());
+    agents.into_iter().for_each(stop_field_agent);
+    let out = monitor.wait_with_output().expect("monitor ends");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let p50: f64 = row(&stdout, "all")[1].parse().expect("p50");
+    assert!(p50.is_finite() && p50 < 5.0, "{stdout}");
+    let bytes = std::fs::read(&rec).expect("the recording");
+    let mut kinds = std::collections::BTreeSet::new();
+    for m in mcap::MessageStream::new(&bytes).expect("MCAP") {
+        let m = m.expect("a record");
+        if let Err(e) = coloc_proto::decode(&m.data) {
+            panic!("{}: {e}", m.channel.topic);
+        }
+        kinds.insert(m.channel.topic.rsplit('/').next().expect("stream").to_string());
+    }
+    for k in ["sensors", "belief", "estimate", "status", "control", "truth"] {
+        assert!(kinds.contains(k), "no {k} message recorded: {kinds:?}");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}

@@ -12,8 +12,7 @@
 //! | 19 | 8 | timestamp, ns (when the sender encoded it) |
 //! | 27 | .. | payload: the message (`messages.rs`, the vocabulary's types), bincode 2 `standard()` (varint) |
 //!
-//! A JSON message (the field's language-neutral contract, `json.rs`) is told apart by its first
-//! byte and decoded there. Decoding never panics. Every failure is a [`CodecError`]: short input, wrong magic, another
+//! (The JSON form of the same messages is `json.rs`.) Decoding never panics. Every failure is a [`CodecError`]: short input, wrong magic, another
 //! schema version, an unknown kind, more than [`MAX_MESSAGE_BYTES`], bytes after the payload, or
 //! a payload that does not decode. The payload must also be the canonical encoding of the value
 //! it decodes to (bincode accepts over-long varints; we do not), so every accepted buffer is
@@ -376,12 +375,8 @@ fn decode_body<T: DeserializeOwned + Serialize>(payload: &[u8]) -> Result<T, Cod
     Ok(value)
 }
 
-/// Decodes one message: a binary envelope, or a JSON message ([`crate::json`]) when the first
-/// byte that is not white space is `{`.
-pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
-    if crate::json::looks_like_json(bytes) {
-        return crate::json::decode(bytes);
-    }
+/// Decodes one binary envelope ([`crate::decode`] takes JSON too).
+pub fn decode_envelope(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
     let header = decode_header(bytes)?;
     let payload = bytes
         .get(HEADER_LEN..)
@@ -399,6 +394,7 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
 
 #[cfg(test)]
 pub(crate) mod tests {
+    use super::decode_envelope as decode;
     use super::*;
     use crate::messages::{Control, EstimateReport, NodeStats, Sensors};
     use coloc_types::{

@@ -189,6 +189,16 @@ fn parse_error(bytes: &[u8], e: &serde_json::Error) -> CodecError {
     }
 }
 
+/// Decodes one message in either form: JSON when the first byte that is not white space is
+/// `{`, else the binary envelope (`codec.rs`).
+pub fn decode_any(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
+    if looks_like_json(bytes) {
+        decode(bytes)
+    } else {
+        crate::codec::decode_envelope(bytes)
+    }
+}
+
 /// Decodes one JSON message (see the module docs). The header's `version` is [`JSON_VERSION`],
 /// its `sender` the message's `agent` (for `sensors`: the agent the batch is for).
 pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
@@ -269,7 +279,7 @@ fn report(user: UserId, b: EstimateBody) -> EstimateReport {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::codec::{SCHEMA_VERSION, decode as decode_any};
+    use crate::codec::SCHEMA_VERSION;
     use crate::messages::NodeStats;
 
     fn header(msg: &Message, agent: u32) -> Header {

@@ -23,10 +23,10 @@ mod ports;
 mod topics;
 
 pub use codec::{
-    CodecError, HEADER_LEN, Header, MAGIC, MAX_MESSAGE_BYTES, MessageKind, SCHEMA_VERSION, decode, decode_header,
-    encode, encode_into, encoded_len,
+    CodecError, HEADER_LEN, Header, MAGIC, MAX_MESSAGE_BYTES, MessageKind, SCHEMA_VERSION, decode_envelope,
+    decode_header, encode, encode_into, encoded_len,
 };
-pub use json::{JSON_VERSION, looks_like_json};
+pub use json::{JSON_VERSION, decode_any as decode, looks_like_json};
 pub use messages::{
     Control, EstimateReport, FilterHealth, InputStatus, Message, NodeStats, PeerStatus, Sensors, Status, Truth,
     Versions,

@@ -134,7 +134,7 @@ impl MessageSubscriber {
     /// The next decodable message, if one is queued; never blocks.
     pub fn try_recv(&mut self) -> Result<Option<(Header, Message)>, ProtoError> {
         while let Some(bytes) = self.inner.try_recv()? {
-            match codec::decode(&bytes) {
+            match crate::json::decode_any(&bytes) {
                 Ok(m) => return Ok(Some(m)),
                 Err(e) => {
                     self.rejected += 1;
