@@ -1,5 +1,6 @@
 //! `coloc-sim`: run a scenario and read the paper-style table; calibrate its radio model.
 
+mod demo;
 mod feed;
 mod monitor;
 
@@ -38,6 +39,9 @@ enum Command {
     /// Watch a site's agents over zenoh: record every message (MCAP), score the estimates
     /// against a feeder's truth, serve a live page on 127.0.0.1.
     Monitor(monitor::MonitorArgs),
+    /// The field chain on loopback in one command: a scenario's logs played by one feeder per
+    /// user to field agents over zenoh, with the monitor recording and serving its live page.
+    Demo(demo::DemoArgs),
     /// Fit the path-loss model on the scenario's calibration walk and compare with the truth.
     Calibrate { scenario: PathBuf },
     /// Fit the path-loss model on a real static recording (uji-ble: the uji_ble_db folder;
@@ -124,6 +128,7 @@ fn real_main() -> Result<()> {
         }
         Command::Feed(args) => feed::feed(args),
         Command::Monitor(args) => monitor::monitor(args),
+        Command::Demo(args) => demo::demo(args),
         Command::CalibrateData { kind, path, out } => {
             use coloc_datasets::calibration;
             let report =

@@ -1,0 +1,154 @@
+//! `coloc-sim demo`: the field chain on loopback in one command. It writes a scenario's logs
+//! and site file (`run --export-logs`), starts the monitor (the session every other one
+//! connects to: zenoh peers with one well-known listener instead of a router), one field agent
+//! and one feeder per user, all playing the recording in step, prints where the live page is,
+//! and at the end stops the agents with SIGTERM and prints the feeders' and the monitor's scores.
+
+use std::path::PathBuf;
+use std::process::{Child, Command, Stdio};
+use std::time::Duration;
+
+use anyhow::{Context, Result, bail};
+
+/// The options of `coloc-sim demo`.
+#[derive(clap::Args, Debug)]
+pub struct DemoArgs {
+    /// The scenario whose users become the field's phones.
+    #[arg(long, default_value = "scenarios/paper-replica.toml")]
+    scenario: PathBuf,
+    /// How many of its users (agents and feeders) take part.
+    #[arg(long, default_value_t = 3)]
+    agents: u32,
+    /// Replay speed.
+    #[arg(long, default_value_t = 2.0)]
+    speed: f64,
+    /// The live page's port on 127.0.0.1.
+    #[arg(long, default_value_t = 8470)]
+    http_port: u16,
+    /// The zenoh port on 127.0.0.1 the monitor listens on.
+    #[arg(long, default_value_t = 7470)]
+    zenoh_port: u16,
+    /// Where the logs, the recording and the outputs go.
+    #[arg(long, default_value = "out/demo")]
+    out: PathBuf,
+}
+
+fn me() -> Result<Command> {
+    Ok(Command::new(
+        std::env::current_exe().context("finding the coloc-sim executable")?,
+    ))
+}
+
+fn spawn(cmd: &mut Command, what: &str) -> Result<Child> {
+    cmd.stdin(Stdio::null())
+        .spawn()
+        .with_context(|| format!("starting {what}"))
+}
+
+pub fn demo(args: DemoArgs) -> Result<()> {
+    if args.agents == 0 {
+        bail!("--agents must be at least 1");
+    }
+    let logs = args.out.join("logs");
+    let _ = std::fs::remove_dir_all(&logs);
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    println!("writing the logs of {} …", args.scenario.display());
+    let status = me()?
+        .arg("run")
+        .arg(&args.scenario)
+        .args(["--runs", "1", "--seed", "1", "--transport", "in-process"])
+        .args(["--modes", "decentralized", "--variants", "pdr-map", "--export-logs"])
+        .arg(&logs)
+        .arg("--out")
+        .arg(args.out.join("lockstep"))
+        .stdout(Stdio::null())
+        .status()
+        .context("running the scenario")?;
+    if !status.success() {
+        bail!("coloc-sim run {} failed ({status})", args.scenario.display());
+    }
+    let site = logs.join("site.toml");
+    let ep = format!("tcp/127.0.0.1:{}", args.zenoh_port);
+    let run = "demo";
+    let mut monitor = spawn(
+        me()?
+            .arg("monitor")
+            .arg(&site)
+            .args([
+                "--run",
+                run,
+                "--zenoh-listen",
+                &ep,
+                "--http-port",
+                &args.http_port.to_string(),
+            ])
+            .arg("--record")
+            .arg(args.out.join("recording.mcap")),
+        "the monitor",
+    )?;
+    std::thread::sleep(Duration::from_millis(500));
+    let zero_s = std::time::SystemTime::now()
+        .duration_since(std::time::UNIX_EPOCH)
+        .context("the clock is before 1970")?
+        .as_secs_f64()
+        + 3.0;
+    let mut agents = Vec::new();
+    let mut feeders = Vec::new();
+    for u in 1..=args.agents {
+        let logfile = logs.join(format!("run0-seed1-user{u}.txt"));
+        if !logfile.exists() {
+            bail!("{} has fewer than {} users", args.scenario.display(), args.agents);
+        }
+        agents.push(spawn(
+            me()?
+                .args(["agent", "--site"])
+                .arg(&site)
+                .args([
+                    "--id",
+                    &u.to_string(),
+                    "--transport",
+                    "zenoh",
+                    "--zenoh-connect",
+                    &ep,
+                    "--run",
+                    run,
+                ])
+                .stderr(Stdio::null()),
+            "an agent",
+        )?);
+        feeders.push(spawn(
+            me()?
+                .arg("feed")
+                .arg(&site)
+                .arg(format!("{u}={}", logfile.display()))
+                .args(["--speed", &args.speed.to_string(), "--zenoh-connect", &ep, "--run", run])
+                .args(["--log-zero-unix-s", &format!("{zero_s:.3}")])
+                .stdout(Stdio::piped()),
+            "a feeder",
+        )?);
+    }
+    println!(
+        "{} agents and feeders on loopback; open http://127.0.0.1:{}/ (recording to {})",
+        args.agents,
+        args.http_port,
+        args.out.join("recording.mcap").display()
+    );
+    let mut scores = Vec::new();
+    for f in feeders {
+        let out = f.wait_with_output().context("waiting for a feeder")?;
+        scores.push(String::from_utf8_lossy(&out.stdout).into_owned());
+    }
+    for a in agents.iter().chain(std::iter::once(&monitor)) {
+        let _ = Command::new("kill").args(["-TERM", &a.id().to_string()]).status();
+    }
+    for mut a in agents {
+        let _ = a.wait();
+    }
+    let _ = monitor.wait();
+    for s in scores {
+        for line in s.lines().filter(|l| l.starts_with("user ")) {
+            println!("{line}");
+        }
+    }
+    Ok(())
+}
