@@ -28,6 +28,10 @@ pub struct DemoArgs {
     /// The zenoh port on 127.0.0.1 the monitor listens on.
     #[arg(long, default_value_t = 7470)]
     zenoh_port: u16,
+    /// The last agent and its feeder start this many seconds after the others (a phone
+    /// switched on late; it joins the recording where it is then).
+    #[arg(long, default_value_t = 0.0)]
+    late_s: f64,
     /// Where the logs, the recording and the outputs go.
     #[arg(long, default_value = "out/demo")]
     out: PathBuf,
@@ -48,6 +52,9 @@ fn spawn(cmd: &mut Command, what: &str) -> Result<Child> {
 pub fn demo(args: DemoArgs) -> Result<()> {
     if args.agents == 0 {
         bail!("--agents must be at least 1");
+    }
+    if !(args.late_s.is_finite() && args.late_s >= 0.0) {
+        bail!("--late-s must be a non-negative number of seconds, got {}", args.late_s);
     }
     let logs = args.out.join("logs");
     let _ = std::fs::remove_dir_all(&logs);
@@ -98,6 +105,17 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         let logfile = logs.join(format!("run0-seed1-user{u}.txt"));
         if !logfile.exists() {
             bail!("{} has fewer than {} users", args.scenario.display(), args.agents);
+        }
+        if u == args.agents && args.late_s > 0.0 {
+            let now_s = std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .context("the clock is before 1970")?
+                .as_secs_f64();
+            std::thread::sleep(Duration::from_secs_f64((zero_s + args.late_s - now_s).max(0.0)));
+            println!(
+                "agent {u} starts now, {:.1} s after the recording's time 0",
+                args.late_s
+            );
         }
         agents.push(spawn(
             me()?
