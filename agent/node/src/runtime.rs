@@ -445,16 +445,19 @@ impl<'a> Node<'a> {
                 (Message::Sensors(_), _) => None,
                 _ => Some("wrong-kind"),
             };
-            match (m, refused, self.field.as_mut()) {
-                (_, Some(reason), Some((f, _))) => f.reject(reason),
-                (_, Some(_), None) => self.mismatched += 1,
-                (Message::Sensors(b), None, f) => {
-                    if let Some((f, _)) = f {
+            match (m, refused) {
+                (Message::Sensors(b), None) => {
+                    if let Some((f, _)) = self.field.as_mut() {
                         f.on_batch(self.clock.now(), self.clock.wall_ns(), &b.batch);
                     }
                     self.batches.push_back(b);
                 }
-                (_, None, _) => {}
+                (_, reason) => {
+                    self.mismatched += 1;
+                    if let Some((f, _)) = self.field.as_mut() {
+                        f.reject(reason.unwrap_or("wrong-kind"));
+                    }
+                }
             }
         }
         let received = self.pump_peers()?;
