@@ -49,13 +49,8 @@ fn spawn(cmd: &mut Command, what: &str) -> Result<Child> {
         .with_context(|| format!("starting {what}"))
 }
 
-pub fn demo(args: DemoArgs) -> Result<()> {
-    if args.agents == 0 {
-        bail!("--agents must be at least 1");
-    }
-    if !(args.late_s.is_finite() && args.late_s >= 0.0) {
-        bail!("--late-s must be a non-negative number of seconds, got {}", args.late_s);
-    }
+/// The scenario's logs and site file, as `run --export-logs` writes them, under `--out`.
+fn export_logs(args: &DemoArgs) -> Result<PathBuf> {
     let logs = args.out.join("logs");
     let _ = std::fs::remove_dir_all(&logs);
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
@@ -74,6 +69,17 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     if !status.success() {
         bail!("coloc-sim run {} failed ({status})", args.scenario.display());
     }
+    Ok(logs)
+}
+
+pub fn demo(args: DemoArgs) -> Result<()> {
+    if args.agents == 0 {
+        bail!("--agents must be at least 1");
+    }
+    if !(args.late_s.is_finite() && args.late_s >= 0.0) {
+        bail!("--late-s must be a non-negative number of seconds, got {}", args.late_s);
+    }
+    let logs = export_logs(&args)?;
     let site = logs.join("site.toml");
     let ep = format!("tcp/127.0.0.1:{}", args.zenoh_port);
     let run = "demo";
@@ -94,6 +100,13 @@ pub fn demo(args: DemoArgs) -> Result<()> {
         "the monitor",
     )?;
     std::thread::sleep(Duration::from_millis(500));
+    if let Some(status) = monitor.try_wait().context("checking on the monitor")? {
+        bail!(
+            "the monitor exited at once ({status}): is 127.0.0.1:{} or :{} taken? (--zenoh-port, --http-port)",
+            args.zenoh_port,
+            args.http_port
+        );
+    }
     let zero_s = std::time::SystemTime::now()
         .duration_since(std::time::UNIX_EPOCH)
         .context("the clock is before 1970")?

@@ -528,3 +528,33 @@ fn the_monitor_records_scores_and_shows_the_agents() {
     }
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// `coloc-sim demo` on the small scenario: one command, the page's address printed, both
+/// users scored by their feeders, the recording written.
+#[test]
+fn the_demo_runs_the_field_chain_in_one_command() {
+    let dir = std::env::temp_dir().join(format!("coloc-demo-cli-{}", std::process::id()));
+    let port = |ep: String| ep.rsplit(':').next().expect("port").to_string();
+    let (zenoh, http) = (port(free_endpoint()), port(free_endpoint()));
+    let (stdout, _) = run_ok(
+        coloc_sim()
+            .args([
+                "demo",
+                "--scenario",
+                "tests/scenarios/small.toml",
+                "--agents",
+                "2",
+                "--speed",
+                "4",
+            ])
+            .args(["--zenoh-port", &zenoh, "--http-port", &http, "--out"])
+            .arg(&dir),
+    );
+    assert!(stdout.contains(&format!("open http://127.0.0.1:{http}/")), "{stdout}");
+    for u in ["user 1", "user 2"] {
+        let p50: f64 = row(&stdout, &format!("{u} "))[3].parse().expect("p50");
+        assert!(p50.is_finite() && p50 < 5.0, "{stdout}");
+    }
+    assert!(dir.join("recording.mcap").metadata().expect("recording").len() > 0);
+    let _ = std::fs::remove_dir_all(&dir);
+}
