@@ -232,21 +232,26 @@ id = 2
 tag = 102
 "#;
 
-/// The field agent as a user starts it: from a site file, over zenoh on loopback, no world.
-/// It answers batches with estimates although its peer never shows up, and on SIGTERM says
-/// `Bye` with its statistics and exits 0.
-#[test]
-fn field_agent_runs_from_a_site_file_until_sigterm() {
-    use coloc_transport::zenoh::ZenohTransport;
-    use coloc_transport::{ZenohOptions, loopback_endpoint};
-    let d = dir("field");
+/// A fresh folder `name` holding [`SITE`] as `site.toml`, and a free loopback zenoh endpoint.
+fn site_and_endpoint(name: &str) -> (PathBuf, PathBuf, String) {
+    let d = dir(name);
     let site = d.join("site.toml");
     std::fs::write(&site, SITE).unwrap();
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
         .unwrap()
         .port();
-    let ep = loopback_endpoint(port);
+    (d, site, coloc_transport::loopback_endpoint(port))
+}
+
+/// The field agent as a user starts it: from a site file, over zenoh on loopback, no world.
+/// It answers batches with estimates although its peer never shows up, and on SIGTERM says
+/// `Bye` with its statistics and exits 0.
+#[test]
+fn field_agent_runs_from_a_site_file_until_sigterm() {
+    use coloc_transport::ZenohOptions;
+    use coloc_transport::zenoh::ZenohTransport;
+    let (d, site, ep) = site_and_endpoint("field");
     let phone = ZenohTransport::new(&ZenohOptions::endpoints(&[&ep], &[])).unwrap();
     let run = format!("field{}", std::process::id());
     let me = Origin::Agent(UserId(1));
@@ -319,14 +324,7 @@ fn a_stock_python_zenoh_client_speaks_json_with_a_field_agent() {
         );
         return;
     };
-    let d = dir("python");
-    let site = d.join("site.toml");
-    std::fs::write(&site, SITE).unwrap();
-    let port = std::net::TcpListener::bind("127.0.0.1:0")
-        .and_then(|l| l.local_addr())
-        .unwrap()
-        .port();
-    let ep = coloc_transport::loopback_endpoint(port);
+    let (d, site, ep) = site_and_endpoint("python");
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
     let client = Command::new(python)
         .arg(root.join("tests/python/field_client.py"))

@@ -19,7 +19,7 @@ use coloc_agent::Site;
 use coloc_datasets::eval::getsensordata::estimate_at;
 use coloc_datasets::eval::p50_p90;
 use coloc_filter::dist_m;
-use coloc_proto::{Message, Stream, Truth, check_run, decode, looks_like_json, topic};
+use coloc_proto::{JSON_SCHEMAS, Message, Stream, Truth, check_run, decode, looks_like_json, topic};
 use coloc_transport::zenoh::ZenohTransport;
 use coloc_transport::{MAX_DEPTH, Subscriber, Transport, ZenohOptions, wait_any};
 use coloc_types::P2;
@@ -51,29 +51,6 @@ pub struct MonitorArgs {
 }
 
 const TRAIL: usize = 120;
-/// The JSON Schemas of the contract, stored with the JSON channels of a recording.
-const SCHEMAS: [(&str, &str); 5] = [
-    (
-        "sensors",
-        include_str!("../../../transport/proto/schemas/sensors.schema.json"),
-    ),
-    (
-        "estimate",
-        include_str!("../../../transport/proto/schemas/estimate.schema.json"),
-    ),
-    (
-        "status",
-        include_str!("../../../transport/proto/schemas/status.schema.json"),
-    ),
-    (
-        "control",
-        include_str!("../../../transport/proto/schemas/control.schema.json"),
-    ),
-    (
-        "truth",
-        include_str!("../../../transport/proto/schemas/truth.schema.json"),
-    ),
-];
 
 /// What the page shows of one agent.
 #[derive(Debug, Default, Serialize)]
@@ -157,7 +134,7 @@ impl Recorder {
         let id = match self.channels.get(&(key.to_string(), json)) {
             Some(&id) => id,
             None => {
-                let schema = SCHEMAS.iter().find(|(name, _)| *name == stream.name());
+                let schema = JSON_SCHEMAS.iter().find(|(name, _)| *name == stream.name());
                 let schema_id = match (json, schema) {
                     (true, Some((name, text))) => {
                         self.writer
@@ -358,8 +335,9 @@ pub fn monitor(args: MonitorArgs) -> Result<()> {
                     Ok((_, msg)) => take(&mut v, &mut scores, w.user, msg),
                     Err(_) => v.rejected += 1,
                 }
+                // The running p50 once a second, with the agent's status, not on every estimate.
                 if let Some(a) = v.agents.iter_mut().find(|a| a.id == w.user)
-                    && w.stream == Stream::Estimate
+                    && w.stream == Stream::Status
                 {
                     let s = scores.entry(w.user).or_default();
                     a.p50_m = Some(p50_p90(&s.errors_m()).0).filter(|p| p.is_finite());

@@ -307,6 +307,23 @@ fn stop_field_agent(mut a: std::process::Child) {
     assert!(took < std::time::Duration::from_secs(2), "{took:?} after SIGTERM");
 }
 
+/// Waits for `child` and asserts it succeeded (showing both streams if not); returns stdout.
+fn finished_ok(child: std::process::Child) -> String {
+    let out = child.wait_with_output().expect("the process ends");
+    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    stdout
+}
+
+/// The number right after `marker` in `line` (up to the next space).
+fn number_after(line: &str, marker: &str) -> Option<f64> {
+    line.split(marker).nth(1)?.split(' ').next()?.parse().ok()
+}
+
 /// The whitespace-separated fields of the first line of `stdout` starting with `name`.
 fn row(stdout: &str, name: &str) -> Vec<String> {
     let line = stdout
@@ -337,13 +354,7 @@ fn feed_plays_exported_logs_to_field_agents_over_zenoh() {
         .spawn()
         .expect("feeder");
     let agents: Vec<_> = (1..=2).map(|u| field_agent(&site, u, &ep, "feedtest")).collect();
-    let out = feeder.wait_with_output().expect("feeder ends");
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let stdout = finished_ok(feeder);
     agents.into_iter().for_each(stop_field_agent);
     for u in ["user 1", "user 2"] {
         let peer_updates: u64 = row(&stdout, u)[6].parse().expect("peer updates");
@@ -352,12 +363,7 @@ fn feed_plays_exported_logs_to_field_agents_over_zenoh() {
     // "user 1 status: … peer 2 N summaries M fused clock +30.0 s; …"
     for (u, sign) in [("user 1 status:", 1.0), ("user 2 status:", -1.0)] {
         let line = row(&stdout, u).join(" ");
-        let offset: f64 = line
-            .split("clock ")
-            .nth(1)
-            .and_then(|r| r.split(' ').next())
-            .and_then(|v| v.parse().ok())
-            .unwrap_or_else(|| panic!("{line}"));
+        let offset = number_after(&line, "clock ").unwrap_or_else(|| panic!("{line}"));
         assert!((offset - sign * 30.0).abs() < 0.2, "{line}");
     }
     let pooled: f64 = row(&stdout, "all")[1].parse().expect("p50");
@@ -407,24 +413,12 @@ fn a_field_agent_that_starts_late_is_fused_within_10_s() {
     std::thread::sleep((t0 + std::time::Duration::from_secs(7)).saturating_duration_since(std::time::Instant::now()));
     let a2 = field_agent(&site, 2, &ep, "late");
     let second = feeder(2, ["--zenoh-connect", &ep]);
-    let outs = [first, second].map(|f| f.wait_with_output().expect("feeder ends"));
+    let stdout = [first, second].map(finished_ok);
     [a1, a2].into_iter().for_each(stop_field_agent);
-    let stdout: Vec<String> = outs
-        .iter()
-        .map(|o| String::from_utf8_lossy(&o.stdout).into_owned())
-        .collect();
-    for (o, s) in outs.iter().zip(&stdout) {
-        assert!(o.status.success(), "{s}\n{}", String::from_utf8_lossy(&o.stderr));
-    }
     assert!(stdout[1].contains("joining the recording at"), "{}", stdout[1]);
     // "user 1 first fused (wall s after the logs' time 0): peer 2 at 8.3 s"
     let line = row(&stdout[0], "user 1 first fused").join(" ");
-    let at_s: f64 = line
-        .split("peer 2 at ")
-        .nth(1)
-        .and_then(|r| r.split(' ').next())
-        .and_then(|v| v.parse().ok())
-        .unwrap_or_else(|| panic!("user 1 never fused the late agent: {line}"));
+    let at_s = number_after(&line, "peer 2 at ").unwrap_or_else(|| panic!("user 1 never fused the late agent: {line}"));
     assert!(
         at_s - 5.0 <= 10.0,
         "fused {at_s} s after the logs' time 0, started at 5 s: {line}"
@@ -507,11 +501,9 @@ fn the_monitor_records_scores_and_shows_the_agents() {
         }
         Err(e) => eprintln!("SKIPPED the headless-browser check: chromium not runnable ({e})"),
     }
-    assert!(feeder.wait_with_output().expect("feeder").status.success());
+    finished_ok(feeder);
     agents.into_iter().for_each(stop_field_agent);
-    let out = monitor.wait_with_output().expect("monitor ends");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}{}", String::from_utf8_lossy(&out.stderr));
+    let stdout = finished_ok(monitor);
     let p50: f64 = row(&stdout, "all")[1].parse().expect("p50");
     assert!(p50.is_finite() && p50 < 5.0, "{stdout}");
     let bytes = std::fs::read(&rec).expect("the recording");

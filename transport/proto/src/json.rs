@@ -32,6 +32,15 @@ use crate::messages::{Control, EstimateReport, Message, Sensors, Status, Truth};
 use crate::topics::Origin;
 use coloc_types::{BeliefSummary, Estimate, SensorBatch, SummaryCluster, UserId};
 
+/// The JSON Schemas of the contract (`transport/proto/schemas/`), by message `type`.
+pub const JSON_SCHEMAS: [(&str, &str); 5] = [
+    ("sensors", include_str!("../schemas/sensors.schema.json")),
+    ("estimate", include_str!("../schemas/estimate.schema.json")),
+    ("status", include_str!("../schemas/status.schema.json")),
+    ("control", include_str!("../schemas/control.schema.json")),
+    ("truth", include_str!("../schemas/truth.schema.json")),
+];
+
 /// The version of the JSON contract this build writes and the only one it reads.
 pub const JSON_VERSION: u16 = 1;
 
@@ -142,10 +151,11 @@ pub fn encode_json_into(
         }
         Message::Control(_) => Err(CodecError::NoJsonForm("lockstep control")),
     };
-    if written.is_ok() && out.len() - start > MAX_MESSAGE_BYTES {
+    let len = out.len() - start;
+    if written.is_ok() && len > MAX_MESSAGE_BYTES {
         out.truncate(start);
         return Err(CodecError::Oversized {
-            len: out.len() - start,
+            len,
             max: MAX_MESSAGE_BYTES,
         });
     }
@@ -334,6 +344,16 @@ mod tests {
                 }
                 _ => assert_eq!(back, msg),
             }
+        }
+    }
+
+    #[test]
+    fn each_schema_parses_and_names_its_type() {
+        for (name, text) in JSON_SCHEMAS {
+            let schema: Value = serde_json::from_str(text).expect(name);
+            assert_eq!(schema["properties"]["type"]["const"], name, "{name}");
+            let kinds: Vec<&str> = MessageKind::ALL.iter().map(|k| k.name()).collect();
+            assert!(kinds.contains(&name), "{name} names no message kind");
         }
     }
 
