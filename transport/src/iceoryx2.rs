@@ -45,7 +45,7 @@ use ::iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubF
 
 use crate::{
     BackendKind, Encoding, GapCounter, IceoryxOptions, MAX_DEPTH, Publisher, Qos, Subscriber, Topic, Transport,
-    TransportError, WaitHandle, WaitInner, check_depth, check_payload,
+    TransportError, WaitHandle, WaitInner, check_depth, check_payload, check_publishable,
 };
 
 /// The listener type [`crate::wait_any`] blocks on.
@@ -242,6 +242,7 @@ impl Transport for IceoryxTransport {
     }
 
     fn publisher(&self, topic: &Topic, _qos: Qos) -> Result<Box<dyn Publisher>, TransportError> {
+        check_publishable(topic)?;
         let services = open_services(&self.node, topic, &self.limits)?;
         let port = services
             .pubsub
@@ -268,6 +269,12 @@ impl Transport for IceoryxTransport {
 
     fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError> {
         check_depth(depth)?;
+        if topic.is_pattern() {
+            return Err(TransportError::NoPatterns(
+                BackendKind::Iceoryx2,
+                topic.key().to_string(),
+            ));
+        }
         let services = open_services(&self.node, topic, &self.limits)?;
         let port = services
             .pubsub

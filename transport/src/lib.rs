@@ -187,6 +187,12 @@ pub enum TransportError {
         /// [`MAX_DEPTH`].
         max: usize,
     },
+    /// A publisher on a pattern.
+    #[error("cannot publish on the pattern {0:?}: a publisher needs one topic")]
+    PatternPublisher(String),
+    /// A backend without pattern subscriptions.
+    #[error("{0} has no pattern subscriptions (topic {1:?}); use mem or zenoh")]
+    NoPatterns(BackendKind, String),
     /// [`wait_any`] was given subscribers of different backends or transport instances.
     #[error("wait_any needs subscribers of one backend (and, for mem/zenoh, one transport instance)")]
     MixedWait,
@@ -212,9 +218,12 @@ impl TransportError {
 pub trait Transport: std::fmt::Debug {
     /// Which backend this is.
     fn kind(&self) -> BackendKind;
-    /// A publisher on `topic`; `qos` says what to do under network congestion.
+    /// A publisher on `topic`; `qos` says what to do under network congestion. A pattern is
+    /// refused ([`TransportError::PatternPublisher`]).
     fn publisher(&self, topic: &Topic, qos: Qos) -> Result<Box<dyn Publisher>, TransportError>;
     /// A subscriber on `topic` holding at most `depth` unread messages (oldest dropped first).
+    /// A pattern ([`Topic::pattern`]) subscribes to every matching topic, present and future
+    /// (mem, zenoh; iceoryx2 refuses it with [`TransportError::NoPatterns`]).
     fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError>;
 }
 
@@ -246,6 +255,14 @@ pub trait Subscriber: std::fmt::Debug {
     /// Live publishers of the topic that this subscriber can see. A killed publisher process
     /// stops counting (iceoryx2: this call runs dead-node cleanup first).
     fn publishers(&mut self) -> Result<usize, TransportError>;
+    /// The keys of the topics this subscriber matches that have a live publisher (sorted): the
+    /// presence of each publisher under a pattern.
+    fn live_keys(&mut self) -> Result<Vec<String>, TransportError> {
+        Ok(match self.publishers()? {
+            0 => Vec::new(),
+            _ => vec![self.topic().key().to_string()],
+        })
+    }
     /// What [`wait_any`] blocks on (opaque).
     fn wait_handle(&self) -> WaitHandle<'_>;
 }
@@ -402,6 +419,14 @@ pub(crate) fn check_payload(bytes: &[u8]) -> Result<(), TransportError> {
         });
     }
     Ok(())
+}
+
+/// Refuses a pattern as a publisher's topic.
+pub(crate) fn check_publishable(topic: &Topic) -> Result<(), TransportError> {
+    match topic.is_pattern() {
+        true => Err(TransportError::PatternPublisher(topic.key().to_string())),
+        false => Ok(()),
+    }
 }
 
 pub(crate) fn check_depth(depth: usize) -> Result<(), TransportError> {

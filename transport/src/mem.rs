@@ -2,7 +2,8 @@
 //!
 //! A [`MemTransport`] is a handle on one bus; clones share it (hand one clone to each
 //! in-process agent). Every subscriber has its own bounded queue: a full queue drops its oldest
-//! message and counts it. One condition variable per bus wakes [`crate::wait_any`].
+//! message and counts it. One condition variable per bus wakes [`crate::wait_any`]. A pattern
+//! subscriber is registered on every matching topic, those that exist and those created later.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -10,7 +11,7 @@ use std::sync::{Arc, Mutex, Weak};
 
 use crate::{
     BackendKind, Encoding, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError, WaitHandle, WaitInner,
-    check_depth, check_payload,
+    check_depth, check_payload, check_publishable,
 };
 
 #[derive(Debug, Default)]
@@ -34,6 +35,7 @@ struct TopicState {
 #[derive(Debug, Default)]
 struct Bus {
     topics: Mutex<HashMap<String, Arc<TopicState>>>,
+    patterns: Mutex<Vec<(Topic, Weak<SubState>)>>,
     signal: Arc<Signal>,
 }
 
@@ -51,8 +53,43 @@ impl MemTransport {
 
     fn topic_state(&self, topic: &Topic) -> Arc<TopicState> {
         let mut topics = self.bus.topics.lock().unwrap_or_else(|e| e.into_inner());
-        topics.entry(topic.key().to_string()).or_default().clone()
+        if let Some(state) = topics.get(topic.key()) {
+            return state.clone();
+        }
+        let state = Arc::new(TopicState::default());
+        let mut patterns = self.bus.patterns.lock().unwrap_or_else(|e| e.into_inner());
+        patterns.retain(|(_, w)| w.strong_count() > 0);
+        let matching = patterns.iter().filter(|(p, _)| p.matches(topic.key()));
+        lock(&state.subscribers).extend(matching.map(|(_, w)| w.clone()));
+        topics.insert(topic.key().to_string(), state.clone());
+        state
     }
+
+    /// Registers a pattern subscriber on the matching topics, now and later.
+    fn add_pattern(&self, pattern: &Topic, sub: &Arc<SubState>) {
+        let topics = self.bus.topics.lock().unwrap_or_else(|e| e.into_inner());
+        for (_, state) in topics.iter().filter(|(k, _)| pattern.matches(k)) {
+            lock(&state.subscribers).push(Arc::downgrade(sub));
+        }
+        lock(&self.bus.patterns).push((pattern.clone(), Arc::downgrade(sub)));
+    }
+
+    /// The keys matching `pattern` with their live publishers (at least one), sorted.
+    fn live_keys(&self, pattern: &Topic) -> Vec<(String, usize)> {
+        let topics = self.bus.topics.lock().unwrap_or_else(|e| e.into_inner());
+        let mut keys: Vec<(String, usize)> = topics
+            .iter()
+            .filter(|(k, _)| pattern.matches(k))
+            .map(|(k, st)| (k.clone(), st.publishers.load(Ordering::SeqCst)))
+            .filter(|(_, n)| *n > 0)
+            .collect();
+        keys.sort();
+        keys
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|e| e.into_inner())
 }
 
 impl Transport for MemTransport {
@@ -61,6 +98,7 @@ impl Transport for MemTransport {
     }
 
     fn publisher(&self, topic: &Topic, _qos: Qos) -> Result<Box<dyn Publisher>, TransportError> {
+        check_publishable(topic)?;
         let state = self.topic_state(topic);
         state.publishers.fetch_add(1, Ordering::SeqCst);
         Ok(Box::new(MemPublisher {
@@ -72,19 +110,25 @@ impl Transport for MemTransport {
 
     fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError> {
         check_depth(depth)?;
-        let state = self.topic_state(topic);
         let sub = Arc::new(SubState {
             depth,
             queue: Mutex::new(Queue::default()),
         });
-        state
-            .subscribers
-            .lock()
-            .unwrap_or_else(|e| e.into_inner())
-            .push(Arc::downgrade(&sub));
+        let topic_state = match topic.is_pattern() {
+            true => {
+                self.add_pattern(topic, &sub);
+                None
+            }
+            false => {
+                let state = self.topic_state(topic);
+                lock(&state.subscribers).push(Arc::downgrade(&sub));
+                Some(state)
+            }
+        };
         Ok(Box::new(MemSubscriber {
             topic: topic.clone(),
-            topic_state: state,
+            topic_state,
+            bus: self.clone(),
             sub,
             signal: self.bus.signal.clone(),
         }))
@@ -136,7 +180,9 @@ impl Drop for MemPublisher {
 #[derive(Debug)]
 struct MemSubscriber {
     topic: Topic,
-    topic_state: Arc<TopicState>,
+    /// `None` for a pattern.
+    topic_state: Option<Arc<TopicState>>,
+    bus: MemTransport,
     sub: Arc<SubState>,
     signal: Arc<Signal>,
 }
@@ -171,7 +217,14 @@ impl Subscriber for MemSubscriber {
     }
 
     fn publishers(&mut self) -> Result<usize, TransportError> {
-        Ok(self.topic_state.publishers.load(Ordering::SeqCst))
+        Ok(match &self.topic_state {
+            Some(state) => state.publishers.load(Ordering::SeqCst),
+            None => self.bus.live_keys(&self.topic).iter().map(|(_, n)| n).sum(),
+        })
+    }
+
+    fn live_keys(&mut self) -> Result<Vec<String>, TransportError> {
+        Ok(self.bus.live_keys(&self.topic).into_iter().map(|(k, _)| k).collect())
     }
 
     fn wait_handle(&self) -> WaitHandle<'_> {

@@ -3,6 +3,8 @@
 //! A key is at most [`MAX_KEY_LEN`] bytes of chunks joined by `/`; a chunk is 1 to
 //! [`MAX_CHUNK_LEN`] characters of `[A-Za-z0-9_.-]` and does not start with `.`. That is a zenoh key expression
 //! without wildcards and a valid iceoryx2 service name, so every backend uses the key as it is.
+//! A **pattern** ([`Topic::pattern`]) may also have `*` chunks, each matching any one chunk: a
+//! subscriber's key only (zenoh and mem; iceoryx2 has no wildcard services).
 //! Which keys exist is not this crate's business (the protocol builds them); the liveliness keys
 //! of a topic's publishers are (zenoh).
 
@@ -69,10 +71,11 @@ pub fn check_chunk(key: &str, chunk: &str) -> Result<(), TopicError> {
     Ok(())
 }
 
-/// A validated key.
+/// A validated key (or pattern).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct Topic {
     key: String,
+    pattern: bool,
 }
 
 impl Topic {
@@ -85,7 +88,37 @@ impl Topic {
         for chunk in key.split('/') {
             check_chunk(&key, chunk)?;
         }
-        Ok(Self { key })
+        Ok(Self { key, pattern: false })
+    }
+
+    /// Validates a pattern: a key whose chunks may also be `*` (any one chunk).
+    pub fn pattern(key: impl Into<String>) -> Result<Self, TopicError> {
+        let key = key.into();
+        if key.len() > MAX_KEY_LEN {
+            return Err(TopicError::KeyTooLong { key });
+        }
+        for chunk in key.split('/').filter(|c| *c != "*") {
+            check_chunk(&key, chunk)?;
+        }
+        let pattern = key.split('/').any(|c| c == "*");
+        Ok(Self { key, pattern })
+    }
+
+    /// Whether this is a pattern with at least one `*` (only subscribers take one).
+    pub fn is_pattern(&self) -> bool {
+        self.pattern
+    }
+
+    /// Whether the key `key` is this topic, or matches this pattern.
+    pub fn matches(&self, key: &str) -> bool {
+        let mut theirs = key.split('/');
+        for mine in self.key.split('/') {
+            match theirs.next() {
+                Some(c) if mine == "*" || mine == c => {}
+                _ => return false,
+            }
+        }
+        theirs.next().is_none()
     }
 
     /// The key (a zenoh key expression).
@@ -104,9 +137,15 @@ impl Topic {
         format!("{}/publisher/{publisher_id:016x}", self.key)
     }
 
-    /// Key expression matching every publisher liveliness key of this topic.
+    /// Key expression matching every publisher liveliness key of this topic (or pattern).
     pub fn liveliness_pattern(&self) -> String {
         format!("{}/publisher/*", self.key)
+    }
+
+    /// The topic key of a publisher liveliness key ([`Topic::liveliness_key`]).
+    pub fn of_liveliness_key(token: &str) -> Option<&str> {
+        let (key, id) = token.rsplit_once("/publisher/")?;
+        (id.len() == 16 && id.chars().all(|c| c.is_ascii_hexdigit())).then_some(key)
     }
 }
 
@@ -139,6 +178,26 @@ mod tests {
             t.liveliness_pattern(),
             "coloc/paper-replica_1.2/a-7/estimate/publisher/*"
         );
+    }
+
+    #[test]
+    fn patterns_match_one_chunk_per_star() {
+        let p = Topic::pattern("coloc/site-1/*/belief").unwrap();
+        assert!(p.is_pattern() && !Topic::new("a/b").unwrap().is_pattern());
+        assert!(p.matches("coloc/site-1/7/belief"));
+        for other in [
+            "coloc/site-1/7/estimate",
+            "coloc/site-1/7/belief/x",
+            "coloc/site-2/7/belief",
+            "coloc/site-1/belief",
+        ] {
+            assert!(!p.matches(other), "{other}");
+        }
+        assert!(Topic::new("a/*").is_err(), "a key is never a pattern");
+        assert!(Topic::pattern("a/**").is_err() && Topic::pattern("a/*x").is_err());
+        let token = Topic::new("coloc/s/7/belief").unwrap().liveliness_key(0xab);
+        assert_eq!(Topic::of_liveliness_key(&token), Some("coloc/s/7/belief"));
+        assert_eq!(Topic::of_liveliness_key("coloc/s/7/belief"), None);
     }
 
     #[test]

@@ -37,7 +37,7 @@ use ::zenoh::sample::{Sample, SampleKind};
 
 use crate::{
     BackendKind, Encoding, GapCounter, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError,
-    WaitHandle, WaitInner, ZenohOptions, check_depth, check_payload,
+    WaitHandle, WaitInner, ZenohOptions, check_depth, check_payload, check_publishable,
 };
 
 /// A zenoh failure while doing `context`.
@@ -194,6 +194,7 @@ impl Transport for ZenohTransport {
     }
 
     fn publisher(&self, topic: &Topic, qos: Qos) -> Result<Box<dyn Publisher>, TransportError> {
+        check_publishable(topic)?;
         let congestion = match qos {
             Qos::Reliable => CongestionControl::Block,
             Qos::Latest => CongestionControl::Drop,
@@ -406,6 +407,12 @@ impl Subscriber for ZSubscriber {
 
     fn publishers(&mut self) -> Result<usize, TransportError> {
         Ok(self.shared.alive.lock().unwrap_or_else(|e| e.into_inner()).len())
+    }
+
+    fn live_keys(&mut self) -> Result<Vec<String>, TransportError> {
+        let alive = self.shared.alive.lock().unwrap_or_else(|e| e.into_inner());
+        let keys: std::collections::BTreeSet<&str> = alive.iter().filter_map(|t| Topic::of_liveliness_key(t)).collect();
+        Ok(keys.into_iter().map(str::to_string).collect())
     }
 
     fn wait_handle(&self) -> WaitHandle<'_> {

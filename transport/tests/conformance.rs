@@ -134,7 +134,8 @@ for_all_backends!(
     large_payloads,
     full_buffer,
     vanished_publisher,
-    wait_any_many
+    wait_any_many,
+    pattern_subscriber
 );
 
 /// Two publishers on one topic: each one's messages arrive complete and in order.
@@ -247,6 +248,48 @@ fn full_buffer(kind: BackendKind) {
     publisher.send(&msg(0, 10, 24)).unwrap();
     assert_eq!(index(&recv(sub.as_mut())).1, 10);
     assert_eq!(sub.dropped(), 6);
+}
+
+/// A pattern subscriber hears publishers of matching topics, those that start after it
+/// too, sees each one's presence, and loses it when that publisher goes; iceoryx2 refuses one.
+fn pattern_subscriber(kind: BackendKind) {
+    let (a, b) = pair(kind);
+    let run = unique_run();
+    let pattern = Topic::pattern(format!("{run}/*/belief")).unwrap();
+    if kind == BackendKind::Iceoryx2 {
+        let e = b.subscriber(&pattern, 4).unwrap_err();
+        assert!(matches!(e, TransportError::NoPatterns(..)), "{e}");
+        return;
+    }
+    assert!(matches!(
+        a.publisher(&pattern, Qos::Latest),
+        Err(TransportError::PatternPublisher(_))
+    ));
+    let mut sub = b.subscriber(&pattern, 8).unwrap();
+    let key = |agent: u32| format!("{run}/{agent}/belief");
+    let mut p1 = a.publisher(&Topic::new(key(1)).unwrap(), Qos::Reliable).unwrap();
+    let mut p2 = a.publisher(&Topic::new(key(2)).unwrap(), Qos::Reliable).unwrap();
+    let _other = a
+        .publisher(&Topic::new(format!("{run}/3/estimate")).unwrap(), Qos::Reliable)
+        .unwrap();
+    assert!(
+        wait_until(|| sub.live_keys().unwrap() == vec![key(1), key(2)], WAIT),
+        "presence: {:?}",
+        sub.live_keys().unwrap()
+    );
+    assert!(wait_for_subscribers(p1.as_ref(), WAIT).unwrap() && wait_for_subscribers(p2.as_ref(), WAIT).unwrap());
+    p1.send(&msg(1, 0, 8)).unwrap();
+    p2.send(&msg(2, 0, 8)).unwrap();
+    let mut got = vec![index(&recv(sub.as_mut())), index(&recv(sub.as_mut()))];
+    got.sort_unstable();
+    assert_eq!(got, vec![(1, 0), (2, 0)]);
+    drop(p1);
+    assert!(
+        wait_until(|| sub.live_keys().unwrap() == vec![key(2)], WAIT),
+        "a publisher that left is still present: {:?}",
+        sub.live_keys().unwrap()
+    );
+    assert_eq!(sub.publishers().unwrap(), 1);
 }
 
 /// A publisher that goes away: no panic, no hang, the subscriber sees the publisher count drop.
