@@ -199,6 +199,9 @@ impl Agent {
                 (summarized.mean_m, summarized.cov_m2),
                 self.cfg.filter.summary_max_clusters,
             );
+            if let Some(c) = &self.cfg.cooperation {
+                out.summary.tags.clone_from(&c.tags);
+            }
             out.clusters = b.clusters;
         }
         self.seq += 1;
@@ -246,10 +249,10 @@ impl Agent {
         let f = &self.cfg.filter;
         let age_s = |s: &BeliefSummary| r.stamp_ns.saturating_sub(s.stamp_ns) as f64 * 1e-9;
         let fresh = |s: &&BeliefSummary| !s.clusters.is_empty() && age_s(s) <= f.peer_max_age_s;
-        let summary = self.cfg.cooperation.as_ref().and_then(|c| {
-            let (_, peer) = c.peer_tags.iter().find(|(t, _)| *t == r.tag)?;
-            peers.iter().filter(fresh).find(|s| s.user == *peer)
-        });
+        let summary = match self.cfg.cooperation {
+            Some(_) => peers.iter().filter(fresh).find(|s| s.tags.contains(&r.tag)),
+            None => None,
+        };
         let (Some(summary), Some(l)) = (summary, self.peer_rss) else {
             // A worn tag whose wearer we know nothing recent about, or cooperation off.
             out.unused_readings += 1;
@@ -469,7 +472,7 @@ mod tests {
         };
         a.cfg.cooperation = Some(Cooperation {
             path_loss: model,
-            peer_tags: vec![(TagId(102), UserId(2))],
+            tags: vec![TagId(101)],
         });
         a.peer_rss = Some(RssLikelihood::new(model, a.cfg.filter.rss_outlier_prob));
         let peer_at = [30.0, 30.0];
@@ -478,6 +481,7 @@ mod tests {
             let stamp_ns = k * 500_000_000;
             let summary = BeliefSummary {
                 user: UserId(2),
+                tags: vec![TagId(102)],
                 seq: k - 1,
                 stamp_ns: stamp_ns - 500_000_000,
                 clusters: vec![SummaryCluster {
@@ -519,7 +523,7 @@ mod tests {
         coop_cfg.filter.double_counting = DoubleCounting::PublishIndividual;
         coop_cfg.cooperation = Some(Cooperation {
             path_loss: model,
-            peer_tags: vec![(TagId(102), UserId(2))],
+            tags: vec![TagId(101)],
         });
         let mut alone = Agent::new(alone_cfg).expect("valid");
         let mut coop = Agent::new(coop_cfg).expect("valid");
@@ -533,6 +537,7 @@ mod tests {
             });
             let peers = vec![BeliefSummary {
                 user: UserId(2),
+                tags: vec![TagId(102)],
                 seq: k,
                 stamp_ns: input.stamp_ns,
                 clusters: vec![SummaryCluster {
@@ -544,8 +549,9 @@ mod tests {
             let (a, c) = (alone.step(&input, &peers), coop.step(&input, &peers));
             assert_eq!(a.unused_readings, 1);
             assert_eq!(c.peer_updates, 1);
+            assert_eq!(c.summary.tags, vec![TagId(101)], "a cooperating agent names its tag");
             assert_eq!(
-                a.summary, c.summary,
+                a.summary.clusters, c.summary.clusters,
                 "tick {k}: the published belief is the individual one"
             );
             estimates_differ |= a.estimate_m != c.estimate_m;

@@ -40,6 +40,7 @@ pub fn summarize(
     };
     BeliefSummary {
         user,
+        tags: Vec::new(),
         seq,
         stamp_ns,
         clusters,

@@ -250,8 +250,9 @@ pub struct AgentConfig {
 pub struct Cooperation {
     /// The calibrated user→user model: two bodies in the way, so not the anchor model.
     pub path_loss: PathLossModel,
-    /// Which peer wears which tag.
-    pub peer_tags: Vec<(TagId, UserId)>,
+    /// The tags this agent's user wears, named in its summaries: a peer's reading of one is
+    /// fused against them (which peer wears which tag is learnt from the peers' summaries).
+    pub tags: Vec<TagId>,
 }
 
 /// A configuration the filter cannot run with.

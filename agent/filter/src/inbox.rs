@@ -125,6 +125,25 @@ impl Inbox {
         }
     }
 
+    /// Takes summaries of `peer` from now on (a peer discovered in the field); no-op for a
+    /// known one.
+    pub fn add_peer(&mut self, peer: UserId) {
+        if peer != self.me && !self.slots.iter().any(|s| s.user == peer) {
+            self.slots.push(Slot {
+                user: peer,
+                pending: VecDeque::new(),
+                latest: None,
+                newest_stamp_ns: None,
+            });
+        }
+    }
+
+    /// Forgets `peer` and what it sent (a peer that left): its last summary is no longer
+    /// delivered.
+    pub fn remove_peer(&mut self, peer: UserId) {
+        self.slots.retain(|s| s.user != peer);
+    }
+
     /// Queues a received summary. Returns false (and counts it) when its sender is not a peer.
     pub fn receive(&mut self, s: BeliefSummary) -> bool {
         let Some(slot) = self.slots.iter_mut().find(|p| p.user == s.user) else {
@@ -197,6 +216,7 @@ mod tests {
     fn summary(user: u32, stamp_ns: u64, empty: bool) -> BeliefSummary {
         BeliefSummary {
             user: UserId(user),
+            tags: Vec::new(),
             seq: stamp_ns,
             stamp_ns,
             clusters: if empty {
@@ -226,6 +246,27 @@ mod tests {
         assert_eq!(inbox.deliver(3 * TICK), vec![summary(2, 2 * TICK, false)]);
         assert_eq!(inbox.newest_stamp_ns(UserId(2)), Some(2 * TICK));
         assert_eq!(inbox.unknown(), 1);
+    }
+
+    #[test]
+    fn a_discovered_peer_is_taken_and_a_departed_one_forgotten() {
+        let mut inbox = Inbox::new(UserId(1), &[], Delivery::default());
+        assert!(!inbox.receive(summary(4, TICK, false)), "unknown until discovered");
+        inbox.add_peer(UserId(4));
+        inbox.add_peer(UserId(4));
+        inbox.add_peer(UserId(1));
+        assert!(inbox.receive(summary(4, 2 * TICK, false)));
+        assert_eq!(inbox.deliver_all(), vec![summary(4, 2 * TICK, false)]);
+        assert_eq!(
+            inbox.deliver_all().len(),
+            1,
+            "the newest summary stays until it is replaced"
+        );
+        inbox.remove_peer(UserId(4));
+        assert!(
+            inbox.deliver_all().is_empty(),
+            "a departed peer's last summary is not used"
+        );
     }
 
     #[test]

@@ -192,6 +192,7 @@ mod tests {
     fn gaussian_peer(mean: P2, cov: [f32; 3]) -> BeliefSummary {
         BeliefSummary {
             user: UserId(2),
+            tags: Vec::new(),
             seq: 0,
             stamp_ns: 0,
             clusters: vec![SummaryCluster {

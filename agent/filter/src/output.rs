@@ -76,6 +76,7 @@ impl AgentOutput {
             clusters: Vec::new(),
             summary: BeliefSummary {
                 user,
+                tags: Vec::new(),
                 seq,
                 stamp_ns,
                 clusters: Vec::new(),

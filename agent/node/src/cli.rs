@@ -174,7 +174,11 @@ fn field_spec(path: &Path, id: u32, variant: Variant, seed: u64) -> Result<(Agen
         })
     })?;
     let cfg = site.agent_config(&map, user, variant, site.can_cooperate(), seed);
-    Ok((AgentSpec::from_config(&cfg, FLOOR_CELL_M, Delivery::default()), site))
+    // No peer list: a field agent discovers its peers.
+    Ok((
+        AgentSpec::from_config(&cfg, FLOOR_CELL_M, Delivery::default(), &[]),
+        site,
+    ))
 }
 
 /// Raised on SIGINT or SIGTERM.

@@ -128,6 +128,23 @@ impl Field {
         self.peers.entry(peer).or_default().alive = alive;
     }
 
+    /// Discovery: `present` are the peers whose tokens are there; returns the peers that were
+    /// alive and are not any more (they left).
+    pub(crate) fn set_present(&mut self, present: &[UserId]) -> Vec<UserId> {
+        let mut gone = Vec::new();
+        for (&peer, p) in &mut self.peers {
+            let alive = present.contains(&peer);
+            if p.alive && !alive {
+                gone.push(peer);
+            }
+            p.alive = alive;
+        }
+        for &peer in present {
+            self.peers.entry(peer).or_default().alive = true;
+        }
+        gone
+    }
+
     pub(crate) fn on_step(&mut self, now: Duration, o: &AgentOutput) {
         for &(peer, n) in &o.peer_updates_by {
             let p = self.peers.entry(peer).or_default();

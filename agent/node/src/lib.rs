@@ -26,4 +26,4 @@ pub use floor_plan::{FloorPlan, FloorPlanError, LocalFrame, parse_floor_geojson,
 pub use report::estimate_report;
 pub use runtime::{ExitReason, NodeError, NodeOptions, NodeReport, run_node};
 pub use site::{Site, SiteError, SiteRadio, SiteUser, SiteZenoh};
-pub use spec::{AgentSpec, AnchorSpec, CooperationSpec, MapSpec, PeerSpec, SpecError};
+pub use spec::{AgentSpec, AnchorSpec, CooperationSpec, MapSpec, SpecError};

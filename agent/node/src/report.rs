@@ -2,12 +2,18 @@
 //! [`EstimateReport`].
 
 use coloc_filter::AgentOutput;
-use coloc_proto::EstimateReport;
-use coloc_types::{Estimate, UserId};
+use coloc_proto::{EstimateReport, SummaryRef};
+use coloc_types::{BeliefSummary, Estimate, UserId};
 
-/// The report of `user`'s step `o`; `summary_bytes` is the size of the belief envelope it
-/// published for that step (0: none), `filter_ns` the time the step took.
-pub fn estimate_report(user: UserId, o: &AgentOutput, summary_bytes: usize, filter_ns: u64) -> EstimateReport {
+/// The report of `user`'s step `o`, given the summaries `peers`; `summary_bytes` is the size of
+/// the belief envelope it published for that step (0: none), `filter_ns` the time the step took.
+pub fn estimate_report(
+    user: UserId,
+    o: &AgentOutput,
+    peers: &[BeliefSummary],
+    summary_bytes: usize,
+    filter_ns: u64,
+) -> EstimateReport {
     EstimateReport {
         estimate: Estimate {
             user,
@@ -24,6 +30,14 @@ pub fn estimate_report(user: UserId, o: &AgentOutput, summary_bytes: usize, filt
         unused_readings: o.unused_readings,
         summary_bytes: u32::try_from(summary_bytes).unwrap_or(u32::MAX),
         filter_ns,
+        peer_summaries: peers
+            .iter()
+            .map(|s| SummaryRef {
+                agent: s.user,
+                seq: s.seq,
+                stamp_ns: s.stamp_ns,
+            })
+            .collect(),
     }
 }
 
@@ -47,8 +61,9 @@ mod tests {
             let whole = ([150.0, -98.7], [[40.0, 0.0], [0.0, 2.0]]);
             let s = summarize(UserId(4_000_000), u64::MAX, u64::MAX, &clusters, whole, k);
             assert_eq!(s.clusters.len(), k);
-            // The budget: the envelope header, the ids and stamps, then 24 bytes per cluster.
-            let budget = HEADER_LEN + 5 + 2 * 9 + 1 + 24 * k;
+            // The budget: the envelope header, the id, the (empty) tag list, seq and stamp, then
+            // 24 bytes per cluster.
+            let budget = HEADER_LEN + 5 + 1 + 2 * 9 + 1 + 24 * k;
             let msg = Message::Belief(s);
             let bytes = encoded_len(&msg).expect("encodes");
             assert!(

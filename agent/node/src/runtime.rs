@@ -6,7 +6,7 @@
 //! | topic | direction | what |
 //! |---|---|---|
 //! | `coloc/RUN/ID/sensors` | world/phone → agent | [`Sensors`] |
-//! | `coloc/RUN/P/belief` for each peer P | peer → agent | belief summaries (and start-up pings) |
+//! | `coloc/RUN/P/belief` for each peer P (a field agent: `coloc/RUN/*/belief`) | peer → agent | belief summaries (and start-up pings) |
 //! | `coloc/RUN/ID/belief` | agent → peers | its summary after every step (cooperating agents only) |
 //! | `coloc/RUN/ID/estimate` | agent → world | [`coloc_proto::EstimateReport`] after every step |
 //! | `coloc/RUN/ID/control` | agent → world | `Hello`, `Done`, `Bye` |
@@ -44,7 +44,11 @@
 //! with its statistics and stays 300 ms for zenoh to deliver it. It takes binary or JSON
 //! batches, writes its estimates and control messages as JSON, publishes a
 //! [`coloc_proto::Status`] on `coloc/RUN/ID/status` once a second, and moves its peers'
-//! summaries onto its own sensor clock before fusing them (`field.rs`).
+//! summaries onto its own sensor clock before fusing them (`field.rs`). It has no peer list: it
+//! subscribes to every agent's belief topic (`coloc/RUN/*/belief`), takes a peer from its first
+//! summary (which names the tags its user wears, so the filter knows whose tag it hears), sees
+//! each peer's presence in its belief publisher's liveliness token, and forgets a peer whose
+//! token went (checked with every status).
 //!
 //! # Leaving
 //!
@@ -60,7 +64,7 @@ use std::time::Duration;
 
 use coloc_filter::{Agent, Inbox};
 use coloc_proto::{
-    Control, Message, MessagePublisher, MessageSubscriber, NodeStats, Origin, ProtoError, Sensors, Stream,
+    Control, Message, MessagePublisher, MessageSubscriber, NodeStats, Origin, ProtoError, Sensors, Stream, agent_of_key,
 };
 use coloc_transport::{MAX_DEPTH, Subscriber, Transport, wait_any};
 use coloc_types::{BeliefSummary, UserId};
@@ -241,6 +245,8 @@ struct Node<'a> {
     last_ping: Option<Duration>,
     /// A field agent's status and clocks, with its status publisher.
     field: Option<(Field, MessagePublisher)>,
+    /// A cooperating field agent: every agent's belief topic (peers discovered).
+    discovery: Option<MessageSubscriber>,
 }
 
 /// Runs the agent of `spec` over `transport` until the world shuts it down or vanishes; every
@@ -290,7 +296,8 @@ impl<'a> Node<'a> {
         // our sensors topic then implies its control topic reaches us too.
         let world = MessageSubscriber::open(t, run, Origin::World, Stream::Control, MAX_DEPTH)?;
         let sensors = MessageSubscriber::open(t, run, mine, Stream::Sensors, MAX_DEPTH)?;
-        let peer_ids = spec.peer_ids();
+        // A field agent discovers its peers (below); a listed one is not subscribed twice.
+        let peer_ids = if opts.field { Vec::new() } else { spec.peer_ids() };
         let mut peers = Vec::with_capacity(peer_ids.len());
         for &user in &peer_ids {
             peers.push(PeerPort {
@@ -313,6 +320,10 @@ impl<'a> Node<'a> {
         let field = match opts.field {
             true => Some((Field::new(clock.now(), &peer_ids), out(Stream::Status)?)),
             false => None,
+        };
+        let discovery = match (opts.field, &spec.cooperation) {
+            (true, Some(_)) => Some(MessageSubscriber::every_agent(t, run, Stream::Belief, MAX_DEPTH)?),
+            _ => None,
         };
         Ok(Node {
             me,
@@ -338,6 +349,7 @@ impl<'a> Node<'a> {
             mismatched: 0,
             last_ping: None,
             field,
+            discovery,
         })
     }
 
@@ -421,7 +433,16 @@ impl<'a> Node<'a> {
     fn subscribers(&self) -> Vec<&dyn Subscriber> {
         let mut subs: Vec<&dyn Subscriber> = vec![self.world.inner(), self.sensors.inner()];
         subs.extend(self.peers.iter().map(|p| p.sub.inner()));
+        subs.extend(self.discovery.as_ref().map(MessageSubscriber::inner));
         subs
+    }
+
+    /// Every subscription, for the counts of what they refused.
+    fn subscriptions(&self) -> impl Iterator<Item = &MessageSubscriber> {
+        [&self.world, &self.sensors]
+            .into_iter()
+            .chain(self.peers.iter().map(|p| &p.sub))
+            .chain(self.discovery.as_ref())
     }
 
     fn wait(&self, timeout: Duration) -> Result<bool, NodeError> {
@@ -521,7 +542,43 @@ impl<'a> Node<'a> {
         if answer_ping {
             self.ping()?;
         }
+        self.pump_discovered(&mut received)?;
         Ok(received)
+    }
+
+    /// A field agent: the summaries of every agent but itself; a new sender is a new peer.
+    fn pump_discovered(&mut self, received: &mut Vec<BeliefSummary>) -> Result<(), NodeError> {
+        let Some(sub) = self.discovery.as_mut() else {
+            return Ok(());
+        };
+        while let Some((h, m)) = sub.try_recv()? {
+            let from = match h.sender {
+                // Our own summaries come back through the pattern.
+                Origin::Agent(u) if u == self.me => continue,
+                Origin::Agent(u) => u,
+                Origin::World => {
+                    self.mismatched += 1;
+                    continue;
+                }
+            };
+            match m {
+                Message::Belief(mut b) if b.user == from => {
+                    self.inbox.add_peer(from);
+                    if let Some((f, _)) = self.field.as_mut() {
+                        b.stamp_ns = f.on_summary(self.clock.now(), from, h.stamp_ns, b.stamp_ns);
+                    }
+                    received.push(b);
+                }
+                Message::Control(Control::Hello { agent, .. }) if agent == from => {}
+                _ => {
+                    self.mismatched += 1;
+                    if let Some((f, _)) = self.field.as_mut() {
+                        f.reject("wrong-agent");
+                    }
+                }
+            }
+        }
+        Ok(())
     }
 
     fn run_loop(&mut self) -> Result<ExitReason, NodeError> {
@@ -567,20 +624,40 @@ impl<'a> Node<'a> {
     /// A field agent's status, when one is due, with its peers' presence as the bus sees it.
     fn publish_status(&mut self) -> Result<(), NodeError> {
         let now = self.clock.now();
-        let Some((f, publisher)) = self.field.as_mut().filter(|(f, _)| f.status_due(now)) else {
+        if !self.field.as_ref().is_some_and(|(f, _)| f.status_due(now)) {
             return Ok(());
-        };
+        }
         let mut decoding = std::collections::BTreeMap::new();
-        for sub in [&self.world, &self.sensors]
-            .into_iter()
-            .chain(self.peers.iter().map(|p| &p.sub))
-        {
+        for sub in self.subscriptions() {
             for (reason, n) in sub.rejected_by_reason() {
                 *decoding.entry(*reason).or_insert(0) += n;
             }
         }
+        let mut alive = Vec::with_capacity(self.peers.len());
         for p in &mut self.peers {
-            f.set_alive(p.user, p.sub.inner_mut().publishers()? > 0);
+            alive.push((p.user, p.sub.inner_mut().publishers()? > 0));
+        }
+        let live = match self.discovery.as_mut() {
+            Some(sub) => Some(sub.inner_mut().live_keys()?),
+            None => None,
+        };
+        let Some((f, publisher)) = self.field.as_mut() else {
+            return Ok(());
+        };
+        for (user, is_alive) in alive {
+            f.set_alive(user, is_alive);
+        }
+        if let Some(keys) = live {
+            let (run, me) = (self.opts.run.as_str(), self.me);
+            let present: Vec<UserId> = keys
+                .iter()
+                .filter_map(|k| agent_of_key(run, Stream::Belief, k))
+                .filter(|&u| u != me)
+                .collect();
+            for gone in f.set_present(&present) {
+                // Its token went: its last summary is no longer fused.
+                self.inbox.remove_peer(gone);
+            }
         }
         let status = f.status(now, &decoding);
         publisher.send(&Message::Status(status), self.clock.wall_ns())?;
@@ -667,11 +744,12 @@ impl<'a> Node<'a> {
             if let Some((f, _)) = self.field.as_mut() {
                 f.on_step(self.clock.now(), &o);
             }
-            let e = estimate_report(self.me, &o, summary_bytes, filter_ns);
+            let e = estimate_report(self.me, &o, &peers, summary_bytes, filter_ns);
             self.estimate.send(&Message::Estimate(e), self.clock.wall_ns())?;
         } else if let Some(p) = self.belief.as_mut() {
             let empty = BeliefSummary {
                 user: self.me,
+                tags: Vec::new(),
                 seq: 0,
                 stamp_ns,
                 clusters: Vec::new(),
@@ -706,14 +784,12 @@ impl<'a> Node<'a> {
         s.estimate_bytes = self.estimate.bytes_sent();
         s.control_bytes = self.control.bytes_sent();
         s.summaries_lost = self.inbox.lost();
-        let subs = [&self.world, &self.sensors]
-            .into_iter()
-            .chain(self.peers.iter().map(|p| &p.sub));
         let (mut rejected, mut dropped) = (0, 0);
-        for sub in subs {
+        for sub in self.subscriptions() {
             rejected += sub.rejected();
             dropped += sub.inner().dropped();
         }
+        let s = &mut self.stats;
         s.transport_dropped = dropped;
         s.rejected_messages = rejected + self.mismatched + self.inbox.unknown();
     }

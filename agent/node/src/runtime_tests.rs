@@ -12,7 +12,7 @@ use coloc_types::{BeliefSummary, SensorBatch, SummaryCluster, TagId, UserId};
 
 use super::*;
 use crate::clock::ManualClock;
-use crate::spec::{AnchorSpec, CooperationSpec, MapSpec, PeerSpec};
+use crate::spec::{AnchorSpec, CooperationSpec, MapSpec};
 
 const RUN: &str = "rt";
 const TICK_NS: u64 = 500_000_000;
@@ -49,10 +49,8 @@ fn spec() -> AgentSpec {
                 exponent: 2.0,
                 sigma_db: 6.0,
             },
-            peers: vec![PeerSpec {
-                user: PEER,
-                tag: TagId(102),
-            }],
+            tags: vec![TagId(101)],
+            peers: vec![PEER],
         }),
         delivery: Default::default(),
         ranging: None,
@@ -118,6 +116,7 @@ impl Stage {
     fn summary(&mut self, k: u64) {
         let s = BeliefSummary {
             user: PEER,
+            tags: Vec::new(),
             seq: k,
             stamp_ns: (k + 1) * TICK_NS,
             clusters: vec![SummaryCluster {
@@ -239,7 +238,8 @@ fn a_world_that_vanishes_ends_the_agent() {
     assert_eq!(report.exit, ExitReason::WorldVanished);
 }
 
-/// A field agent over `mem`: the test plays the phone (raw bytes, JSON and binary) and the peer.
+/// A field agent over `mem`: the test plays the phone (raw bytes, JSON and binary) and a peer
+/// that the agent discovers and then sees leave.
 mod field {
     use super::*;
     use coloc_transport::{Qos, Transport};
@@ -311,6 +311,7 @@ mod field {
         peer.send(
             &Message::Belief(BeliefSummary {
                 user: PEER,
+                tags: Vec::new(),
                 seq: 0,
                 stamp_ns: t0 + 30_000_000_000,
                 clusters: vec![],
@@ -337,7 +338,13 @@ mod field {
         assert_eq!(st.filter.steps, 1);
         let offset = st.peers[0].clock_offset_s.expect("both clocks known");
         assert!((offset - 30.0).abs() < 1e-6, "{offset}");
-        assert!(st.peers[0].alive);
+        assert!(st.peers[0].alive, "discovered from its summary and its token");
+        drop(peer);
+        clock.advance(Duration::from_secs(1));
+        next(&mut status, |_, m| match m {
+            Message::Status(s) if s.peers.first().is_some_and(|p| !p.alive) => Some(()),
+            _ => None,
+        });
         stop.store(true, Ordering::Relaxed);
         let stats = next(&mut control, |_, m| match m {
             Message::Control(Control::Bye { stats, .. }) => Some(stats),

@@ -284,8 +284,9 @@ impl Site {
         self.radio.peer.is_some() && self.users.len() >= 2
     }
 
-    /// The configuration of `user`'s agent; cooperating with every other listed user when
-    /// `cooperate` (and the site [can](Site::can_cooperate)).
+    /// The configuration of `user`'s agent; cooperating when `cooperate` (and the site
+    /// [can](Site::can_cooperate)): its summaries name the tag the site lists for it, and it
+    /// fuses any peer whose summaries name the tag it hears.
     pub fn agent_config(
         &self,
         map: &Arc<FloorMap>,
@@ -297,12 +298,7 @@ impl Site {
         let cooperation = match self.radio.peer {
             Some(path_loss) if cooperate => Some(Cooperation {
                 path_loss,
-                peer_tags: self
-                    .users
-                    .iter()
-                    .filter(|p| p.id != user)
-                    .map(|p| (p.tag, p.id))
-                    .collect(),
+                tags: self.user(user).map(|u| u.tag).into_iter().collect(),
             }),
             _ => None,
         };
@@ -366,7 +362,7 @@ tag = 102
         let map = site.floor_map().expect("map");
         let cfg = site.agent_config(&map, UserId(1), Variant::PdrMap, true, 3);
         let coop = cfg.cooperation.expect("cooperates");
-        assert_eq!(coop.peer_tags, vec![(TagId(102), UserId(2))]);
+        assert_eq!(coop.tags, vec![TagId(101)]);
         assert!(
             site.agent_config(&map, UserId(1), Variant::Rss, false, 3)
                 .cooperation

@@ -13,13 +13,17 @@
 //!   "seed": 1,
 //!   "cooperation": {
 //!     "path_loss": { "p0_dbm": -50.1, "exponent": 2.3, "sigma_db": 8.0 },
-//!     "peers": [ { "user": 2, "tag": 102 } ]
+//!     "tags": [101],
+//!     "peers": [2, 3]
 //!   }
 //! }
 //! ```
 //!
 //! `filter` keys left out take their defaults ([`FilterConfig::default`]); `cooperation`
-//! absent (or `null`) = the individual filter; `delivery` (simulation only, see
+//! absent (or `null`) = the individual filter; `cooperation.tags` are the tags this agent's user
+//! wears (named in its summaries, which is how its peers know whose tag they hear);
+//! `cooperation.peers` are the agents a simulation's agent subscribes to and, in lockstep, waits
+//! for (a field agent has none: it discovers its peers); `delivery` (simulation only, see
 //! [`coloc_filter::Delivery`]) absent = summaries delivered as received. Unknown keys are errors.
 //! Floats survive the JSON round trip exactly (shortest round-trip formatting), so a simulated
 //! agent process builds bit-for-bit the configuration the in-process runner uses.
@@ -65,24 +69,18 @@ fn default_cell_m() -> f64 {
     2.0
 }
 
-/// A peer: its user id and the tag it wears.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct PeerSpec {
-    /// The peer's user (agent) id.
-    pub user: UserId,
-    /// The tag it wears.
-    pub tag: TagId,
-}
-
-/// Cooperation: the user→user radio model and the peers.
+/// Cooperation: the user→user radio model, the tags worn, the peers.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct CooperationSpec {
     /// The calibrated user→user path-loss model.
     pub path_loss: PathLossModel,
-    /// The peers whose summaries this agent fuses (and subscribes to).
-    pub peers: Vec<PeerSpec>,
+    /// The tags this agent's user wears.
+    pub tags: Vec<TagId>,
+    /// A simulation's agent: the peers whose summaries it subscribes to (and, in lockstep,
+    /// waits for). Empty for a field agent, which discovers its peers.
+    #[serde(default)]
+    pub peers: Vec<UserId>,
 }
 
 /// Everything an agent process needs. See the module docs for the JSON form.
@@ -179,8 +177,8 @@ pub enum SpecError {
 
 impl AgentSpec {
     /// The spec of an existing configuration (`cell_m`: the wall grid cell its map was built
-    /// with).
-    pub fn from_config(cfg: &AgentConfig, cell_m: f64, delivery: Delivery) -> Self {
+    /// with) that subscribes to `peers` (none: a field agent).
+    pub fn from_config(cfg: &AgentConfig, cell_m: f64, delivery: Delivery, peers: &[UserId]) -> Self {
         AgentSpec {
             user: cfg.user,
             variant: cfg.variant,
@@ -200,7 +198,8 @@ impl AgentSpec {
             seed: cfg.seed,
             cooperation: cfg.cooperation.as_ref().map(|c| CooperationSpec {
                 path_loss: c.path_loss,
-                peers: c.peer_tags.iter().map(|&(tag, user)| PeerSpec { user, tag }).collect(),
+                tags: c.tags.clone(),
+                peers: peers.to_vec(),
             }),
             delivery,
             ranging: cfg.ranging,
@@ -224,7 +223,7 @@ impl AgentSpec {
             seed: self.seed,
             cooperation: self.cooperation.as_ref().map(|c| Cooperation {
                 path_loss: c.path_loss,
-                peer_tags: c.peers.iter().map(|p| (p.tag, p.user)).collect(),
+                tags: c.tags.clone(),
             }),
             ranging: self.ranging,
             rss_floor_dbm: self.rss_floor_dbm,
@@ -238,10 +237,7 @@ impl AgentSpec {
 
     /// The peers' user ids (empty without cooperation).
     pub fn peer_ids(&self) -> Vec<UserId> {
-        self.cooperation
-            .as_ref()
-            .map(|c| c.peers.iter().map(|p| p.user).collect())
-            .unwrap_or_default()
+        self.cooperation.as_ref().map(|c| c.peers.clone()).unwrap_or_default()
     }
 
     fn check(&self) -> Result<(), SpecError> {
@@ -262,19 +258,13 @@ impl AgentSpec {
             finite(&format!("anchors[{i}].position_m"), a.position_m[1])?;
         }
         if let Some(c) = &self.cooperation {
-            for (i, p) in c.peers.iter().enumerate() {
-                check_agent_id(p.user)?;
-                if p.user == self.user {
-                    return Err(SpecError::PeerIsSelf {
-                        index: i,
-                        user: p.user.0,
-                    });
+            for (i, &p) in c.peers.iter().enumerate() {
+                check_agent_id(p)?;
+                if p == self.user {
+                    return Err(SpecError::PeerIsSelf { index: i, user: p.0 });
                 }
-                if c.peers[..i].iter().any(|q| q.user == p.user) {
-                    return Err(SpecError::PeerTwice {
-                        index: i,
-                        user: p.user.0,
-                    });
+                if c.peers[..i].contains(&p) {
+                    return Err(SpecError::PeerTwice { index: i, user: p.0 });
                 }
             }
         }
@@ -350,10 +340,8 @@ mod tests {
                     exponent: 2.3,
                     sigma_db: 8.0,
                 },
-                peers: vec![PeerSpec {
-                    user: UserId(2),
-                    tag: TagId(102),
-                }],
+                tags: vec![TagId(101)],
+                peers: vec![UserId(2)],
             }),
             delivery: Delivery::default(),
             ranging: Some(RangeModel {
@@ -371,7 +359,7 @@ mod tests {
         assert_eq!(back, s);
         let cfg = back.to_config().expect("config");
         assert_eq!(cfg.path_loss, s.path_loss);
-        assert_eq!(AgentSpec::from_config(&cfg, 2.0, Delivery::default()), s);
+        assert_eq!(AgentSpec::from_config(&cfg, 2.0, Delivery::default(), &[UserId(2)]), s);
         assert!(back.build_agent().is_ok());
     }
 
@@ -417,10 +405,7 @@ mod tests {
         let e = chain(&AgentSpec::from_json("bad.json", r#"{ "user": 1, "colour": 2 }"#).unwrap_err());
         assert!(e.starts_with("bad.json: ") && e.contains("colour"), "{e}");
         let mut s = spec();
-        s.cooperation.as_mut().expect("coop").peers.push(PeerSpec {
-            user: UserId(1),
-            tag: TagId(101),
-        });
+        s.cooperation.as_mut().expect("coop").peers.push(UserId(1));
         let e = AgentSpec::from_json("self.json", &s.to_json()).unwrap_err().to_string();
         assert!(e.contains("itself"), "{e}");
         let mut s = spec();

@@ -117,6 +117,9 @@ pub struct SummaryCluster {
 pub struct BeliefSummary {
     /// The publishing agent.
     pub user: UserId,
+    /// The tags its user wears: a receiver fuses a reading of one of them against this
+    /// summary, with no list of who wears what (discovery).
+    pub tags: Vec<TagId>,
     /// Counts the summaries this agent has published; a restarted agent starts again at 0.
     pub seq: u64,
     /// Time the belief refers to, ns.

@@ -42,8 +42,9 @@ pub(crate) fn run_agents(job: &Job<'_>) -> Result<ModeOutcome, ConfigError> {
             } else {
                 0
             };
-            // The group's time is counted once above, not per agent.
-            let report = estimate_report(rec.user, o, summary_bytes, 0);
+            // The group's time is counted once above, not per agent; what it delivered to each
+            // agent stays inside it (nothing replays an in-process run).
+            let report = estimate_report(rec.user, o, &[], summary_bytes, 0);
             out.add_report(&report, job.run, rec, tick.t_s, job.bound[i][k]);
         }
         out.ticks += 1;

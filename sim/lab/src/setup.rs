@@ -124,12 +124,7 @@ pub(crate) fn agent_configs(
             seed,
             cooperation: cooperate.then(|| Cooperation {
                 path_loss: setup.radio.peer.model,
-                peer_tags: world
-                    .users
-                    .iter()
-                    .filter(|p| p.user != rec.user)
-                    .map(|p| (p.tag, p.user))
-                    .collect(),
+                tags: vec![rec.tag],
             }),
             ranging: None,
             rss_floor_dbm: setup.radio.floor_dbm,

@@ -61,6 +61,7 @@ fn messages() -> Vec<(&'static str, Message)> {
             "belief",
             Message::Belief(BeliefSummary {
                 user: UserId(3),
+                tags: vec![TagId(104)],
                 seq: 1234,
                 stamp_ns: t0,
                 clusters: (0..8).map(cluster).collect(),

@@ -30,8 +30,9 @@ use crate::topics::Origin;
 pub const MAGIC: [u8; 4] = *b"CLOC";
 /// The schema version this build writes and the only one it reads (2: the samples are the
 /// vocabulary's types; an RFID reading no longer carries a reader number; 3: an estimate
-/// carries a heading, and agents publish a status).
-pub const SCHEMA_VERSION: u16 = 3;
+/// carries a heading, and agents publish a status; 4: a summary names its wearer's tags, an
+/// estimate the peer summaries its step was given).
+pub const SCHEMA_VERSION: u16 = 4;
 /// Size of the fixed envelope header in bytes.
 pub const HEADER_LEN: usize = 27;
 /// Largest accepted envelope (header + payload), bytes. Also the bincode decode limit.
@@ -496,6 +497,7 @@ pub(crate) mod tests {
             Message::Sensors(Sensors::default()),
             Message::Belief(BeliefSummary {
                 user: UserId(3),
+                tags: vec![TagId(102), TagId(7)],
                 seq: 99,
                 stamp_ns: u64::MAX,
                 clusters: (0..8).map(cluster).collect(),
@@ -516,6 +518,11 @@ pub(crate) mod tests {
                 unused_readings: 1,
                 summary_bytes: 233,
                 filter_ns: 1_234_567,
+                peer_summaries: vec![crate::messages::SummaryRef {
+                    agent: UserId(2),
+                    seq: 41,
+                    stamp_ns: u64::MAX - 1,
+                }],
             }),
             Message::Control(Control::Hello {
                 agent: UserId(2),

@@ -28,7 +28,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::codec::{CodecError, Header, MAX_MESSAGE_BYTES, MessageKind};
-use crate::messages::{Control, EstimateReport, Message, Sensors, Status, Truth};
+use crate::messages::{Control, EstimateReport, Message, Sensors, Status, SummaryRef, Truth};
 use crate::topics::Origin;
 use coloc_types::{BeliefSummary, Estimate, SensorBatch, SummaryCluster, UserId};
 
@@ -77,6 +77,8 @@ struct EstimateBody {
     peer_updates: u32,
     unused_readings: u32,
     filter_ns: u64,
+    #[serde(default)]
+    peer_summaries: Vec<SummaryRef>,
 }
 
 #[derive(Debug, Serialize, Deserialize)]
@@ -185,6 +187,7 @@ fn estimate_body(e: &EstimateReport, frame: &str) -> EstimateBody {
         peer_updates: e.peer_updates,
         unused_readings: e.unused_readings,
         filter_ns: e.filter_ns,
+        peer_summaries: e.peer_summaries.clone(),
     }
 }
 
@@ -283,6 +286,7 @@ fn report(user: UserId, b: EstimateBody) -> EstimateReport {
         unused_readings: b.unused_readings,
         summary_bytes: 0,
         filter_ns: b.filter_ns,
+        peer_summaries: b.peer_summaries,
     }
 }
 

@@ -28,11 +28,11 @@ pub use codec::{
 };
 pub use json::{JSON_SCHEMAS, JSON_VERSION, decode_any as decode, looks_like_json};
 pub use messages::{
-    Control, EstimateReport, FilterHealth, InputStatus, Message, NodeStats, PeerStatus, Sensors, Status, Truth,
-    Versions,
+    Control, EstimateReport, FilterHealth, InputStatus, Message, NodeStats, PeerStatus, Sensors, Status, SummaryRef,
+    Truth, Versions,
 };
 pub use ports::{MessagePublisher, MessageSubscriber};
-pub use topics::{Origin, Stream, check_agent_id, check_run, topic};
+pub use topics::{Origin, Stream, agent_of_key, check_agent_id, check_run, every_agent, topic};
 
 use coloc_transport::{TopicError, TransportError};
 

@@ -41,6 +41,21 @@ pub struct EstimateReport {
     pub summary_bytes: u32,
     /// Time spent inside the filter's step, ns (wall clock of the agent).
     pub filter_ns: u64,
+    /// The peer summaries the step was given, in the order given: with the step's sensor batch,
+    /// all a replay needs to step the same filter to the same estimate.
+    pub peer_summaries: Vec<SummaryRef>,
+}
+
+/// Which summary a step was given: its sender, its own sequence number and its stamp as the
+/// receiver used it (a field agent moves peers' stamps onto its own clock).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SummaryRef {
+    /// The peer.
+    pub agent: UserId,
+    /// [`BeliefSummary::seq`].
+    pub seq: u64,
+    /// The stamp the filter saw, ns.
+    pub stamp_ns: u64,
 }
 
 /// What an agent process sent and lost, reported when it leaves ([`Control::Bye`]).
@@ -115,7 +130,8 @@ pub struct Status {
     /// `unsupported-version`, `malformed`, `non-finite`, `wrong-kind`, `wrong-agent`,
     /// `unknown-type`, `oversized`, `rejected-samples`…): never a crash, never silent.
     pub rejected: BTreeMap<String, u64>,
-    /// Every peer of the site.
+    /// Every peer heard of: its summaries received or its token seen (a field agent has no
+    /// peer list).
     pub peers: Vec<PeerStatus>,
     /// The filter.
     pub filter: FilterHealth,

@@ -121,6 +121,14 @@ impl MessageSubscriber {
         Ok(Self::new(transport.subscriber(&topic(run, scope, stream)?, depth)?))
     }
 
+    /// A subscriber on the `stream` topics of every agent of run `run` (a pattern: mem and
+    /// zenoh only).
+    pub fn every_agent(transport: &dyn Transport, run: &str, stream: Stream, depth: usize) -> Result<Self, ProtoError> {
+        Ok(Self::new(
+            transport.subscriber(&crate::topics::every_agent(run, stream)?, depth)?,
+        ))
+    }
+
     /// Wraps `inner`.
     pub fn new(inner: Box<dyn Subscriber>) -> Self {
         Self {

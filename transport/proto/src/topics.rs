@@ -122,6 +122,25 @@ pub fn topic(run: &str, scope: Origin, stream: Stream) -> Result<Topic, ProtoErr
     Ok(Topic::new(format!("{ROOT}/{run}/{scope}/{}", stream.name()))?)
 }
 
+/// The pattern of `stream` for every agent of run `run`: `coloc/<run>/*/<stream>` (discovery).
+pub fn every_agent(run: &str, stream: Stream) -> Result<Topic, ProtoError> {
+    check_run(run)?;
+    Ok(Topic::pattern(format!("{ROOT}/{run}/*/{}", stream.name()))?)
+}
+
+/// The agent whose `stream` topic of run `run` has the key `key`, if it is one.
+pub fn agent_of_key(run: &str, stream: Stream, key: &str) -> Option<UserId> {
+    let rest = key
+        .strip_prefix(ROOT)?
+        .strip_prefix('/')?
+        .strip_prefix(run)?
+        .strip_prefix('/')?;
+    let chunk = rest.strip_suffix(stream.name())?.strip_suffix('/')?;
+    let id: u32 = chunk.parse().ok()?;
+    // The agent's token is its decimal id as `topic` writes it: no sign, no leading zero.
+    (id != WORLD_ID && id.to_string() == chunk).then_some(UserId(id))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -140,6 +159,24 @@ mod tests {
         assert!(topic("r", Origin::Agent(UserId(u32::MAX)), Stream::Belief).is_err());
         for o in [Origin::World, Origin::Agent(UserId(0)), Origin::Agent(UserId(9))] {
             assert_eq!(Origin::from_wire(o.to_wire()), o);
+        }
+    }
+
+    #[test]
+    fn every_agents_pattern_and_the_agent_of_a_key() {
+        let p = every_agent("site", Stream::Belief).unwrap();
+        assert_eq!(p.key(), "coloc/site/*/belief");
+        let k = topic("site", Origin::Agent(UserId(12)), Stream::Belief).unwrap();
+        assert!(p.matches(k.key()));
+        assert_eq!(agent_of_key("site", Stream::Belief, k.key()), Some(UserId(12)));
+        for other in [
+            "coloc/site/world/belief",
+            "coloc/site/012/belief",
+            "coloc/site/12/estimate",
+            "coloc/other/12/belief",
+            "coloc/site/+1/belief",
+        ] {
+            assert_eq!(agent_of_key("site", Stream::Belief, other), None, "{other}");
         }
     }
 

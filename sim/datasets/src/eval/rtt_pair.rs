@@ -185,7 +185,7 @@ pub fn rtt_pair_filters(walk: &Walk, setup: &PairSetup<'_>, seed: u64) -> Result
         cfg.ranging = setup.ranging.map(|r| r[i]);
         cfg.cooperation = setup.peer.map(|(model, _)| Cooperation {
             path_loss: model,
-            peer_tags: vec![(tags[1 - i], users[1 - i])],
+            tags: vec![tags[i]],
         });
         configs.push(cfg);
     }

@@ -198,7 +198,13 @@ pub(crate) fn run_over_transport(job: &Job<'_>) -> Result<ModeOutcome, LabError>
     let delivery = delivery(job.setup, job.seed);
     let specs: Vec<AgentSpec> = configs
         .iter()
-        .map(|c| AgentSpec::from_config(c, MAP_CELL_M, delivery))
+        .map(|c| {
+            let peers: Vec<coloc_types::UserId> = match c.cooperation {
+                Some(_) => configs.iter().map(|p| p.user).filter(|&u| u != c.user).collect(),
+                None => Vec::new(),
+            };
+            AgentSpec::from_config(c, MAP_CELL_M, delivery, &peers)
+        })
         .collect();
     let n = specs.len();
     let wt = WorldTransport::open(exec.transport, n)?;
