@@ -156,7 +156,8 @@ fn seconds(option: &'static str, value: f64) -> Result<Duration, CliError> {
 }
 
 /// The field agent `id` of the site at `path`: its spec, and the site (its name, its zenoh).
-fn field_spec(path: &Path, id: u32, variant: Variant, seed: u64) -> Result<(AgentSpec, Site), CliError> {
+/// What `coloc-agent --site` runs, and what a replay of its recording must rebuild.
+pub fn field_spec(path: &Path, id: u32, variant: Variant, seed: u64) -> Result<(AgentSpec, Site), CliError> {
     let site = Site::load(path).map_err(CliError::Site)?;
     let user = UserId(id);
     if site.user(user).is_none() && !site.users.is_empty() {

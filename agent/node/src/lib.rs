@@ -20,7 +20,7 @@ mod runtime;
 mod site;
 mod spec;
 
-pub use cli::{AgentArgs, CliError, status};
+pub use cli::{AgentArgs, CliError, field_spec, status};
 pub use clock::{Clock, ManualClock, SystemClock};
 pub use floor_plan::{FloorPlan, FloorPlanError, LocalFrame, parse_floor_geojson, point_in_ring};
 pub use report::estimate_report;

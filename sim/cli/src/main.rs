@@ -3,6 +3,7 @@
 mod demo;
 mod feed;
 mod monitor;
+mod replay;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -42,6 +43,9 @@ enum Command {
     /// The field chain on loopback in one command: a scenario's logs played by one feeder per
     /// user to field agents over zenoh, with the monitor recording and serving its live page.
     Demo(demo::DemoArgs),
+    /// Step the filters of a recorded field run (`monitor --record`) again, in lockstep, and
+    /// check that they reproduce the recorded estimates exactly.
+    Replay(replay::ReplayArgs),
     /// Fit the path-loss model on the scenario's calibration walk and compare with the truth.
     Calibrate { scenario: PathBuf },
     /// Fit the path-loss model on a real static recording (uji-ble: the uji_ble_db folder;
@@ -129,6 +133,7 @@ fn real_main() -> Result<()> {
         Command::Feed(args) => feed::feed(args),
         Command::Monitor(args) => monitor::monitor(args),
         Command::Demo(args) => demo::demo(args),
+        Command::Replay(args) => replay::replay(args),
         Command::CalibrateData { kind, path, out } => {
             use coloc_datasets::calibration;
             let report =

@@ -107,9 +107,9 @@ fn export_logs_writes_one_readable_logfile_per_user_and_run() {
         .arg("--out")
         .arg(dir.join("out"));
     let (stdout, _) = run_ok(&mut cmd);
-    assert!(stdout.contains("wrote 4 GetSensorData logfiles"), "{stdout}");
+    assert!(stdout.contains("wrote 6 GetSensorData logfiles"), "{stdout}");
     for (run, seed) in [(0, 4), (1, 5)] {
-        for user in [1, 2] {
+        for user in [1, 2, 3] {
             let path = logs.join(format!("run{run}-seed{seed}-user{user}.txt"));
             let log = coloc_datasets::getsensordata::read_logfile(&path).expect("reads back");
             assert!(
@@ -158,15 +158,16 @@ fn eval_getsensordata_on_exported_logs_scores_like_run() {
         coloc_sim()
             .args(["eval", "getsensordata"])
             .arg(&site)
-            .args([log(1), log(2)])
+            .args([log(1), log(2), log(3)])
             .args(["--runs", "1", "--seed", "7", "--out"])
             .arg(&eval_out),
     );
     assert!(stdout.contains("decentralized pdr-map"), "{stdout}");
-    // User 1's first POSI line is at t = 0, before any tick ends; user 2's at its start.
+    // User 1's first POSI line is at t = 0, before any tick ends; users 2 and 3's at their
+    // starts.
     assert_eq!(
         stderr.matches("before the user's first estimate not scored").count(),
-        2,
+        3,
         "{stderr}"
     );
     let json = |p: std::path::PathBuf| -> serde_json::Value {
@@ -426,7 +427,7 @@ fn a_field_agent_that_starts_late_is_fused_within_10_s() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `coloc-sim monitor` beside a feeder and two field agents: its page's state shows both agents
+/// `coloc-sim monitor` beside a feeder and three field agents: its page's state shows all three
 /// on the floor (and, when chromium is installed, the page itself says so in a headless
 /// browser), and its MCAP recording holds every kind of message, each of which decodes.
 #[test]
@@ -462,13 +463,13 @@ fn the_monitor_records_scores_and_shows_the_agents() {
     let feeder = coloc_sim()
         .arg("feed")
         .arg(&site)
-        .args([log(1), log(2)])
+        .args([log(1), log(2), log(3)])
         .args(["--speed", "4", "--zenoh-connect", &ep, "--run", "montest"])
         .stdout(std::process::Stdio::null())
         .stderr(std::process::Stdio::piped())
         .spawn()
         .expect("feeder");
-    let agents: Vec<_> = (1..=2).map(|u| field_agent(&site, u, &ep, "montest")).collect();
+    let agents: Vec<_> = (1..=3).map(|u| field_agent(&site, u, &ep, "montest")).collect();
     std::thread::sleep(std::time::Duration::from_secs(10));
     let mut conn = std::net::TcpStream::connect(format!("127.0.0.1:{http}")).expect("the page's server");
     conn.write_all(b"GET /state.json HTTP/1.1\r\nHost: x\r\n\r\n")
@@ -483,7 +484,7 @@ fn the_monitor_records_scores_and_shows_the_agents() {
         .iter()
         .filter(|a| a["position_m"].is_array() && a["truth_m"].is_array())
         .count();
-    assert_eq!(on_floor, 2, "{body}");
+    assert_eq!(on_floor, 3, "{body}");
     match Command::new("chromium")
         .args([
             "--headless",
@@ -497,7 +498,7 @@ fn the_monitor_records_scores_and_shows_the_agents() {
     {
         Ok(out) => {
             let dom = String::from_utf8_lossy(&out.stdout);
-            assert!(dom.contains("2 of 2 agents on the floor"), "{dom}");
+            assert!(dom.contains("3 of 3 agents on the floor"), "{dom}");
         }
         Err(e) => eprintln!("SKIPPED the headless-browser check: chromium not runnable ({e})"),
     }
@@ -521,8 +522,8 @@ fn the_monitor_records_scores_and_shows_the_agents() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// `coloc-sim demo` on the small scenario: one command, the page's address printed, both
-/// users scored by their feeders, the recording written.
+/// `coloc-sim demo` on the small scenario: one command, the page's address printed, the three
+/// users scored by their feeders, the recording written, and replayed exactly.
 #[test]
 fn the_demo_runs_the_field_chain_in_one_command() {
     let dir = std::env::temp_dir().join(format!("coloc-demo-cli-{}", std::process::id()));
@@ -535,7 +536,7 @@ fn the_demo_runs_the_field_chain_in_one_command() {
                 "--scenario",
                 "tests/scenarios/small.toml",
                 "--agents",
-                "2",
+                "3",
                 "--speed",
                 "4",
             ])
@@ -543,10 +544,34 @@ fn the_demo_runs_the_field_chain_in_one_command() {
             .arg(&dir),
     );
     assert!(stdout.contains(&format!("open http://127.0.0.1:{http}/")), "{stdout}");
-    for u in ["user 1", "user 2"] {
+    for u in ["user 1", "user 2", "user 3"] {
         let p50: f64 = row(&stdout, &format!("{u} "))[3].parse().expect("p50");
         assert!(p50.is_finite() && p50 < 5.0, "{stdout}");
     }
-    assert!(dir.join("recording.mcap").metadata().expect("recording").len() > 0);
+    let rec = dir.join("recording.mcap");
+    let site = dir.join("logs").join("site.toml");
+    // The recording, replayed into lockstep agents, gives every recorded estimate again.
+    let (replayed, _) = run_ok(coloc_sim().arg("replay").arg(&rec).arg(&site));
+    assert!(
+        replayed.contains("every recorded estimate reproduced exactly"),
+        "{replayed}"
+    );
+    for agent in ["1", "2", "3"] {
+        let r = row(&replayed, agent);
+        assert!(
+            r[1].parse::<u32>().expect("estimates") > 50 && r[1] == r[3],
+            "{replayed}"
+        );
+    }
+    // With another seed than the agents had, it cannot: the check can fail.
+    let other = coloc_sim()
+        .arg("replay")
+        .arg(&rec)
+        .arg(&site)
+        .args(["--seed", "2"])
+        .output()
+        .expect("replay");
+    assert!(!other.status.success(), "{}", String::from_utf8_lossy(&other.stdout));
+    assert!(String::from_utf8_lossy(&other.stderr).contains("did not reproduce"));
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -592,7 +592,7 @@ pub(crate) mod tests {
         )
         .unwrap();
         assert_eq!(&bytes[..4], b"CLOC");
-        assert_eq!(&bytes[4..6], &[3, 0]);
+        assert_eq!(&bytes[4..6], &[4, 0]);
         assert_eq!(bytes[6], 4);
         assert_eq!(&bytes[7..11], &[4, 3, 2, 1]);
         assert_eq!(bytes[11], 5);
@@ -615,10 +615,10 @@ pub(crate) mod tests {
         let mut v7 = good.clone();
         v7[4] = 7;
         let err = decode(&v7).unwrap_err();
-        assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 3 });
+        assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 4 });
         assert_eq!(
             err.to_string(),
-            "schema version 7 is not supported (this build speaks 3)"
+            "schema version 7 is not supported (this build speaks 4)"
         );
         let mut k = good.clone();
         k[6] = 9;

@@ -26,7 +26,7 @@ pub use codec::{
     CodecError, HEADER_LEN, Header, MAGIC, MAX_MESSAGE_BYTES, MessageKind, SCHEMA_VERSION, decode_envelope,
     decode_header, encode, encode_into, encoded_len,
 };
-pub use json::{JSON_SCHEMAS, JSON_VERSION, decode_any as decode, looks_like_json};
+pub use json::{JSON_SCHEMAS, JSON_VERSION, decode_any as decode, encode_json_into, looks_like_json};
 pub use messages::{
     Control, EstimateReport, FilterHealth, InputStatus, Message, NodeStats, PeerStatus, Sensors, Status, SummaryRef,
     Truth, Versions,
