@@ -10,10 +10,11 @@
 //! ```
 //!
 //! With `--spec` the agent is one of a simulation's (its spec written by `coloc-sim`). With
-//! `--site` it is a **field agent**: user `ID` of the site file's `[[users]]` (cooperating with
-//! the others when the site has a peer radio model), topics under `coloc/RUN/…` (`RUN` defaults
-//! to the site's name), no world: it steps on every sensor batch and runs until SIGINT or
-//! SIGTERM, then publishes its `Bye` with its statistics and exits 0.
+//! `--site` it is a **field agent**: user `ID` of the site file's `[[users]]` (when the site has
+//! a peer radio model, cooperating with every agent it discovers under `coloc/RUN/*/belief`),
+//! topics under `coloc/RUN/…` (`RUN` defaults to the site's name), no world: it steps on every
+//! sensor batch and runs until SIGINT or SIGTERM, then publishes its `Bye` with its statistics
+//! and exits 0.
 //!
 //! Exit status: 0 after the world's `Shutdown` or a field agent's signal; 3 when the world
 //! vanished or went silent; 1 on an error (bad spec or site, transport failure, start-up
