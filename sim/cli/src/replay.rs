@@ -50,8 +50,11 @@ struct Outcome {
     stopped: Option<String>,
 }
 
-/// The recording's messages per agent, and every summary by (sender, seq).
-fn read(path: &PathBuf) -> Result<(BTreeMap<UserId, Recorded>, BTreeMap<(UserId, u64), BeliefSummary>)> {
+/// Every recorded summary by (sender, seq).
+type Summaries = BTreeMap<(UserId, u64), BeliefSummary>;
+
+/// The recording's messages per agent, and every summary.
+fn read(path: &PathBuf) -> Result<(BTreeMap<UserId, Recorded>, Summaries)> {
     let bytes = std::fs::read(path).with_context(|| format!("reading {}", path.display()))?;
     let mut agents: BTreeMap<UserId, Recorded> = BTreeMap::new();
     let mut summaries = BTreeMap::new();
@@ -95,12 +98,7 @@ fn as_recorded(report: &EstimateReport) -> Result<EstimateReport> {
     }
 }
 
-fn replay_agent(
-    args: &ReplayArgs,
-    user: UserId,
-    rec: &Recorded,
-    summaries: &BTreeMap<(UserId, u64), BeliefSummary>,
-) -> Result<Outcome> {
+fn replay_agent(args: &ReplayArgs, user: UserId, rec: &Recorded, summaries: &Summaries) -> Result<Outcome> {
     let (spec, _) = field_spec(&args.site, user.0, args.variant, args.seed)?;
     let mut agent = spec.build_agent()?;
     let mut out = Outcome {

@@ -8,7 +8,9 @@
 
 use std::hint::black_box;
 
-use coloc_proto::{Control, EstimateReport, Header, Message, Origin, Sensors, decode, encode_into, encoded_len};
+use coloc_proto::{
+    Control, EstimateReport, Header, Message, Origin, Sensors, SummaryRef, decode, encode_into, encoded_len,
+};
 use coloc_types::{
     AccelSample, BeliefSummary, Estimate, MagSample, RfidReading, SensorBatch, SummaryCluster, TagId, UserId,
 };
@@ -85,6 +87,13 @@ fn messages() -> Vec<(&'static str, Message)> {
                 unused_readings: 0,
                 summary_bytes: 233,
                 filter_ns: 812_000,
+                peer_summaries: (1..3)
+                    .map(|u| SummaryRef {
+                        agent: UserId(u),
+                        seq: 1233,
+                        stamp_ns: t0,
+                    })
+                    .collect(),
             }),
         ),
         (
