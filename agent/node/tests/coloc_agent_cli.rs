@@ -244,6 +244,19 @@ fn site_and_endpoint(name: &str) -> (PathBuf, PathBuf, String) {
     (d, site, coloc_transport::loopback_endpoint(port))
 }
 
+/// `coloc-agent --site SITE --id ID` over zenoh, connecting to `ep`, stderr piped.
+fn field_agent(site: &std::path::Path, id: u32, ep: &str, run: &str) -> std::process::Child {
+    Command::new(bin())
+        .args(["--site"])
+        .arg(site)
+        .args(["--id", &id.to_string(), "--variant", "pdr", "--transport", "zenoh"])
+        .args(["--zenoh-connect", ep, "--run", run])
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap()
+}
+
 /// The field agent as a user starts it: from a site file, over zenoh on loopback, no world.
 /// It answers batches with estimates although its peer never shows up, and on SIGTERM says
 /// `Bye` with its statistics and exits 0.
@@ -258,24 +271,7 @@ fn field_agent_runs_from_a_site_file_until_sigterm() {
     let mut control = MessageSubscriber::open(&phone, &run, me, Stream::Control, 32).unwrap();
     let mut estimates = MessageSubscriber::open(&phone, &run, me, Stream::Estimate, 32).unwrap();
     let mut sensors = MessagePublisher::open(&phone, &run, me, Stream::Sensors, Origin::World).unwrap();
-    let mut child = Command::new(bin())
-        .args(["--site"])
-        .arg(&site)
-        .args([
-            "--id",
-            "1",
-            "--variant",
-            "pdr",
-            "--transport",
-            "zenoh",
-            "--zenoh-connect",
-            &ep,
-        ])
-        .args(["--run", &run])
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
+    let mut child = field_agent(&site, 1, &ep, &run);
     assert!(wait_for_subscribers(sensors.inner(), Duration::from_secs(20)).unwrap());
     assert_eq!(
         wait_for_publishers(estimates.inner_mut(), 1, Duration::from_secs(20)).unwrap(),
@@ -308,6 +304,78 @@ fn field_agent_runs_from_a_site_file_until_sigterm() {
         err.contains("--id 9") && err.contains("[1, 2]") && err.lines().count() == 1,
         "{err}"
     );
+    let _ = std::fs::remove_dir_all(d);
+}
+
+/// Discovery with no peer list: agent 1 takes user 2 as a peer from its first summary on
+/// `coloc/RUN/*/belief`, fuses a reading of tag 102 against it (the summary names the tag),
+/// shows it alive on its status, and marks it gone once agent 2's token goes (SIGTERM).
+#[test]
+fn a_field_agent_discovers_a_peer_and_forgets_it_when_it_leaves() {
+    use coloc_transport::ZenohOptions;
+    use coloc_transport::zenoh::ZenohTransport;
+    let (d, site, ep) = site_and_endpoint("discovery");
+    let phone = ZenohTransport::new(&ZenohOptions::endpoints(&[&ep], &[])).unwrap();
+    let run = format!("disc{}", std::process::id());
+    let [one, two] = [UserId(1), UserId(2)].map(Origin::Agent);
+    let mut status = MessageSubscriber::open(&phone, &run, one, Stream::Status, 32).unwrap();
+    let mut sensors =
+        [one, two].map(|o| MessagePublisher::open(&phone, &run, o, Stream::Sensors, Origin::World).unwrap());
+    let mut estimates = [one, two].map(|o| MessageSubscriber::open(&phone, &run, o, Stream::Estimate, 32).unwrap());
+    let mut agents = [1, 2].map(|id| field_agent(&site, id, &ep, &run));
+    for (s, e) in sensors.iter().zip(&mut estimates) {
+        assert!(wait_for_subscribers(s.inner(), Duration::from_secs(20)).unwrap());
+        assert_eq!(
+            wait_for_publishers(e.inner_mut(), 1, Duration::from_secs(20)).unwrap(),
+            1
+        );
+    }
+    // Agent 2 steps first each tick, so its summary of the tick is out when agent 1 hears tag 102.
+    let peer_2 = |status: &mut MessageSubscriber, until: &dyn Fn(&coloc_proto::PeerStatus) -> bool| {
+        let deadline = Instant::now() + Duration::from_secs(10);
+        while Instant::now() < deadline {
+            if let Some((_, Message::Status(s))) = status.recv_timeout(Duration::from_millis(200)).unwrap()
+                && let Some(p) = s.peers.iter().find(|p| p.agent == UserId(2))
+                && until(p)
+            {
+                return Some(*p);
+            }
+        }
+        None
+    };
+    for k in 0..8 {
+        for (i, (s, e)) in sensors.iter_mut().zip(&mut estimates).enumerate().rev() {
+            let mut b = batch(k);
+            if i == 0 {
+                b.batch.rfid.push(RfidReading {
+                    stamp_ns: b.batch.stamp_ns - 200_000_000,
+                    tag: TagId(102),
+                    rss_dbm: [Some(-62.0), None],
+                });
+            }
+            s.send(&Message::Sensors(b), 0).unwrap();
+            assert!(
+                e.recv_timeout(Duration::from_secs(20)).unwrap().is_some(),
+                "agent {} answered batch {k}",
+                i + 1
+            );
+        }
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let seen = peer_2(&mut status, &|p| p.alive && p.fused > 0);
+    assert!(seen.is_some(), "agent 1 never showed peer 2 alive and fused");
+    let kill = Command::new("kill")
+        .args(["-TERM", &agents[1].id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success() && agents[1].wait().unwrap().success());
+    let gone = peer_2(&mut status, &|p| !p.alive);
+    assert!(
+        gone.is_some(),
+        "agent 1 still shows peer 2 alive 10 s after it left: {seen:?}"
+    );
+    agents[0].kill().unwrap();
+    let _ = agents[0].wait();
     let _ = std::fs::remove_dir_all(d);
 }
 
