@@ -637,7 +637,7 @@ mod tests {
             Agent::new(cfg).err(),
             Some(ConfigError::Bad {
                 key: "particles",
-                expected: "at least 1",
+                expected: "between 1 and 10 000 000",
                 value: 0.0
             })
         );

@@ -282,6 +282,9 @@ pub enum ConfigError {
 
 /// The largest summary budget a user may configure (the wire format's size limit is far above).
 const MAX_SUMMARY_CLUSTERS: usize = 32;
+/// Particles per filter: a thousand times the largest setting used here, well below where an
+/// allocation of their state would abort.
+const MAX_PARTICLES: usize = 10_000_000;
 
 /// Checks the tuning a user can set; the key names the field as written in a scenario file.
 pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
@@ -291,7 +294,12 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
     let nonneg = |name, v: f64| (name, v, non_negative(v), "≥ 0");
     let d = &f.step_detector;
     let checks: [(&'static str, f64, bool, &'static str); 22] = [
-        ("particles", f.particles as f64, f.particles > 0, "at least 1"),
+        (
+            "particles",
+            f.particles as f64,
+            (1..=MAX_PARTICLES).contains(&f.particles),
+            "between 1 and 10 000 000",
+        ),
         ("max_clusters", f.max_clusters as f64, f.max_clusters > 0, "at least 1"),
         (
             "summary_max_clusters",

@@ -57,7 +57,23 @@ pub enum MapError {
     /// A grid cell that is not a positive finite length.
     #[error("grid cell size must be positive and finite, got {0}")]
     BadCell(f64),
+    /// Bounds so large for the cell that the wall grid would not fit in memory.
+    #[error(
+        "the walkable bounds {bounds_m:?} need {cells:.3e} grid cells of {cell_m} m; at most {MAX_GRID_CELLS} are allowed"
+    )]
+    TooLarge {
+        /// The bounds, m.
+        bounds_m: [f64; 4],
+        /// The cell side, m.
+        cell_m: f64,
+        /// The cells they need.
+        cells: f64,
+    },
 }
+
+/// The most cells a wall grid may have: 16 Mi cells (≈ 400 MB of empty lists), at 2 m cells
+/// about 64 km², far beyond any building.
+pub const MAX_GRID_CELLS: usize = 1 << 24;
 
 /// Walls as segments, indexed by a uniform grid, and the walkable bounds.
 #[derive(Debug, Clone)]
@@ -88,8 +104,19 @@ impl FloorMap {
                 return Err(MapError::BadWall { index });
             }
         }
-        let cols = (((x1 - x0) / cell_m).ceil() as usize).max(1);
-        let rows = (((y1 - y0) / cell_m).ceil() as usize).max(1);
+        let (cols_f, rows_f) = (
+            ((x1 - x0) / cell_m).ceil().max(1.0),
+            ((y1 - y0) / cell_m).ceil().max(1.0),
+        );
+        // Checked in f64 before any cast: a cast would saturate and the allocation abort.
+        if cols_f * rows_f > MAX_GRID_CELLS as f64 {
+            return Err(MapError::TooLarge {
+                bounds_m,
+                cell_m,
+                cells: cols_f * rows_f,
+            });
+        }
+        let (cols, rows) = (cols_f as usize, rows_f as usize);
         let mut map = FloorMap {
             walls_m,
             bounds_m,
@@ -193,6 +220,13 @@ mod tests {
             [[5.0, 0.0], [5.0, 8.0]],
         ];
         FloorMap::new(walls, [0.0, 0.0, 10.0, 10.0], 1.5).expect("valid map")
+    }
+
+    #[test]
+    fn bounds_too_large_for_the_grid_are_an_error_not_an_abort() {
+        let huge = FloorMap::new(Vec::new(), [0.0, 0.0, 1e12, 1e12], 2.0);
+        assert!(matches!(huge, Err(MapError::TooLarge { .. })), "{huge:?}");
+        assert!(FloorMap::new(Vec::new(), [0.0, 0.0, 2000.0, 2000.0], 2.0).is_ok());
     }
 
     #[test]

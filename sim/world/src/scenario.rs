@@ -257,6 +257,9 @@ struct Checker<'a> {
     text: &'a str,
 }
 
+/// The most ticks a run may have: 10 M, at 0.5 s ticks about 58 days of walking.
+const MAX_TICKS: f64 = 1e7;
+
 impl Checker<'_> {
     fn err(&self, path: &[Seg<'_>], message: impl Into<String>) -> ScenarioError {
         ScenarioError {
@@ -390,6 +393,13 @@ impl Scenario {
         c.positive(&run("tick_s"), self.run.tick_s)?;
         if self.run.tick_s > self.run.duration_s {
             return Err(c.err(&run("tick_s"), "expected a tick no longer than run.duration_s"));
+        }
+        // Every tick of every user is kept for scoring: a bound instead of an endless run.
+        if self.run.duration_s / self.run.tick_s > MAX_TICKS {
+            return Err(c.err(
+                &run("duration_s"),
+                format!("expected at most {MAX_TICKS:.0} ticks (run.duration_s / run.tick_s)"),
+            ));
         }
         if self.run.runs == 0 {
             return Err(c.err(&run("runs"), "expected at least 1 run"));
