@@ -35,7 +35,7 @@ impl Default for StepDetectorConfig {
 /// One detected step.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Step {
-    /// When the step completed, ns.
+    /// When the bounce peaked, ns: the middle of the smoothing window at the smoothed peak.
     pub stamp_ns: u64,
     /// Largest smoothed acceleration magnitude minus g during the step, m/s².
     pub a_max_mps2: f64,
@@ -49,7 +49,8 @@ pub struct Step {
 #[derive(Debug, Clone)]
 pub struct StepDetector {
     cfg: StepDetectorConfig,
-    window: std::collections::VecDeque<f64>,
+    /// The last `smoothing_samples` magnitudes and their stamps.
+    window: std::collections::VecDeque<(u64, f64)>,
     window_sum: f64,
     above: bool,
     peak: f64,
@@ -76,12 +77,15 @@ impl StepDetector {
     /// Feeds one accelerometer sample (phone frame, m/s²); returns a step when one completes.
     pub fn push(&mut self, stamp_ns: u64, accel_mps2: [f64; 3]) -> Option<Step> {
         let mag = accel_mps2.iter().map(|a| a * a).sum::<f64>().sqrt() - GRAVITY_MPS2;
-        self.window.push_back(mag);
+        self.window.push_back((stamp_ns, mag));
         self.window_sum += mag;
         if self.window.len() > self.cfg.smoothing_samples.max(1) {
-            self.window_sum -= self.window.pop_front().unwrap_or(0.0);
+            self.window_sum -= self.window.pop_front().map_or(0.0, |(_, m)| m);
         }
         let a = self.window_sum / self.window.len() as f64;
+        // A trailing average lags its input by half its window: the smoothed value belongs to
+        // the window's middle sample, so a peak is stamped there, not at the newest sample.
+        let stamp_ns = self.window[(self.window.len() - 1) / 2].0;
         if !self.above {
             self.trough = self.trough.min(a);
             if a > self.cfg.peak_threshold_mps2 {
@@ -178,5 +182,31 @@ mod tests {
         let l = weinberg_step_length_m(0.45, 3.0, -3.0);
         assert!((l - 0.45 * 6f64.powf(0.25)).abs() < 1e-12);
         assert_eq!(weinberg_step_length_m(0.45, -1.0, 1.0), 0.0);
+    }
+
+    #[test]
+    fn a_step_is_stamped_at_its_bounce_not_half_a_window_later() {
+        // Noiseless 2 Hz bounces sampled at 50 Hz, peaks at 0.125 s + k·0.5 s; a 13-sample
+        // (0.24 s) average would report them 0.12 s late without the lag correction.
+        let cfg = StepDetectorConfig {
+            smoothing_samples: 13,
+            ..StepDetectorConfig::default()
+        };
+        let mut det = StepDetector::new(cfg);
+        let mut stamps = Vec::new();
+        for i in 0..500u64 {
+            let t = i as f64 * 0.02;
+            let v = GRAVITY_MPS2 + 3.0 * (2.0 * std::f64::consts::PI * 2.0 * t).sin();
+            if let Some(s) = det.push(i * 20_000_000, [0.0, 0.0, v]) {
+                stamps.push(s.stamp_ns as f64 * 1e-9);
+            }
+        }
+        assert!(stamps.len() >= 18, "{} steps in 10 s of 2 Hz bounces", stamps.len());
+        // The first bounce is seen through a half-filled window.
+        for t in stamps.into_iter().skip(1) {
+            let off = (t - 0.125).rem_euclid(0.5);
+            let off = off.min(0.5 - off);
+            assert!(off <= 0.021, "step stamped at {t:.3} s, {off:.3} s from its bounce's peak");
+        }
     }
 }
