@@ -47,6 +47,8 @@
 
 #![deny(missing_docs)]
 
+#[cfg(feature = "zenoh")]
+pub mod certs;
 #[cfg(feature = "iceoryx2")]
 pub mod iceoryx2;
 pub mod mem;
@@ -168,6 +170,15 @@ pub enum TransportError {
     /// iceoryx2 services sized for no agent at all.
     #[error("iceoryx2: max_agents must be at least 1")]
     ZeroMaxAgents,
+    /// A zenoh config key this build cannot honour (a link protocol or an authentication not
+    /// compiled in, half a credential): refused at start rather than ignored.
+    #[error("zenoh configuration: key {key}: {why}")]
+    ZenohUnsupported {
+        /// The key, `/`-separated.
+        key: String,
+        /// What this build does instead.
+        why: String,
+    },
     /// A zenoh key given both in the config file and as an option.
     #[error("zenoh {0} is set both in the config file and as an option")]
     ZenohConflict(&'static str),

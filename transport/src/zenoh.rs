@@ -60,6 +60,103 @@ fn json_list(items: &[String]) -> String {
     serde_json::Value::from(items.to_vec()).to_string()
 }
 
+/// The link protocols this build of zenoh has (cargo features `transport_tcp`,
+/// `transport_tls`).
+pub const LINK_PROTOCOLS: [&str; 2] = ["tcp", "tls"];
+
+/// Config sections that select something this build was compiled without: zenoh would ignore
+/// them (or fail later with a message naming no key), leaving a deployment less protected than
+/// its file says. (key, what to do instead).
+const NOT_COMPILED: [(&str, &str); 4] = [
+    (
+        "transport/auth/pubkey",
+        "public-key authentication is not compiled in (zenoh 1.10 never reads its known_keys_file); \
+         use transport/auth/usrpwd or TLS client certificates (transport/link/tls/enable_mtls)",
+    ),
+    (
+        "transport/shared_memory",
+        "zenoh shared memory is not compiled in; processes on one host use --transport iceoryx2",
+    ),
+    ("transport/unicast/compression", "link compression is not compiled in"),
+    (
+        "plugins",
+        "zenoh plugins are not compiled in; run a zenohd router for them",
+    ),
+];
+
+/// The endpoints of a `listen/endpoints` or `connect/endpoints` value: a list, or per mode
+/// (`{ router: [...], peer: [...], client: [...] }`).
+fn endpoints_of(value: &serde_json::Value) -> Vec<&str> {
+    match value {
+        serde_json::Value::Array(items) => items.iter().filter_map(serde_json::Value::as_str).collect(),
+        serde_json::Value::Object(modes) => modes.values().flat_map(endpoints_of).collect(),
+        _ => Vec::new(),
+    }
+}
+
+fn unsupported(key: &str, why: String) -> TransportError {
+    TransportError::ZenohUnsupported {
+        key: key.to_string(),
+        why,
+    }
+}
+
+/// Refuses the sections of the user's file that this build cannot honour (before zenoh reads
+/// the file, whose own message for half a credential names no key).
+fn check_sections(user: &serde_json::Value) -> Result<(), TransportError> {
+    for (key, why) in NOT_COMPILED {
+        let value = key.split('/').try_fold(user, |v, chunk| v.get(chunk));
+        // `enabled: false` (or an empty section) asks for nothing.
+        let asks = value.is_some_and(|v| match v.get("enabled") {
+            Some(enabled) => enabled.as_bool() != Some(false),
+            None => v.as_object().is_none_or(|o| !o.is_empty()),
+        });
+        if asks {
+            return Err(unsupported(key, why.to_string()));
+        }
+    }
+    let usrpwd = ["transport", "auth", "usrpwd"].iter().try_fold(user, |v, c| v.get(c));
+    if let Some(u) = usrpwd {
+        let has = |k: &str| u.get(k).is_some_and(|v| !v.is_null());
+        if has("user") != has("password") {
+            return Err(unsupported(
+                "transport/auth/usrpwd",
+                "`user` and `password` go together (a listener checks them against its \
+                 dictionary_file)"
+                    .into(),
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// Refuses endpoints of a link protocol this build has not (from the file or the options).
+fn check_endpoints(config: &::zenoh::Config) -> Result<(), TransportError> {
+    for key in ["listen/endpoints", "connect/endpoints"] {
+        let json = config.get_json(key).map_err(|e| TransportError::ZenohConfig {
+            what: key.to_string(),
+            source: e,
+        })?;
+        let value: serde_json::Value = serde_json::from_str(&json).map_err(|e| TransportError::ZenohConfig {
+            what: key.to_string(),
+            source: e.into(),
+        })?;
+        for ep in endpoints_of(&value) {
+            let proto = ep.split_once('/').map_or(ep, |p| p.0);
+            if !LINK_PROTOCOLS.contains(&proto) {
+                return Err(unsupported(
+                    key,
+                    format!(
+                        "endpoint `{ep}`: this build has zenoh links {} only",
+                        LINK_PROTOCOLS.join(" and ")
+                    ),
+                ));
+            }
+        }
+    }
+    Ok(())
+}
+
 /// The zenoh config this backend opens with (exposed for inspection and tests).
 pub fn build_config(options: &ZenohOptions) -> Result<::zenoh::Config, TransportError> {
     let (mut config, user) = match &options.config_file {
@@ -70,6 +167,7 @@ pub fn build_config(options: &ZenohOptions) -> Result<::zenoh::Config, Transport
             };
             let text = std::fs::read_to_string(path).map_err(|e| bad(e.into()))?;
             let user: serde_json::Value = json5::from_str(&text).map_err(|e| bad(e.into()))?;
+            check_sections(&user)?;
             let config = ::zenoh::Config::from_json5(&text).map_err(bad)?;
             (config, user)
         }
@@ -108,6 +206,7 @@ pub fn build_config(options: &ZenohOptions) -> Result<::zenoh::Config, Transport
     };
     set("listen/endpoints", json_list(&listen))?;
     set("connect/endpoints", json_list(&options.connect))?;
+    check_endpoints(&config)?;
     Ok(config)
 }
 
@@ -482,6 +581,57 @@ mod tests {
             ..Default::default()
         };
         assert!(build_config(&missing).unwrap_err().to_string().contains("nope.json5"));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn a_section_this_build_cannot_honour_is_refused_by_its_key() {
+        let dir = std::env::temp_dir().join(format!("coloc-zenoh-unsupported-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("field.json5");
+        let refused = |text: &str| -> String {
+            std::fs::write(&path, text).unwrap();
+            match build_config(&ZenohOptions {
+                config_file: Some(path.clone()),
+                ..Default::default()
+            }) {
+                Err(TransportError::ZenohUnsupported { key, .. }) => key,
+                other => panic!("{text}: {other:?}"),
+            }
+        };
+        assert_eq!(
+            refused("{ transport: { auth: { pubkey: { key_size: 2048 } } } }"),
+            "transport/auth/pubkey"
+        );
+        assert_eq!(
+            refused("{ transport: { auth: { usrpwd: { user: \"a\" } } } }"),
+            "transport/auth/usrpwd"
+        );
+        assert_eq!(
+            refused("{ transport: { shared_memory: { enabled: true } } }"),
+            "transport/shared_memory"
+        );
+        assert_eq!(
+            refused("{ listen: { endpoints: [\"quic/127.0.0.1:17448\"] } }"),
+            "listen/endpoints"
+        );
+        assert_eq!(
+            refused("{ connect: { endpoints: { peer: [\"udp/127.0.0.1:17448\"] } } }"),
+            "connect/endpoints"
+        );
+        // What it can honour passes, and so does a section switched off.
+        std::fs::write(
+            &path,
+            "{ transport: { shared_memory: { enabled: false }, auth: { usrpwd: { user: \"a\", password: \"b\" } } },\n  listen: { endpoints: [\"tls/127.0.0.1:17448\"] } }",
+        )
+        .unwrap();
+        build_config(&ZenohOptions {
+            config_file: Some(path.clone()),
+            ..Default::default()
+        })
+        .unwrap();
+        let e = build_config(&ZenohOptions::endpoints(&["udp/127.0.0.1:17449"], &[])).unwrap_err();
+        assert!(e.to_string().contains("udp/127.0.0.1:17449"), "{e}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 }
