@@ -206,7 +206,10 @@ mod tests {
         for t in stamps.into_iter().skip(1) {
             let off = (t - 0.125).rem_euclid(0.5);
             let off = off.min(0.5 - off);
-            assert!(off <= 0.021, "step stamped at {t:.3} s, {off:.3} s from its bounce's peak");
+            assert!(
+                off <= 0.021,
+                "step stamped at {t:.3} s, {off:.3} s from its bounce's peak"
+            );
         }
     }
 }
