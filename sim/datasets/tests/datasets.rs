@@ -48,7 +48,8 @@ fn xyz10_walk_end_to_end() {
     assert!((50..80).contains(&steps), "{steps} steps over 41 m");
     let dr_err = error_stats(&score_at_waypoints(trace, &dr));
     assert_eq!(dr_err.samples, 6);
-    // Measured 2.13 / 3.16 m (61 steps; 3.43 / 4.96 m and 64 steps with the detector's default
+    // Measured 2.10 / 3.09 m (61 steps; 2.13 / 3.16 m with steps stamped half a window late;
+    // 3.43 / 4.96 m and 64 steps with the detector's default
     // 0.1 s smoothing).
     assert!(dr_err.p50_m > 1.0 && dr_err.p50_m < 4.0, "{dr_err:?}");
 
