@@ -4,11 +4,12 @@
 //! and one feeder per user, all playing the recording in step, prints where the live page is,
 //! and at the end stops the agents with SIGTERM and prints the feeders' and the monitor's scores.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::Duration;
 
 use anyhow::{Context, Result, bail};
+use coloc_transport::certs::loopback_hosts;
 
 /// The options of `coloc-sim demo`.
 #[derive(clap::Args, Debug)]
@@ -35,6 +36,50 @@ pub struct DemoArgs {
     /// Where the logs, the recording and the outputs go.
     #[arg(long, default_value = "out/demo")]
     out: PathBuf,
+    /// Plain TCP links instead of TLS with client certificates (the default: a fresh site
+    /// authority and certificates under OUT/certs, as `coloc-sim certs` makes them).
+    #[arg(long)]
+    plain_tcp: bool,
+}
+
+/// How the demo's processes link: the monitor's endpoint and each identity's zenoh config.
+struct Links {
+    endpoint: String,
+    /// `None`: plain TCP, no config file.
+    certs: Option<PathBuf>,
+}
+
+impl Links {
+    fn new(args: &DemoArgs, site: &Path) -> Result<Self> {
+        if args.plain_tcp {
+            return Ok(Links {
+                endpoint: format!("tcp/127.0.0.1:{}", args.zenoh_port),
+                certs: None,
+            });
+        }
+        let site = coloc_agent::Site::load(site)?;
+        let names = crate::certs::identities(&site);
+        let dir = args.out.join("certs");
+        let _ = std::fs::remove_dir_all(&dir);
+        let dir = crate::certs::write_site_certs(&site.name, &names, &dir, &loopback_hosts(), false)?;
+        for name in &names {
+            // Agents and feeders listen on TLS too: gossip makes them dial each other.
+            let listen = (name != crate::certs::MONITOR).then_some("tls/127.0.0.1:0");
+            crate::certs::write_tls_config(&dir, name, listen, false)?;
+        }
+        Ok(Links {
+            endpoint: format!("tls/127.0.0.1:{}", args.zenoh_port),
+            certs: Some(dir),
+        })
+    }
+
+    /// `--zenoh-config` for identity `name`, when linking over TLS.
+    fn config_args(&self, name: &str) -> Vec<std::ffi::OsString> {
+        match &self.certs {
+            Some(dir) => vec!["--zenoh-config".into(), dir.join(format!("{name}.json5")).into()],
+            None => Vec::new(),
+        }
+    }
 }
 
 fn me() -> Result<Command> {
@@ -81,7 +126,8 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     }
     let logs = export_logs(&args)?;
     let site = logs.join("site.toml");
-    let ep = format!("tcp/127.0.0.1:{}", args.zenoh_port);
+    let links = Links::new(&args, &site)?;
+    let ep = links.endpoint.clone();
     let run = "demo";
     let mut monitor = spawn(
         me()?
@@ -96,7 +142,8 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 &args.http_port.to_string(),
             ])
             .arg("--record")
-            .arg(args.out.join("recording.mcap")),
+            .arg(args.out.join("recording.mcap"))
+            .args(links.config_args(crate::certs::MONITOR)),
         "the monitor",
     )?;
     std::thread::sleep(Duration::from_millis(500));
@@ -144,6 +191,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                     "--run",
                     run,
                 ])
+                .args(links.config_args(&u.to_string()))
                 .stderr(Stdio::null()),
             "an agent",
         )?);
@@ -154,13 +202,18 @@ pub fn demo(args: DemoArgs) -> Result<()> {
                 .arg(format!("{u}={}", logfile.display()))
                 .args(["--speed", &args.speed.to_string(), "--zenoh-connect", &ep, "--run", run])
                 .args(["--log-zero-unix-s", &format!("{zero_s:.3}")])
+                .args(links.config_args(&u.to_string()))
                 .stdout(Stdio::piped()),
             "a feeder",
         )?);
     }
     println!(
-        "{} agents and feeders on loopback; open http://127.0.0.1:{}/ (recording to {})",
+        "{} agents and feeders on loopback over {}; open http://127.0.0.1:{}/ (recording to {})",
         args.agents,
+        match &links.certs {
+            Some(dir) => format!("TLS with client certificates ({})", dir.display()),
+            None => "plain TCP".to_string(),
+        },
         args.http_port,
         args.out.join("recording.mcap").display()
     );

@@ -38,6 +38,10 @@ pub struct FeedArgs {
     /// zenoh endpoint to connect to (repeatable).
     #[arg(long)]
     zenoh_connect: Vec<String>,
+    /// A zenoh JSON5 config file (TLS, authentication; `coloc-sim certs` writes one per
+    /// identity); keys it sets win over the defaults.
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
     /// How long to wait for every user's agent to subscribe before starting.
     #[arg(long, default_value_t = 60.0)]
     wait_agents_s: f64,
@@ -201,7 +205,7 @@ pub fn feed(args: FeedArgs) -> Result<()> {
     }
     let run = args.run.clone().unwrap_or_else(|| site.name.clone());
     check_run(&run).with_context(|| format!("--run {run:?}"))?;
-    let listen = if args.zenoh_listen.is_empty() && args.zenoh_connect.is_empty() {
+    let listen = if args.zenoh_listen.is_empty() && args.zenoh_connect.is_empty() && args.zenoh_config.is_none() {
         vec!["tcp/127.0.0.1:7447".to_string()]
     } else {
         args.zenoh_listen.clone()
@@ -209,7 +213,7 @@ pub fn feed(args: FeedArgs) -> Result<()> {
     let t = ZenohTransport::new(&ZenohOptions {
         listen: listen.clone(),
         connect: args.zenoh_connect.clone(),
-        config_file: None,
+        config_file: args.zenoh_config.clone(),
     })
     .context("opening zenoh")?;
     let grid = tick_grid(&site, &logs);

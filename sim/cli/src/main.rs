@@ -1,5 +1,6 @@
 //! `coloc-sim`: run a scenario and read the paper-style table; calibrate its radio model.
 
+mod certs;
 mod demo;
 mod feed;
 mod monitor;
@@ -43,6 +44,9 @@ enum Command {
     /// The field chain on loopback in one command: a scenario's logs played by one feeder per
     /// user to field agents over zenoh, with the monitor recording and serving its live page.
     Demo(demo::DemoArgs),
+    /// Make a site's certificate authority, a certificate per user and one for the monitor,
+    /// and a zenoh config per identity for TLS with client certificates.
+    Certs(certs::CertsArgs),
     /// Step the filters of a recorded field run (`monitor --record`) again, in lockstep, and
     /// check that they reproduce the recorded estimates exactly.
     Replay(replay::ReplayArgs),
@@ -134,6 +138,7 @@ fn real_main() -> Result<()> {
         Command::Monitor(args) => monitor::monitor(args),
         Command::Demo(args) => demo::demo(args),
         Command::Replay(args) => replay::replay(args),
+        Command::Certs(args) => certs::certs(args),
         Command::CalibrateData { kind, path, out } => {
             use coloc_datasets::calibration;
             let report =

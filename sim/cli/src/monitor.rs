@@ -39,6 +39,10 @@ pub struct MonitorArgs {
     /// zenoh endpoint to listen on (repeatable).
     #[arg(long)]
     zenoh_listen: Vec<String>,
+    /// A zenoh JSON5 config file (TLS, authentication; `coloc-sim certs` writes one per
+    /// identity); keys it sets win over the defaults.
+    #[arg(long)]
+    zenoh_config: Option<PathBuf>,
     /// Record every message to this MCAP file.
     #[arg(long)]
     record: Option<PathBuf>,
@@ -270,7 +274,7 @@ pub fn monitor(args: MonitorArgs) -> Result<()> {
     let t = ZenohTransport::new(&ZenohOptions {
         listen: args.zenoh_listen.clone(),
         connect: args.zenoh_connect.clone(),
-        config_file: None,
+        config_file: args.zenoh_config.clone(),
     })
     .context("opening zenoh")?;
     let mut watches = Vec::new();

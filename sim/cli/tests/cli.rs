@@ -544,6 +544,7 @@ fn the_demo_runs_the_field_chain_in_one_command() {
             .arg(&dir),
     );
     assert!(stdout.contains(&format!("open http://127.0.0.1:{http}/")), "{stdout}");
+    assert!(stdout.contains("over TLS with client certificates"), "{stdout}");
     for u in ["user 1", "user 2", "user 3"] {
         let p50: f64 = row(&stdout, &format!("{u} "))[3].parse().expect("p50");
         assert!(p50.is_finite() && p50 < 5.0, "{stdout}");
@@ -573,5 +574,61 @@ fn the_demo_runs_the_field_chain_in_one_command() {
         .expect("replay");
     assert!(!other.status.success(), "{}", String::from_utf8_lossy(&other.stdout));
     assert!(String::from_utf8_lossy(&other.stderr).contains("did not reproduce"));
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+/// `coloc-sim certs`: the authority, a certificate and a zenoh TLS config per user and for the
+/// monitor, keys readable by their owner only, nothing overwritten without `--force`.
+#[test]
+fn certs_writes_a_site_authority_and_keeps_existing_keys() {
+    let dir = std::env::temp_dir().join(format!("coloc-certs-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (logs, _) = exported_small(&dir.join("small"));
+    let site = logs.join("site.toml");
+    let out = dir.join("certs");
+    let certs = |force: bool| {
+        let mut c = coloc_sim();
+        c.arg("certs").arg(&site).arg("--out").arg(&out);
+        if force {
+            c.arg("--force");
+        }
+        c.output().expect("coloc-sim certs")
+    };
+    let first = certs(false);
+    assert!(first.status.success(), "{}", String::from_utf8_lossy(&first.stderr));
+    for name in ["ca", "1", "2", "3", "monitor"] {
+        let pem = std::fs::read_to_string(out.join(format!("{name}.pem"))).expect("certificate");
+        assert!(pem.starts_with("-----BEGIN CERTIFICATE-----"), "{name}: {pem}");
+        #[cfg(unix)]
+        {
+            use std::os::unix::fs::PermissionsExt;
+            let mode = std::fs::metadata(out.join(format!("{name}.key")))
+                .expect("key")
+                .permissions()
+                .mode();
+            assert_eq!(mode & 0o077, 0, "{name}.key is readable by others: {mode:o}");
+        }
+    }
+    let config = std::fs::read_to_string(out.join("2.json5")).expect("config");
+    assert!(
+        config.contains("enable_mtls: true") && config.contains("2.pem"),
+        "{config}"
+    );
+    let ca = std::fs::read(out.join("ca.key")).expect("ca key");
+    let again = certs(false);
+    assert!(!again.status.success());
+    let err = String::from_utf8_lossy(&again.stderr);
+    assert!(
+        err.contains("exists (--force overwrites it)") && err.lines().count() == 1,
+        "{err}"
+    );
+    assert_eq!(
+        std::fs::read(out.join("ca.key")).expect("ca key"),
+        ca,
+        "a key was overwritten"
+    );
+    let forced = certs(true);
+    assert!(forced.status.success(), "{}", String::from_utf8_lossy(&forced.stderr));
+    assert_ne!(std::fs::read(out.join("ca.key")).expect("ca key"), ca);
     let _ = std::fs::remove_dir_all(&dir);
 }
