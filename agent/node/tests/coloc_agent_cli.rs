@@ -304,6 +304,34 @@ fn field_agent_runs_from_a_site_file_until_sigterm() {
         err.contains("--id 9") && err.contains("[1, 2]") && err.lines().count() == 1,
         "{err}"
     );
+
+    // A zenoh config asking for what this build cannot honour: exit 1, one line naming the key.
+    for (config, key) in [
+        (
+            "{ transport: { auth: { pubkey: { key_size: 2048 } } } }",
+            "transport/auth/pubkey",
+        ),
+        (
+            "{ listen: { endpoints: [\"quic/127.0.0.1:7447\"] } }",
+            "listen/endpoints",
+        ),
+    ] {
+        let file = d.join("unsupported.json5");
+        std::fs::write(&file, config).unwrap();
+        let out = Command::new(bin())
+            .args(["--site"])
+            .arg(&site)
+            .args(["--id", "1", "--transport", "zenoh", "--zenoh-config"])
+            .arg(&file)
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&out.stderr);
+        assert_eq!(out.status.code(), Some(1), "{err}");
+        assert!(
+            err.contains(&format!("key {key}:")) && err.lines().count() == 1,
+            "{err}"
+        );
+    }
     let _ = std::fs::remove_dir_all(d);
 }
 
