@@ -7,7 +7,8 @@
 //! DIR/ca.pem            the authority's certificate (every device trusts it)
 //! DIR/ca.key            its key: keep it off the devices
 //! DIR/<name>.pem, .key  the identity's certificate and key (keys are written 0600)
-//! DIR/<name>.json5      its zenoh config (absolute paths to the three files it needs)
+//! DIR/<name>.json5      its zenoh config (absolute paths to the three files it needs, and
+//!                       the site's access control: see [`access_control`])
 //! ```
 
 use std::io::Write;
@@ -32,6 +33,13 @@ pub struct CertsArgs {
     /// Overwrite existing certificates and keys.
     #[arg(long)]
     force: bool,
+    /// The topic namespace the access control is written for (default: the site's name, the
+    /// agents' default too).
+    #[arg(long)]
+    run: Option<String>,
+    /// Write the configs without access control rules.
+    #[arg(long)]
+    no_acl: bool,
 }
 
 /// The monitor's identity.
@@ -61,9 +69,44 @@ fn write_file(path: &Path, text: &str, secret: bool, force: bool) -> Result<()> 
         .with_context(|| format!("writing {}", path.display()))
 }
 
+/// The access control every identity's session enforces on what it receives (zenoh checks
+/// each message against the certificate common name of the link it came on; denied by
+/// default): user `U` may publish (and declare liveliness tokens) only under `coloc/RUN/U/**`;
+/// every identity of the site, the monitor included, may subscribe under `coloc/RUN/**`; the
+/// monitor publishes nothing. What a session sends is not restricted: its peers judge it.
+pub fn access_control(run: &str, users: &[String]) -> serde_json::Value {
+    use serde_json::json;
+    let mut everyone: Vec<String> = users.to_vec();
+    everyone.push(MONITOR.to_string());
+    let mut rules = vec![
+        json!({ "id": "send", "messages": ["put", "delete", "declare_subscriber", "query", "declare_queryable",
+                "reply", "liveliness_token", "liveliness_query", "declare_liveliness_subscriber"],
+                "flows": ["egress"], "permission": "allow", "key_exprs": ["**"] }),
+        json!({ "id": "subscribe", "messages": ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"],
+                "flows": ["ingress"], "permission": "allow", "key_exprs": [format!("coloc/{run}/**")] }),
+    ];
+    let mut subjects = vec![
+        json!({ "id": "anyone" }),
+        json!({ "id": "site", "cert_common_names": everyone }),
+    ];
+    let mut policies = vec![
+        json!({ "rules": ["send"], "subjects": ["anyone"] }),
+        json!({ "rules": ["subscribe"], "subjects": ["site"] }),
+    ];
+    for u in users {
+        rules.push(
+            json!({ "id": format!("publish-{u}"), "messages": ["put", "delete", "liveliness_token"],
+                           "flows": ["ingress"], "permission": "allow", "key_exprs": [format!("coloc/{run}/{u}/**")] }),
+        );
+        subjects.push(json!({ "id": format!("user-{u}"), "cert_common_names": [u] }));
+        policies.push(json!({ "rules": [format!("publish-{u}")], "subjects": [format!("user-{u}")] }));
+    }
+    json!({ "enabled": true, "default_permission": "deny", "rules": rules, "subjects": subjects, "policies": policies })
+}
+
 /// The zenoh config of one identity: TLS with client certificates both ways, listening on
-/// `listen` (TLS only).
-pub fn tls_config(dir: &Path, name: &str, listen: Option<&str>) -> String {
+/// `listen` (TLS only), and the site's access control when given.
+pub fn tls_config(dir: &Path, name: &str, listen: Option<&str>, acl: Option<&serde_json::Value>) -> String {
     let file = |f: String| serde_json::Value::from(dir.join(f).display().to_string()).to_string();
     let (cert, key, ca) = (
         file(format!("{name}.pem")),
@@ -71,15 +114,22 @@ pub fn tls_config(dir: &Path, name: &str, listen: Option<&str>) -> String {
         file("ca.pem".into()),
     );
     let listen = listen.map_or(String::new(), |ep| format!("  listen: {{ endpoints: [{ep:?}] }},\n"));
+    let acl = acl.map_or(String::new(), |a| format!("  access_control: {a},\n"));
     format!(
-        "// coloc-sim certs: identity `{name}`, TLS with client certificates.\n{{\n{listen}  transport: {{ link: {{ tls: {{\n    root_ca_certificate: {ca},\n    listen_certificate: {cert}, listen_private_key: {key},\n    connect_certificate: {cert}, connect_private_key: {key},\n    enable_mtls: true,\n  }} }} }},\n}}\n"
+        "// coloc-sim certs: identity `{name}`, TLS with client certificates.\n{{\n{listen}  transport: {{ link: {{ tls: {{\n    root_ca_certificate: {ca},\n    listen_certificate: {cert}, listen_private_key: {key},\n    connect_certificate: {cert}, connect_private_key: {key},\n    enable_mtls: true,\n  }} }} }},\n{acl}}}\n"
     )
 }
 
 /// Writes `name`'s zenoh config (listening on `listen` when given) to `dir/<name>.json5`.
-pub fn write_tls_config(dir: &Path, name: &str, listen: Option<&str>, force: bool) -> Result<PathBuf> {
+pub fn write_tls_config(
+    dir: &Path,
+    name: &str,
+    listen: Option<&str>,
+    acl: Option<&serde_json::Value>,
+    force: bool,
+) -> Result<PathBuf> {
     let path = dir.join(format!("{name}.json5"));
-    write_file(&path, &tls_config(dir, name, listen), false, force)?;
+    write_file(&path, &tls_config(dir, name, listen, acl), false, force)?;
     Ok(path)
 }
 
@@ -100,9 +150,14 @@ pub fn write_site_certs(site: &str, names: &[String], dir: &Path, hosts: &[Strin
     Ok(dir)
 }
 
+/// A site's users' ids.
+pub fn user_names(site: &Site) -> Vec<String> {
+    site.users.iter().map(|u| u.id.0.to_string()).collect()
+}
+
 /// Every identity of a site: its users' ids and the monitor.
 pub fn identities(site: &Site) -> Vec<String> {
-    let mut names: Vec<String> = site.users.iter().map(|u| u.id.0.to_string()).collect();
+    let mut names = user_names(site);
     names.push(MONITOR.to_string());
     names
 }
@@ -118,9 +173,12 @@ pub fn certs(args: CertsArgs) -> Result<()> {
         args.host.clone()
     };
     let names = identities(&site);
+    let run = args.run.clone().unwrap_or_else(|| site.name.clone());
+    coloc_proto::check_run(&run).with_context(|| format!("--run {run:?}"))?;
+    let acl = (!args.no_acl).then(|| access_control(&run, &user_names(&site)));
     let dir = write_site_certs(&site.name, &names, &args.out, &hosts, args.force)?;
     for name in &names {
-        write_tls_config(&dir, name, None, args.force)?;
+        write_tls_config(&dir, name, None, acl.as_ref(), args.force)?;
     }
     println!(
         "wrote the authority of site {} and {} identities ({}) to {}, valid for {}",

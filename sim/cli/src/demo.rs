@@ -42,6 +42,9 @@ pub struct DemoArgs {
     plain_tcp: bool,
 }
 
+/// The demo's topic namespace.
+const RUN: &str = "demo";
+
 /// How the demo's processes link: the monitor's endpoint and each identity's zenoh config.
 struct Links {
     endpoint: String,
@@ -62,10 +65,11 @@ impl Links {
         let dir = args.out.join("certs");
         let _ = std::fs::remove_dir_all(&dir);
         let dir = crate::certs::write_site_certs(&site.name, &names, &dir, &loopback_hosts(), false)?;
+        let acl = crate::certs::access_control(RUN, &crate::certs::user_names(&site));
         for name in &names {
             // Agents and feeders listen on TLS too: gossip makes them dial each other.
             let listen = (name != crate::certs::MONITOR).then_some("tls/127.0.0.1:0");
-            crate::certs::write_tls_config(&dir, name, listen, false)?;
+            crate::certs::write_tls_config(&dir, name, listen, Some(&acl), false)?;
         }
         Ok(Links {
             endpoint: format!("tls/127.0.0.1:{}", args.zenoh_port),
@@ -128,7 +132,7 @@ pub fn demo(args: DemoArgs) -> Result<()> {
     let site = logs.join("site.toml");
     let links = Links::new(&args, &site)?;
     let ep = links.endpoint.clone();
-    let run = "demo";
+    let run = RUN;
     let mut monitor = spawn(
         me()?
             .arg("monitor")

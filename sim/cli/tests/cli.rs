@@ -632,3 +632,75 @@ fn certs_writes_a_site_authority_and_keeps_existing_keys() {
     assert_ne!(std::fs::read(out.join("ca.key")).expect("ca key"), ca);
     let _ = std::fs::remove_dir_all(&dir);
 }
+
+/// The access control `coloc-sim certs` writes: a session holding user 2's certificate cannot
+/// publish under user 1's key (the receiving session drops it at its ingress), and can under its
+/// own. Two zenoh sessions over a real TLS link on loopback.
+#[test]
+fn the_site_acl_drops_a_summary_published_under_another_users_key() {
+    use coloc_transport::zenoh::ZenohTransport;
+    use coloc_transport::{MAX_DEPTH, Qos, Topic, Transport, ZenohOptions, recv_timeout, wait_for_subscribers};
+    use std::time::Duration;
+    let dir = std::env::temp_dir().join(format!("coloc-acl-cli-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    let (logs, _) = exported_small(&dir.join("small"));
+    let out = dir.join("certs");
+    let run = format!("acl{}", std::process::id());
+    run_ok(
+        coloc_sim()
+            .arg("certs")
+            .arg(logs.join("site.toml"))
+            .arg("--out")
+            .arg(&out)
+            .args(["--run", &run]),
+    );
+    let ep = free_endpoint().replace("tcp/", "tls/");
+    let session = |name: &str, listen: &[&str], connect: &[&str]| {
+        ZenohTransport::new(&ZenohOptions {
+            config_file: Some(out.join(format!("{name}.json5"))),
+            ..ZenohOptions::endpoints(listen, connect)
+        })
+        .expect("zenoh session")
+    };
+    let agent1 = session("1", &[&ep], &[]);
+    let holder_of_2 = session("2", &["tls/127.0.0.1:0"], &[&ep]);
+    assert_eq!(holder_of_2.wait_for_peers(1, Duration::from_secs(10)), 1, "no TLS link");
+    let mut beliefs = agent1
+        .subscriber(&Topic::pattern(format!("coloc/{run}/*/belief")).unwrap(), MAX_DEPTH)
+        .unwrap();
+    let send = |key: String, body: &[u8]| {
+        let mut p = holder_of_2.publisher(&Topic::new(key).unwrap(), Qos::Reliable).unwrap();
+        // The subscriber's declaration reaches the publisher either way: ACL filters puts.
+        assert!(wait_for_subscribers(p.as_ref(), Duration::from_secs(10)).unwrap());
+        for _ in 0..10 {
+            p.send(body).unwrap();
+        }
+    };
+    send(format!("coloc/{run}/1/belief"), b"spoofed");
+    assert_eq!(
+        recv_timeout(beliefs.as_mut(), Duration::from_secs(2)).unwrap(),
+        None,
+        "a summary published under another user's key was delivered"
+    );
+    send(format!("coloc/{run}/2/belief"), b"own");
+    assert_eq!(
+        recv_timeout(beliefs.as_mut(), Duration::from_secs(10))
+            .unwrap()
+            .as_deref(),
+        Some(&b"own"[..])
+    );
+    // The monitor reads everything and may publish nothing.
+    let monitor = session("monitor", &["tls/127.0.0.1:0"], &[&ep]);
+    assert!(monitor.wait_for_peers(1, Duration::from_secs(10)) >= 1, "no TLS link");
+    let mut p = monitor
+        .publisher(&Topic::new(format!("coloc/{run}/2/belief")).unwrap(), Qos::Reliable)
+        .unwrap();
+    assert!(wait_for_subscribers(p.as_ref(), Duration::from_secs(10)).unwrap());
+    for _ in 0..10 {
+        p.send(b"from the monitor").unwrap();
+    }
+    while let Some(m) = recv_timeout(beliefs.as_mut(), Duration::from_secs(2)).unwrap() {
+        assert_eq!(m, b"own", "the monitor's put was delivered");
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
