@@ -48,11 +48,16 @@ impl Agent {
             for (key, value, ok) in [
                 ("ranging.sigma_m", r.sigma_m, r.sigma_m.is_finite() && r.sigma_m > 0.0),
                 ("ranging.bias_m", r.bias_m, r.bias_m.is_finite()),
+                (
+                    "ranging.nlos_mean_m",
+                    r.nlos_mean_m,
+                    r.nlos_mean_m.is_finite() && r.nlos_mean_m >= 0.0,
+                ),
             ] {
                 if !ok {
                     return Err(ConfigError::Model {
                         key,
-                        expected: "a positive σ and a finite bias",
+                        expected: "a positive σ, a finite bias and a non-negative NLOS mean",
                         value,
                     });
                 }
@@ -563,10 +568,7 @@ mod tests {
     fn ranges_pull_the_estimate_and_bad_or_unusable_ones_are_counted() {
         let mut cfg = agent(Variant::Rss, vec![], [0.0, 0.0, 30.0, 30.0]).cfg;
         cfg.anchors = vec![(TagId(1), [0.0, 0.0]), (TagId(2), [30.0, 0.0]), (TagId(3), [0.0, 30.0])];
-        cfg.ranging = Some(RangeModel {
-            bias_m: 1.0,
-            sigma_m: 0.5,
-        });
+        cfg.ranging = Some(RangeModel::gaussian(1.0, 0.5));
         let mut without_model = cfg.clone();
         without_model.ranging = None;
         let (mut a, mut plain) = (

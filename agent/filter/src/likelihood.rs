@@ -14,19 +14,54 @@ const RSS_OUTLIER_SPAN_DB: f64 = 60.0;
 /// The range span over which an outlier range is uniformly distributed.
 const RANGE_OUTLIER_SPAN_M: f64 = 50.0;
 
-/// A ranging model (e.g. Wi-Fi RTT): measured range = distance + `bias_m` + N(0, `sigma_m`²).
+/// A ranging model (e.g. Wi-Fi RTT): measured range = distance + `bias_m` + N(0, `sigma_m`²)
+/// plus an excess drawn from an exponential of mean `nlos_mean_m` (0: none). The exponential
+/// is the extra path of a reflected or blocked first arrival, which only ever lengthens a
+/// range: the sum is the exponentially modified Gaussian.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct RangeModel {
-    /// Mean excess of the measured range over the distance, m.
+    /// Excess of the measured range over the distance before any NLOS excess, m.
     pub bias_m: f64,
-    /// σ of the range error, m.
+    /// σ of the Gaussian part of the range error, m.
     pub sigma_m: f64,
+    /// Mean of the exponential NLOS excess, m (0: a Gaussian error).
+    #[serde(default)]
+    pub nlos_mean_m: f64,
+}
+
+impl RangeModel {
+    /// A Gaussian range error: `bias_m` and σ `sigma_m`, no NLOS excess.
+    pub fn gaussian(bias_m: f64, sigma_m: f64) -> Self {
+        RangeModel {
+            bias_m,
+            sigma_m,
+            nlos_mean_m: 0.0,
+        }
+    }
+
+    /// The density of a range error `e` (measured − distance), without the outlier floor.
+    pub fn density(&self, e: f64) -> f64 {
+        let z = (e - self.bias_m) / self.sigma_m;
+        if self.nlos_mean_m <= 0.0 {
+            return (-0.5 * z * z).exp() / (self.sigma_m * TAU.sqrt());
+        }
+        // λ e^{λ(μ − e) + λ²σ²/2} Φ(z − λσ), written with the normal upper tail.
+        let rate = 1.0 / self.nlos_mean_m;
+        let ls = rate * self.sigma_m;
+        let tail = upper_tail(ls - z);
+        if tail <= 0.0 {
+            return 0.0;
+        }
+        rate * (0.5 * ls * ls - ls * z).min(700.0).exp() * tail
+    }
 }
 
 #[derive(Debug, Clone, Copy)]
 pub struct RangeLikelihood {
+    model: RangeModel,
     bias_m: f64,
     inv_sigma_m: f64,
+    inlier_prob: f64,
     inlier_norm: f64,
     outlier_density: f64,
     ln_outlier_density: f64,
@@ -36,8 +71,10 @@ impl RangeLikelihood {
     pub fn new(model: RangeModel, outlier_prob: f64) -> Self {
         let outlier_density = outlier_prob / RANGE_OUTLIER_SPAN_M;
         RangeLikelihood {
+            model,
             bias_m: model.bias_m,
             inv_sigma_m: 1.0 / model.sigma_m,
+            inlier_prob: 1.0 - outlier_prob,
             inlier_norm: (1.0 - outlier_prob) / (model.sigma_m * TAU.sqrt()),
             outlier_density,
             ln_outlier_density: outlier_density.ln(),
@@ -46,6 +83,10 @@ impl RangeLikelihood {
 
     /// Log-likelihood of `range_m` measured to an anchor `dist_m` away.
     pub fn ln(&self, range_m: f64, dist_m: f64) -> f64 {
+        if self.model.nlos_mean_m > 0.0 {
+            let d = self.model.density(range_m - dist_m);
+            return (self.inlier_prob * d + self.outlier_density).ln();
+        }
         let z = (range_m - self.bias_m - dist_m) * self.inv_sigma_m;
         let z2 = z * z;
         if z2 > 60.0 {
@@ -287,13 +328,7 @@ mod tests {
 
     #[test]
     fn range_likelihood_peaks_at_the_debiased_range_and_floors_far_off() {
-        let l = RangeLikelihood::new(
-            RangeModel {
-                bias_m: 0.8,
-                sigma_m: 0.5,
-            },
-            0.05,
-        );
+        let l = RangeLikelihood::new(RangeModel::gaussian(0.8, 0.5), 0.05);
         let at = |d: f64| l.ln(5.8, d);
         // Peak at range − bias, symmetric, and one σ off costs about ½ in log-likelihood.
         assert!(at(5.0) > at(4.9) && at(5.0) > at(5.1));
@@ -346,5 +381,33 @@ mod tests {
             l.ln_peer(rss, at, &exact, spread(4.0)),
             l.ln_peer(rss, at, &exact, spread(1.0))
         );
+    }
+
+    #[test]
+    fn the_nlos_range_density_integrates_to_one_and_leans_long() {
+        let m = RangeModel {
+            bias_m: 1.0,
+            sigma_m: 0.6,
+            nlos_mean_m: 1.5,
+        };
+        let (mut mass, mut mean) = (0.0, 0.0);
+        let de = 0.001;
+        for i in -20_000..60_000 {
+            let e = f64::from(i) * de;
+            mass += m.density(e) * de;
+            mean += e * m.density(e) * de;
+        }
+        assert!((mass - 1.0).abs() < 1e-4, "{mass}");
+        // Its mean is the bias plus the NLOS mean; a range shorter than the bias is unlikelier
+        // than one as much longer.
+        assert!((mean - 2.5).abs() < 1e-3, "{mean}");
+        assert!(m.density(0.0) < m.density(2.0));
+        let l = RangeLikelihood::new(m, 0.05);
+        assert!(l.ln(10.0, 50.0).is_finite() && l.ln(60.0, 1.0).is_finite());
+        assert!((l.ln(10.0, 50.0) - (0.05f64 / 50.0).ln()).abs() < 1e-9);
+        // Without the excess it is the Gaussian model exactly.
+        let g = RangeLikelihood::new(RangeModel::gaussian(1.0, 0.6), 0.05);
+        let g_direct = (0.95 * RangeModel::gaussian(1.0, 0.6).density(0.3) + 0.05 / 50.0).ln();
+        assert!((g.ln(5.3, 5.0) - g_direct).abs() < 1e-12);
     }
 }

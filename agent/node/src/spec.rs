@@ -344,10 +344,7 @@ mod tests {
                 peers: vec![UserId(2)],
             }),
             delivery: Delivery::default(),
-            ranging: Some(RangeModel {
-                bias_m: 0.75,
-                sigma_m: 1.1,
-            }),
+            ranging: Some(RangeModel::gaussian(0.75, 1.1)),
             rss_floor_dbm: Some(-85.0),
         }
     }

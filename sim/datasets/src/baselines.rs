@@ -10,7 +10,7 @@ pub use plain_pdr::{PlainStep, plain_dead_reckoning, plain_steps};
 use super::rtt_two_phones::{PhoneLog, PhoneScan};
 use super::xyz10::{RotationSample, Xyz10Trace};
 use coloc_filter::{
-    FitError, PathLossFit, PathLossModel, StepDetector, StepDetectorConfig, dist_m, fit_path_loss,
+    FitError, PathLossFit, PathLossModel, RangeModel, StepDetector, StepDetectorConfig, dist_m, fit_path_loss,
     weinberg_step_length_m,
 };
 use coloc_types::P2;
@@ -109,13 +109,54 @@ pub fn score_at_waypoints(trace: &Xyz10Trace, track: &[(u64, P2)]) -> Vec<f64> {
 }
 
 /// Per-phone calibration from one circle: the RSS path-loss model (all APs pooled, against the
-/// true distance) and the constant RTT bias (mean of RTT − true distance).
+/// true distance), the constant RTT bias (mean of RTT − true distance) for the baselines, and the
+/// filter's RTT error model.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct PhoneCalibration {
     pub rss: PathLossFit,
     pub rtt_bias_m: f64,
     /// Standard deviation of RTT − true distance − bias.
     pub rtt_sigma_m: f64,
+    /// The filter's model of RTT − true distance, fitted by maximum likelihood (with the
+    /// filter's outlier floor, [`RTT_OUTLIER_PROB`]): a Gaussian plus an exponential NLOS excess,
+    /// its mean 0 among the candidates (a plain Gaussian).
+    pub rtt_model: RangeModel,
+}
+
+/// The outlier share the filter's range likelihood mixes in (`FilterConfig::rss_outlier_prob`'s
+/// default), used in the fit of [`PhoneCalibration::rtt_model`].
+pub const RTT_OUTLIER_PROB: f64 = 0.05;
+
+/// The maximum-likelihood RTT error model on a grid: NLOS mean 0–4 m by 0.25, σ 0.3–3 m by 0.1,
+/// bias within −3…+1 m of the residuals' median by 0.1 (a 0.1 m grid is finer than the ranges'
+/// 0.1–0.2 m resolution of their mean). Uses at most 2 000 residuals, evenly taken.
+pub fn fit_rtt_model(residuals_m: &[f64]) -> RangeModel {
+    let step = residuals_m.len().div_ceil(2000).max(1);
+    let sample: Vec<f64> = residuals_m.iter().copied().step_by(step).collect();
+    let mut sorted = sample.clone();
+    sorted.sort_by(f64::total_cmp);
+    let median = sorted.get(sorted.len() / 2).copied().unwrap_or(0.0);
+    let floor = RTT_OUTLIER_PROB / 50.0;
+    let mut best = (f64::NEG_INFINITY, RangeModel::gaussian(median, 1.0));
+    for t in 0..=16 {
+        for s in 0..=27 {
+            for b in 0..=40 {
+                let m = RangeModel {
+                    bias_m: median - 3.0 + 0.1 * f64::from(b),
+                    sigma_m: 0.3 + 0.1 * f64::from(s),
+                    nlos_mean_m: 0.25 * f64::from(t),
+                };
+                let ll: f64 = sample
+                    .iter()
+                    .map(|&e| ((1.0 - RTT_OUTLIER_PROB) * m.density(e) + floor).ln())
+                    .sum();
+                if ll > best.0 {
+                    best = (ll, m);
+                }
+            }
+        }
+    }
+    best.1
 }
 
 pub fn calibrate_phone(log: &PhoneLog) -> Result<PhoneCalibration, FitError> {
@@ -131,6 +172,7 @@ pub fn calibrate_phone(log: &PhoneLog) -> Result<PhoneCalibration, FitError> {
         rss,
         rtt_bias_m: bias,
         rtt_sigma_m: var.sqrt(),
+        rtt_model: fit_rtt_model(&res),
     })
 }
 
@@ -336,5 +378,32 @@ mod tests {
         let tr = vec![(0, [0.0, 0.0]), (10, [10.0, 0.0])];
         assert_eq!(track_at(&tr, 5), Some([5.0, 0.0]));
         assert_eq!(track_at(&tr, 50), Some([10.0, 0.0]));
+    }
+
+    /// Residuals drawn from a known model: `bias + N(0, σ²) + Exp(mean)` (a xorshift stream,
+    /// Box–Muller and an inverted exponential).
+    fn draws(bias: f64, sigma: f64, nlos_mean: f64, n: usize) -> Vec<f64> {
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut unit = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            ((x >> 11) as f64 + 0.5) / (1u64 << 53) as f64
+        };
+        (0..n)
+            .map(|_| {
+                let g = (-2.0 * unit().ln()).sqrt() * (std::f64::consts::TAU * unit()).cos();
+                bias + sigma * g - nlos_mean * unit().ln()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn the_rtt_fit_finds_the_nlos_excess_and_none_where_there_is_none() {
+        let m = fit_rtt_model(&draws(0.5, 0.6, 2.0, 4000));
+        assert!((m.bias_m - 0.5).abs() <= 0.2 && (m.sigma_m - 0.6).abs() <= 0.2, "{m:?}");
+        assert!((m.nlos_mean_m - 2.0).abs() <= 0.5, "{m:?}");
+        let g = fit_rtt_model(&draws(1.0, 0.8, 0.0, 4000));
+        assert!(g.nlos_mean_m <= 0.25 && (g.bias_m - 1.0).abs() <= 0.2, "{g:?}");
     }
 }

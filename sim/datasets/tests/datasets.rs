@@ -14,7 +14,7 @@ use coloc_datasets::eval::{
     rtt_pair_filters, rtt_rss_filter, xyz10_filter_track,
 };
 use coloc_datasets::rtt_two_phones;
-use coloc_filter::{RangeModel, Variant, dist_m};
+use coloc_filter::{Variant, dist_m};
 use coloc_lab::metrics::error_stats;
 use std::path::PathBuf;
 use std::sync::Arc;
@@ -129,12 +129,13 @@ fn rtt_two_phones_walk_end_to_end() {
     // Measured 1.42 / 2.29 m (median of 5 seeds).
     assert!(e.p50_m < 2.8 && e.p90_m < 5.0, "{e:?}");
 
-    // With the RTT ranges too (bias and spread from circle 1, the random walk `coloc-sim eval`
-    // chooses on circle 1 for this filter).
-    let ranging = RangeModel {
-        bias_m: cal.rtt_bias_m,
-        sigma_m: cal.rtt_sigma_m.max(0.3),
-    };
+    // With the RTT ranges too (the error model fitted on circle 1: a Gaussian core plus an
+    // exponential NLOS excess, measured 0.49 m, σ 0.7 m, excess mean 2.25 m).
+    let ranging = cal.rtt_model;
+    assert!(
+        ranging.nlos_mean_m > 1.0 && ranging.bias_m < cal.rtt_bias_m,
+        "{ranging:?}"
+    );
     let pts = rtt_rss_filter(
         &c2.m2,
         &aps,
@@ -146,8 +147,8 @@ fn rtt_two_phones_walk_end_to_end() {
     )
     .expect("runs");
     let e = error_stats(&pts.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>());
-    // The bar for filters that use RTT is a 1.3 m median; measured 0.94 / 1.59 m on this
-    // walk in `coloc-sim eval` (5 seeds).
+    // The bar for filters that use RTT is a 1.3 m median; measured 1.04 / 1.71 m on this
+    // walk in `coloc-sim eval` (5 seeds, the motion it chooses on circle 1).
     assert!(e.p50_m < 1.3 && e.p90_m < 2.5, "{e:?}");
 }
 

@@ -217,10 +217,7 @@ impl PhoneSetup {
     /// The filter's RTT model: the calibration circle's bias and spread (at least 0.3 m, the same
     /// floor as the Kalman baseline's).
     fn ranging(&self) -> RangeModel {
-        RangeModel {
-            bias_m: self.cal.rtt_bias_m,
-            sigma_m: self.cal.rtt_sigma_m.max(0.3),
-        }
+        self.cal.rtt_model
     }
 }
 
@@ -233,10 +230,7 @@ fn phone_setup(
     seed: u64,
 ) -> Result<PhoneSetup, EvalError> {
     let cal = calibrate_phone(calib_log)?;
-    let ranging = RangeModel {
-        bias_m: cal.rtt_bias_m,
-        sigma_m: cal.rtt_sigma_m.max(0.3),
-    };
+    let ranging = cal.rtt_model;
     let p50_of = |m: RttTuning, ranging: Option<RangeModel>| -> Result<f64, EvalError> {
         let pts = rtt_rss_filter(calib_log, aps, cal.rss.model, ranging, map, m, seed)?;
         Ok(p50_p90(&pts.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>()).0)
@@ -376,6 +370,7 @@ fn phone_setups(
                 "pairs": s.cal.rss.pairs,
                 "rtt_bias_m": s.cal.rtt_bias_m,
                 "rtt_sigma_m": s.cal.rtt_sigma_m,
+                "rtt_filter_model": s.cal.rtt_model,
                 "motion": s.motion,
                 "motion_calibration_p50_m": s.motion_cal_p50_m,
                 "rtt_filter_motion": s.rtt_motion,
