@@ -3,6 +3,8 @@
 //! connects to: zenoh peers with one well-known listener instead of a router), one field agent
 //! and one feeder per user, all playing the recording in step, prints where the live page is,
 //! and at the end stops the agents with SIGTERM and prints the feeders' and the monitor's scores.
+//! The links are TLS with client certificates and the site's access control (a fresh authority
+//! under `OUT/certs`, as `coloc-sim certs` makes it) unless `--plain-tcp`.
 
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
