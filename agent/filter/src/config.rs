@@ -284,7 +284,7 @@ pub enum ConfigError {
 const MAX_SUMMARY_CLUSTERS: usize = 32;
 /// Particles per filter: a thousand times the largest setting used here, well below where an
 /// allocation of their state would abort.
-const MAX_PARTICLES: usize = 10_000_000;
+pub const MAX_PARTICLES: usize = 10_000_000;
 
 /// Checks the tuning a user can set; the key names the field as written in a scenario file.
 pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {

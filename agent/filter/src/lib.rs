@@ -45,7 +45,9 @@ pub use agent::Agent;
 pub use belief::summarize;
 pub use centralized::{CentralConfig, CentralFilter, CentralOutput, CentralResampling};
 pub use clustering::{Cluster, ClusterSeed};
-pub use config::{AgentConfig, ConfigError, Cooperation, DoubleCounting, FilterConfig, Variant, validate_filter};
+pub use config::{
+    AgentConfig, ConfigError, Cooperation, DoubleCounting, FilterConfig, MAX_PARTICLES, Variant, validate_filter,
+};
 pub use floor_map::{FLOOR_CELL_M, FloorMap, FloorSpec, MapError};
 pub use geometry::{dist_m, segments_intersect};
 pub use group::Group;

@@ -189,8 +189,8 @@ fn real_main() -> Result<()> {
 #[derive(clap::Args, Debug)]
 struct RunArgs {
     scenario: PathBuf,
-    /// Number of seeds (default: the scenario's run.runs).
-    #[arg(long)]
+    /// Number of seeds (default: the scenario's run.runs), at most 1000.
+    #[arg(long, value_parser = clap::value_parser!(u32).range(1..=i64::from(coloc_world::MAX_RUNS)))]
     runs: Option<u32>,
     /// First seed (default: the scenario's run.seed); run r uses seed + r.
     #[arg(long)]

@@ -13,7 +13,7 @@ mod scenario;
 mod world;
 
 pub use scenario::{
-    AnchorSection, CalibrationSection, EarthFieldSection, RadioSection, RunSection, Scenario, ScenarioError,
+    AnchorSection, CalibrationSection, EarthFieldSection, MAX_RUNS, RadioSection, RunSection, Scenario, ScenarioError,
     SensorsSection, UserSection,
 };
 pub use world::{NEAR_FIELD_M, UserRecording, Walk, World, link_mean_dbm, reading_sigma_db, simulate, stamp_ns};

@@ -1,6 +1,8 @@
 //! Scenario files: strict TOML, checked on load; every error names the file, the line and the key.
 
-use coloc_filter::{CentralResampling, ConfigError, FilterConfig, FloorMap, FloorSpec, MapError, segments_intersect};
+use coloc_filter::{
+    CentralResampling, ConfigError, FilterConfig, FloorMap, FloorSpec, MAX_PARTICLES, MapError, segments_intersect,
+};
 use coloc_types::{P2, TagId};
 use serde::Deserialize;
 use std::path::Path;
@@ -259,6 +261,12 @@ struct Checker<'a> {
 
 /// The most ticks a run may have: 10 M, at 0.5 s ticks about 58 days of walking.
 const MAX_TICKS: f64 = 1e7;
+/// Seeds of one run: each is a whole simulation, so this is already days of CPU.
+pub const MAX_RUNS: u32 = 1000;
+/// Users of one scenario (the scalability experiments go to about a thousand).
+const MAX_USERS: usize = 4096;
+/// A user's speed: a sprint is about 10 m/s.
+const MAX_SPEED_MPS: f64 = 10.0;
 
 impl Checker<'_> {
     fn err(&self, path: &[Seg<'_>], message: impl Into<String>) -> ScenarioError {
@@ -366,8 +374,14 @@ impl Scenario {
         let map = self.check_floor(c)?;
         let mut tags = self.check_anchors(c, &map)?;
         self.check_calibration_routes(c, &map)?;
-        if self.users.is_empty() {
-            return Err(c.err(&[Seg::Key("users")], "expected at least one [[users]] entry"));
+        if self.users.is_empty() || self.users.len() > MAX_USERS {
+            return Err(c.err(
+                &[Seg::Key("users")],
+                format!(
+                    "expected between 1 and {MAX_USERS} [[users]] entries, got {}",
+                    self.users.len()
+                ),
+            ));
         }
         let mut ids = std::collections::BTreeSet::new();
         for (i, u) in self.users.iter().enumerate() {
@@ -401,14 +415,16 @@ impl Scenario {
                 format!("expected at most {MAX_TICKS:.0} ticks (run.duration_s / run.tick_s)"),
             ));
         }
-        if self.run.runs == 0 {
-            return Err(c.err(&run("runs"), "expected at least 1 run"));
+        if !(1..=MAX_RUNS).contains(&self.run.runs) {
+            return Err(c.err(&run("runs"), format!("expected between 1 and {MAX_RUNS} runs")));
         }
-        if self.run.centralized_particles == Some(0) {
-            return Err(c.err(&run("centralized_particles"), "expected at least 1 particle"));
-        }
-        if self.run.reference_particles == Some(0) {
-            return Err(c.err(&run("reference_particles"), "expected at least 1 particle"));
+        for (k, n) in [
+            ("centralized_particles", self.run.centralized_particles),
+            ("reference_particles", self.run.reference_particles),
+        ] {
+            if n.is_some_and(|n| !(1..=MAX_PARTICLES).contains(&n)) {
+                return Err(c.err(&run(k), format!("expected between 1 and {MAX_PARTICLES} particles")));
+            }
         }
         c.positive(&[Key("calibration"), Key("duration_s")], self.calibration.duration_s)?;
         let radio = |k| [Key("radio"), Key(k)];
@@ -522,6 +538,12 @@ impl Scenario {
             ));
         }
         c.positive(&at("speed_mps"), u.speed_mps)?;
+        if u.speed_mps > MAX_SPEED_MPS {
+            return Err(c.err(
+                &at("speed_mps"),
+                format!("expected at most {MAX_SPEED_MPS} m/s (a sprint), got {}", u.speed_mps),
+            ));
+        }
         c.positive(&at("step_hz"), u.step_hz)?;
         c.positive(&at("gait_weinberg_k"), u.gait_weinberg_k)?;
         c.non_negative(&at("gait_bounce_sigma"), u.gait_bounce_sigma)?;
