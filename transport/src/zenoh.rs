@@ -1,5 +1,10 @@
-//! zenoh backend: TCP peers, for the field (and for multi-process runs without shared memory).
+//! zenoh backend: TCP or TLS peers, for the field (and for multi-process runs without shared
+//! memory).
 //!
+//! - **Links**: `tcp/` and `tls/` (with client certificates when the config file sets
+//!   `transport/link/tls/enable_mtls`; [`crate::certs`] makes them), user/password
+//!   authentication; a config section this build cannot honour is refused naming its key
+//!   ([`crate::TransportError::ZenohUnsupported`]).
 //! - **Peer mode** with explicit endpoints. Unless the user's config file sets them, this
 //!   backend sets: `mode = "peer"`, `scouting/multicast/enabled = false` (no multicast
 //!   discovery), `scouting/gossip/enabled = true` (a peer learns the loopback/listen locators of
