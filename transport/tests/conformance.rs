@@ -5,11 +5,12 @@
 // Test code: helpers outside #[test] functions unwrap too.
 #![allow(clippy::unwrap_used)]
 
-use std::io::{BufRead, BufReader};
-use std::process::{Child, Command, Stdio};
 use std::sync::atomic::{AtomicU32, Ordering};
 use std::sync::mpsc;
 use std::time::{Duration, Instant};
+
+mod common;
+use common::Peer;
 
 use coloc_transport::iceoryx2::IceoryxTransport;
 use coloc_transport::mem::MemTransport;
@@ -361,52 +362,6 @@ fn wait_any_many(kind: BackendKind) {
 // ---------------------------------------------------------------------------------------------
 // Cross-process cases: the peer binary is the remote side.
 
-struct Peer {
-    child: Child,
-    lines: mpsc::Receiver<String>,
-}
-
-impl Peer {
-    fn spawn(args: &[String]) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_coloc-transport-peer"))
-            .args(args)
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("spawn peer");
-        let stdout = child.stdout.take().unwrap();
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Self { child, lines }
-    }
-
-    fn expect(&mut self, line: &str) {
-        let deadline = Instant::now() + Duration::from_secs(20);
-        loop {
-            let left = deadline.saturating_duration_since(Instant::now());
-            match self.lines.recv_timeout(left) {
-                Ok(l) if l == line => return,
-                Ok(_) => continue,
-                Err(_) => panic!("peer did not print {line} (status {:?})", self.child.try_wait()),
-            }
-        }
-    }
-}
-
-impl Drop for Peer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
 /// The parent's transport and the arguments that let a peer process reach it.
 fn parent(kind: BackendKind) -> (Box<dyn Transport>, Vec<String>) {
     match kind {
@@ -440,7 +395,7 @@ fn cross_process_echo(kind: BackendKind) {
     let mut sub = t.subscriber(&from_peer, MAX_DEPTH).unwrap();
     let mut publisher = t.publisher(&to_peer, Qos::Reliable).unwrap();
     peer_args.extend(args(&["--in", to_peer.key(), "--out", from_peer.key()]));
-    let mut peer = Peer::spawn(&[vec!["echo".to_string()], peer_args].concat());
+    let mut peer = Peer::spawn([vec!["echo".to_string()], peer_args].concat(), false);
     peer.expect("READY");
     assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
     for i in 0..30u32 {
@@ -471,7 +426,7 @@ fn cross_process_killed_publisher(kind: BackendKind) {
     let topic = Topic::new(format!("{run}/7/sensors")).unwrap();
     let mut sub = t.subscriber(&topic, MAX_DEPTH).unwrap();
     peer_args.extend(args(&["--out", topic.key(), "--count", "0", "--interval-us", "1000"]));
-    let mut peer = Peer::spawn(&[vec!["publish".to_string()], peer_args].concat());
+    let mut peer = Peer::spawn([vec!["publish".to_string()], peer_args].concat(), false);
     peer.expect("READY");
     let mut last = None;
     for _ in 0..20 {
@@ -510,7 +465,7 @@ fn cross_process_killed_subscriber(kind: BackendKind) {
     let mut sub = t.subscriber(&from_peer, MAX_DEPTH).unwrap();
     let mut publisher = t.publisher(&to_peer, Qos::Reliable).unwrap();
     peer_args.extend(args(&["--in", to_peer.key(), "--out", from_peer.key()]));
-    let mut peer = Peer::spawn(&[vec!["echo".to_string()], peer_args].concat());
+    let mut peer = Peer::spawn([vec!["echo".to_string()], peer_args].concat(), false);
     peer.expect("READY");
     assert!(wait_for_subscribers(publisher.as_ref(), WAIT).unwrap());
     publisher.send(&msg(0, 0, 64)).unwrap();

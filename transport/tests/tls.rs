@@ -5,11 +5,11 @@
 // Test code: helpers outside #[test] functions unwrap too.
 #![allow(clippy::unwrap_used)]
 
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, ExitStatus, Stdio};
-use std::sync::mpsc;
-use std::time::{Duration, Instant};
+use std::time::Duration;
+
+mod common;
+use common::Peer;
 
 use coloc_transport::certs::{SiteCa, loopback_hosts};
 use coloc_transport::zenoh::ZenohTransport;
@@ -54,59 +54,14 @@ fn write_config(dir: &Path, name: &str, listen: &str, link: &str, auth: &str) ->
     path
 }
 
-struct Peer {
-    child: Child,
-    lines: mpsc::Receiver<String>,
-}
-
-impl Peer {
-    /// An echo peer: `--in` → `--out`, connected to `connect` with `config`.
-    fn echo(config: &Path, connect: &str, input: &Topic, output: &Topic) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_coloc-transport-peer"))
-            .args(["echo", "--backend", "zenoh", "--connect", connect, "--zenoh-config"])
-            .arg(config)
-            .args(["--in", input.key(), "--out", output.key()])
-            .stdin(Stdio::null())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::piped())
-            .spawn()
-            .expect("spawn peer");
-        let stdout = child.stdout.take().unwrap();
-        let (tx, lines) = mpsc::channel();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                if tx.send(line).is_err() {
-                    break;
-                }
-            }
-        });
-        Self { child, lines }
-    }
-
-    /// The first line the peer prints within `within`.
-    fn first_line(&self, within: Duration) -> Option<String> {
-        self.lines.recv_timeout(within).ok()
-    }
-
-    fn finish(mut self, within: Duration) -> (ExitStatus, String) {
-        let deadline = Instant::now() + within;
-        while Instant::now() < deadline {
-            if let Some(status) = self.child.try_wait().unwrap() {
-                let mut err = String::new();
-                std::io::Read::read_to_string(&mut self.child.stderr.take().unwrap(), &mut err).unwrap();
-                return (status, err);
-            }
-            std::thread::sleep(Duration::from_millis(50));
-        }
-        panic!("peer still running after {within:?}");
-    }
-}
-
-impl Drop for Peer {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
+/// An echo peer: `--in` → `--out`, connected to `connect` with `config`, stderr captured.
+fn echo(config: &Path, connect: &str, input: &Topic, output: &Topic) -> Peer {
+    let mut args: Vec<std::ffi::OsString> = ["echo", "--backend", "zenoh", "--connect", connect, "--zenoh-config"]
+        .map(Into::into)
+        .to_vec();
+    args.push(config.into());
+    args.extend(["--in", input.key(), "--out", output.key()].map(Into::into));
+    Peer::spawn(args, true)
 }
 
 /// The parent: listens on `tls/127.0.0.1:PORT` (or `tcp/…` with `proto`) with `config`.
@@ -180,12 +135,7 @@ fn tls_with_client_certificates_links_the_site_and_refuses_another_authority() {
         "",
     );
     let (to_peer, from_peer) = topics("tls-foreign");
-    refused(
-        &t,
-        &to_peer,
-        &from_peer,
-        Peer::echo(&foreign, &ep, &to_peer, &from_peer),
-    );
+    refused(&t, &to_peer, &from_peer, echo(&foreign, &ep, &to_peer, &from_peer));
 
     // A certificate of the site: the link comes up and carries messages both ways.
     let member = write_config(
@@ -196,7 +146,7 @@ fn tls_with_client_certificates_links_the_site_and_refuses_another_authority() {
         "",
     );
     let (to_peer, from_peer) = topics("tls-member");
-    echo_through(&t, &to_peer, &from_peer, Peer::echo(&member, &ep, &to_peer, &from_peer));
+    echo_through(&t, &to_peer, &from_peer, echo(&member, &ep, &to_peer, &from_peer));
     std::fs::remove_dir_all(&dir).unwrap();
 }
 
@@ -215,12 +165,7 @@ fn user_password_authentication_refuses_a_peer_without_credentials() {
 
     let anonymous = write_config(&dir, "anonymous", "tcp/127.0.0.1:0", "", "");
     let (to_peer, from_peer) = topics("usrpwd-anonymous");
-    refused(
-        &t,
-        &to_peer,
-        &from_peer,
-        Peer::echo(&anonymous, &ep, &to_peer, &from_peer),
-    );
+    refused(&t, &to_peer, &from_peer, echo(&anonymous, &ep, &to_peer, &from_peer));
 
     let wrong = write_config(
         &dir,
@@ -230,7 +175,7 @@ fn user_password_authentication_refuses_a_peer_without_credentials() {
         "usrpwd: { user: \"alice\", password: \"guess\" }",
     );
     let (to_peer, from_peer) = topics("usrpwd-wrong");
-    refused(&t, &to_peer, &from_peer, Peer::echo(&wrong, &ep, &to_peer, &from_peer));
+    refused(&t, &to_peer, &from_peer, echo(&wrong, &ep, &to_peer, &from_peer));
 
     let alice = write_config(
         &dir,
@@ -243,6 +188,6 @@ fn user_password_authentication_refuses_a_peer_without_credentials() {
         ),
     );
     let (to_peer, from_peer) = topics("usrpwd-alice");
-    echo_through(&t, &to_peer, &from_peer, Peer::echo(&alice, &ep, &to_peer, &from_peer));
+    echo_through(&t, &to_peer, &from_peer, echo(&alice, &ep, &to_peer, &from_peer));
     std::fs::remove_dir_all(&dir).unwrap();
 }
