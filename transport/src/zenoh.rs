@@ -50,15 +50,13 @@ fn zen<E: Into<crate::BoxError>>(context: impl Into<String>) -> impl FnOnce(E) -
     TransportError::backend(BackendKind::Zenoh, context)
 }
 
+/// What the user's file sets at `path` (`/`-separated), if anything.
+fn user_value<'a>(user: &'a serde_json::Value, path: &str) -> Option<&'a serde_json::Value> {
+    path.split('/').try_fold(user, |v, chunk| v.get(chunk))
+}
+
 fn user_sets(user: &serde_json::Value, path: &str) -> bool {
-    let mut v = user;
-    for chunk in path.split('/') {
-        match v.get(chunk) {
-            Some(next) => v = next,
-            None => return false,
-        }
-    }
-    true
+    user_value(user, path).is_some()
 }
 
 fn json_list(items: &[String]) -> String {
@@ -110,7 +108,7 @@ fn unsupported(key: &str, why: String) -> TransportError {
 /// the file, whose own message for half a credential names no key).
 fn check_sections(user: &serde_json::Value) -> Result<(), TransportError> {
     for (key, why) in NOT_COMPILED {
-        let value = key.split('/').try_fold(user, |v, chunk| v.get(chunk));
+        let value = user_value(user, key);
         // `enabled: false` (or an empty section) asks for nothing.
         let asks = value.is_some_and(|v| match v.get("enabled") {
             Some(enabled) => enabled.as_bool() != Some(false),
@@ -120,7 +118,7 @@ fn check_sections(user: &serde_json::Value) -> Result<(), TransportError> {
             return Err(unsupported(key, why.to_string()));
         }
     }
-    let usrpwd = ["transport", "auth", "usrpwd"].iter().try_fold(user, |v, c| v.get(c));
+    let usrpwd = user_value(user, "transport/auth/usrpwd");
     if let Some(u) = usrpwd {
         let has = |k: &str| u.get(k).is_some_and(|v| !v.is_null());
         if has("user") != has("password") {
