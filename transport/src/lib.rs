@@ -60,7 +60,7 @@ pub mod zenoh;
 use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
-pub use options::{IceoryxOptions, ZenohOptions, loopback_endpoint};
+pub use options::{IceoryxOptions, ZenohMode, ZenohOptions, loopback_endpoint};
 pub use topic::{MAX_CHUNK_LEN, MAX_KEY_LEN, Topic, TopicError, check_chunk};
 
 /// Largest message a publisher accepts, bytes.

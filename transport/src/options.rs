@@ -23,11 +23,41 @@ impl IceoryxOptions {
     }
 }
 
+/// How a zenoh session takes part in a site (zenoh's `mode`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohMode {
+    /// Listens and links to other peers directly (gossip makes a mesh).
+    #[default]
+    Peer,
+    /// Opens no listener: every message goes through the routers it connects to.
+    Client,
+    /// Listens for clients and peers and forwards between them (a site's hub).
+    Router,
+}
+
+impl ZenohMode {
+    /// zenoh's name for it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Peer => "peer",
+            Self::Client => "client",
+            Self::Router => "router",
+        }
+    }
+}
+
 /// Options of the zenoh backend.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct ZenohOptions {
+    /// The session's mode; `None`: the config file's, else peer.
+    pub mode: Option<ZenohMode>,
+    /// Multicast scouting (discovery on the local network); off unless asked for, here or in
+    /// the config file.
+    pub multicast_scouting: bool,
     /// Endpoints to listen on, e.g. `tcp/127.0.0.1:7447`; empty = `tcp/127.0.0.1:0` (an
-    /// ephemeral loopback port) unless the config file sets `listen/endpoints`.
+    /// ephemeral loopback port) unless the config file sets `listen/endpoints` or the session
+    /// is a client (which listens on nothing).
     pub listen: Vec<String>,
     /// Endpoints to connect to, e.g. `tcp/127.0.0.1:7447`.
     pub connect: Vec<String>,
@@ -41,7 +71,7 @@ impl ZenohOptions {
         Self {
             listen: listen.iter().map(|s| s.to_string()).collect(),
             connect: connect.iter().map(|s| s.to_string()).collect(),
-            config_file: None,
+            ..Self::default()
         }
     }
 }

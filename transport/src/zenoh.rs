@@ -42,7 +42,7 @@ use ::zenoh::sample::{Sample, SampleKind};
 
 use crate::{
     BackendKind, Encoding, GapCounter, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError,
-    WaitHandle, WaitInner, ZenohOptions, check_depth, check_payload, check_publishable,
+    WaitHandle, WaitInner, ZenohMode, ZenohOptions, check_depth, check_payload, check_publishable,
 };
 
 /// A zenoh failure while doing `context`.
@@ -133,19 +133,22 @@ fn check_sections(user: &serde_json::Value) -> Result<(), TransportError> {
     Ok(())
 }
 
+/// The endpoints `config` holds under `key` (`listen/endpoints` or `connect/endpoints`).
+fn endpoints(config: &::zenoh::Config, key: &str) -> Result<Vec<String>, TransportError> {
+    let bad = |e: crate::BoxError| TransportError::ZenohConfig {
+        what: key.to_string(),
+        source: e,
+    };
+    let json = config.get_json(key).map_err(bad)?;
+    let value: serde_json::Value = serde_json::from_str(&json).map_err(|e| bad(e.into()))?;
+    Ok(endpoints_of(&value).into_iter().map(str::to_string).collect())
+}
+
 /// Refuses endpoints of a link protocol this build has not (from the file or the options).
 fn check_endpoints(config: &::zenoh::Config) -> Result<(), TransportError> {
     for key in ["listen/endpoints", "connect/endpoints"] {
-        let json = config.get_json(key).map_err(|e| TransportError::ZenohConfig {
-            what: key.to_string(),
-            source: e,
-        })?;
-        let value: serde_json::Value = serde_json::from_str(&json).map_err(|e| TransportError::ZenohConfig {
-            what: key.to_string(),
-            source: e.into(),
-        })?;
-        for ep in endpoints_of(&value) {
-            let proto = ep.split_once('/').map_or(ep, |p| p.0);
+        for ep in endpoints(config, key)? {
+            let proto = ep.split_once('/').map_or(ep.as_str(), |p| p.0);
             if !LINK_PROTOCOLS.contains(&proto) {
                 return Err(unsupported(
                     key,
@@ -159,6 +162,9 @@ fn check_endpoints(config: &::zenoh::Config) -> Result<(), TransportError> {
     }
     Ok(())
 }
+
+/// How long a client waits for a link to one of its routers before giving up.
+pub const CLIENT_CONNECT_TIMEOUT_MS: u64 = 10_000;
 
 /// The zenoh config this backend opens with (exposed for inspection and tests).
 pub fn build_config(options: &ZenohOptions) -> Result<::zenoh::Config, TransportError> {
@@ -187,8 +193,18 @@ pub fn build_config(options: &ZenohOptions) -> Result<::zenoh::Config, Transport
                 source: e,
             })
     };
-    set("mode", "\"peer\"".into())?;
-    set("scouting/multicast/enabled", "false".into())?;
+    let file_mode = user_value(&user, "mode").and_then(serde_json::Value::as_str);
+    if let (Some(m), Some(f)) = (options.mode, file_mode)
+        && m.as_str() != f
+    {
+        return Err(TransportError::ZenohConflict("mode"));
+    }
+    let mode = options.mode.map(ZenohMode::as_str).or(file_mode).unwrap_or("peer");
+    set("mode", format!("{mode:?}"))?;
+    if options.multicast_scouting && user_sets(&user, "scouting/multicast/enabled") {
+        return Err(TransportError::ZenohConflict("scouting/multicast/enabled"));
+    }
+    set("scouting/multicast/enabled", options.multicast_scouting.to_string())?;
     set("scouting/gossip/enabled", "true".into())?;
     set(
         "connect/retry",
@@ -202,13 +218,39 @@ pub fn build_config(options: &ZenohOptions) -> Result<::zenoh::Config, Transport
             return Err(TransportError::ZenohConflict(key));
         }
     }
-    let listen = if options.listen.is_empty() {
-        vec!["tcp/127.0.0.1:0".to_string()]
-    } else {
-        options.listen.clone()
-    };
-    set("listen/endpoints", json_list(&listen))?;
     set("connect/endpoints", json_list(&options.connect))?;
+    if mode == ZenohMode::Client.as_str() {
+        let file_listens = user_value(&user, "listen/endpoints").is_some_and(|v| !endpoints_of(v).is_empty());
+        if !options.listen.is_empty() || file_listens {
+            return Err(unsupported(
+                "listen/endpoints",
+                "a client opens no listener: it reaches the site through the routers it connects to".into(),
+            ));
+        }
+        let file_connects = user_value(&user, "connect/endpoints").is_some_and(|v| !endpoints_of(v).is_empty());
+        if options.connect.is_empty() && !file_connects {
+            return Err(unsupported(
+                "connect/endpoints",
+                "a client needs the site's router(s) to connect to".into(),
+            ));
+        }
+        set("listen/endpoints", "[]".into())?;
+        // Wait for a router that starts a little later, then fail naming it, not forever.
+        set("connect/timeout_ms", CLIENT_CONNECT_TIMEOUT_MS.to_string())?;
+    } else {
+        let listen = if options.listen.is_empty() {
+            // A session with a TLS certificate listens on TLS only.
+            let proto = if user_sets(&user, "transport/link/tls/listen_certificate") {
+                "tls"
+            } else {
+                "tcp"
+            };
+            vec![format!("{proto}/127.0.0.1:0")]
+        } else {
+            options.listen.clone()
+        };
+        set("listen/endpoints", json_list(&listen))?;
+    }
     check_endpoints(&config)?;
     Ok(config)
 }
@@ -239,6 +281,15 @@ impl ZenohTransport {
     /// Opens a peer session (see the module docs for the settings).
     pub fn new(options: &ZenohOptions) -> Result<Self, TransportError> {
         let config = build_config(options)?;
+        let context = match config.get_json("mode").as_deref() {
+            Ok("\"client\"") => format!(
+                "opening a client session: no link to its routers {} within {} s (is a router up there? \
+                 do this identity's certificate authority and credentials match the site's?)",
+                endpoints(&config, "connect/endpoints")?.join(", "),
+                CLIENT_CONNECT_TIMEOUT_MS / 1000
+            ),
+            _ => "opening session".to_string(),
+        };
         let runtime = tokio::runtime::Builder::new_multi_thread()
             .worker_threads(1)
             .thread_name("coloc-zenoh")
@@ -247,7 +298,7 @@ impl ZenohTransport {
             .map_err(zen("tokio runtime"))?;
         let session = runtime
             .block_on(async { ::zenoh::open(config).await })
-            .map_err(zen("opening session"))?;
+            .map_err(zen(context))?;
         let mut h = std::collections::hash_map::DefaultHasher::new();
         session.zid().to_string().hash(&mut h);
         std::process::id().hash(&mut h);
@@ -538,6 +589,67 @@ mod tests {
         assert_eq!(get(&c, "scouting/gossip/enabled"), "true");
         assert_eq!(get(&c, "listen/endpoints"), "[\"tcp/127.0.0.1:0\"]");
         assert_eq!(get(&c, "connect/endpoints"), "[\"tcp/127.0.0.1:7447\"]");
+    }
+
+    #[test]
+    fn a_client_listens_on_nothing_and_needs_a_router() {
+        let client = |listen: &[&str], connect: &[&str]| {
+            build_config(&ZenohOptions {
+                mode: Some(ZenohMode::Client),
+                ..ZenohOptions::endpoints(listen, connect)
+            })
+        };
+        let c = client(&[], &["tls/198.51.100.1:7447"]).unwrap();
+        assert_eq!(get(&c, "mode"), "\"client\"");
+        assert_eq!(get(&c, "listen/endpoints"), "[]");
+        assert_eq!(get(&c, "connect/timeout_ms"), CLIENT_CONNECT_TIMEOUT_MS.to_string());
+        let refused = |r: Result<::zenoh::Config, TransportError>| match r {
+            Err(TransportError::ZenohUnsupported { key, .. }) => key,
+            other => panic!("{other:?}"),
+        };
+        assert_eq!(
+            refused(client(&["tcp/127.0.0.1:0"], &["tcp/127.0.0.1:7447"])),
+            "listen/endpoints"
+        );
+        assert_eq!(refused(client(&[], &[])), "connect/endpoints");
+        // Multicast only when asked; a mode the file contradicts is an error, one it repeats is not.
+        let multicast = build_config(&ZenohOptions {
+            multicast_scouting: true,
+            ..ZenohOptions::default()
+        })
+        .unwrap();
+        assert_eq!(get(&multicast, "scouting/multicast/enabled"), "true");
+        let path = std::env::temp_dir().join(format!("coloc-zenoh-mode-{}.json5", std::process::id()));
+        std::fs::write(
+            &path,
+            "{ mode: \"client\", connect: { endpoints: [\"tcp/127.0.0.1:7447\"] } }",
+        )
+        .unwrap();
+        let with = |mode| {
+            build_config(&ZenohOptions {
+                mode: Some(mode),
+                config_file: Some(path.clone()),
+                ..ZenohOptions::default()
+            })
+        };
+        assert!(with(ZenohMode::Client).is_ok());
+        assert!(matches!(
+            with(ZenohMode::Router),
+            Err(TransportError::ZenohConflict("mode"))
+        ));
+        // A session holding a TLS certificate listens on TLS by default.
+        std::fs::write(
+            &path,
+            "{ transport: { link: { tls: { listen_certificate: \"c.pem\" } } } }",
+        )
+        .unwrap();
+        let tls = build_config(&ZenohOptions {
+            config_file: Some(path.clone()),
+            ..ZenohOptions::default()
+        })
+        .unwrap();
+        assert_eq!(get(&tls, "listen/endpoints"), "[\"tls/127.0.0.1:0\"]");
+        std::fs::remove_file(&path).ok();
     }
 
     #[test]

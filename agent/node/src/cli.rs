@@ -221,6 +221,8 @@ pub fn run(args: &AgentArgs) -> Result<NodeReport, CliError> {
             let z = site.as_ref().map(|s| s.zenoh.clone()).unwrap_or_default();
             let or = |cli: &Vec<String>, site: Vec<String>| if cli.is_empty() { site } else { cli.clone() };
             BackendConfig::Zenoh(ZenohOptions {
+                mode: z.mode,
+                multicast_scouting: z.multicast_scouting,
                 listen: or(&args.zenoh_listen, z.listen),
                 connect: or(&args.zenoh_connect, z.connect),
                 config_file: args.zenoh_config.clone().or(z.config_file),

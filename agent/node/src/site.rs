@@ -33,6 +33,8 @@
 //!
 //! [zenoh]                            # optional; coloc-agent's --zenoh-* options win
 //! connect = ["tcp/127.0.0.1:7447"]
+//! # mode = "client"                  # no listener; through the routers in `connect`
+//! # multicast_scouting = true        # off unless set
 //! # listen = ["tcp/0.0.0.0:0"]; config_file = "zenoh.json5" (relative to this file)
 //! ```
 
@@ -46,6 +48,7 @@ use thiserror::Error;
 use coloc_filter::{
     AgentConfig, Cooperation, FLOOR_CELL_M, FilterConfig, FloorMap, FloorSpec, PathLossModel, Variant, validate_filter,
 };
+use coloc_transport::ZenohMode;
 use coloc_types::{P2, TagId, UserId};
 
 use crate::floor_plan::{LocalFrame, parse_floor_geojson};
@@ -69,10 +72,18 @@ pub struct SiteRadio {
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SiteZenoh {
-    /// Endpoints to connect to, e.g. a site router `tcp/10.0.0.1:7447`.
+    /// `"peer"` (the default: each agent listens, and links to the peers gossip tells it of)
+    /// or `"client"` (agents open no listener and reach each other through the site's routers
+    /// in `connect`, `coloc-sim router`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub mode: Option<ZenohMode>,
+    /// Discover peers by multicast on the local network (off unless the site turns it on).
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub multicast_scouting: bool,
+    /// Endpoints to connect to, e.g. a site router `tls/198.51.100.1:7447`.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub connect: Vec<String>,
-    /// Endpoints to listen on (empty: an ephemeral loopback port).
+    /// Endpoints to listen on (empty: an ephemeral loopback port; a client listens on nothing).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub listen: Vec<String>,
     /// A zenoh JSON5 config file, relative to the site file (TLS, interfaces; multicast
@@ -224,6 +235,12 @@ impl Site {
         }
         if self.anchors.is_empty() {
             return Err("the site lists no [[anchors]]".to_string());
+        }
+        if self.zenoh.mode == Some(ZenohMode::Router) {
+            return Err(
+                "zenoh.mode: an agent is a \"peer\" or a \"client\"; the site's router is `coloc-sim router`"
+                    .to_string(),
+            );
         }
         let [x0, y0, x1, y1] = self.floor.bounds_m;
         let mut tags = HashSet::new();
@@ -423,6 +440,21 @@ tag = 102
         let err = Site::load(&dir.join("site.toml")).unwrap_err();
         assert!(err.to_string().contains("plan.json:1: not JSON"), "{err}");
         std::fs::remove_dir_all(&dir).ok();
+    }
+
+    #[test]
+    fn the_zenoh_mode_is_a_peer_or_a_client_and_multicast_stays_off() {
+        let with = |zenoh: &str| Site::parse("t.toml", &format!("{SITE}[zenoh]\n{zenoh}\n"));
+        let client = with("mode = \"client\"\nconnect = [\"tls/198.51.100.1:7447\"]").expect("valid");
+        assert_eq!(client.zenoh.mode, Some(ZenohMode::Client));
+        assert!(!client.zenoh.multicast_scouting);
+        assert_eq!(
+            Site::parse("t.toml", &client.to_toml().expect("toml")).expect("again"),
+            client
+        );
+        let err = with("mode = \"router\"").unwrap_err().to_string();
+        assert!(err.contains("zenoh.mode") && err.contains("coloc-sim router"), "{err}");
+        assert!(with("mode = \"hub\"").is_err());
     }
 
     #[test]

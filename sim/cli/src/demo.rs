@@ -67,11 +67,15 @@ impl Links {
         let dir = args.out.join("certs");
         let _ = std::fs::remove_dir_all(&dir);
         let dir = crate::certs::write_site_certs(&site.name, &names, &dir, &loopback_hosts(), false)?;
-        let acl = crate::certs::access_control(RUN, &crate::certs::user_names(&site));
+        let acl = crate::certs::access_control(RUN, &crate::certs::user_names(&site), false);
         for name in &names {
             // Agents and feeders listen on TLS too: gossip makes them dial each other.
-            let listen = (name != crate::certs::MONITOR).then_some("tls/127.0.0.1:0");
-            crate::certs::write_tls_config(&dir, name, listen, Some(&acl), false)?;
+            let extra = crate::certs::IdentityConfig {
+                listen: (name != crate::certs::MONITOR).then_some("tls/127.0.0.1:0"),
+                acl: Some(&acl),
+                ..Default::default()
+            };
+            crate::certs::write_tls_config(&dir, name, &extra, false)?;
         }
         Ok(Links {
             endpoint: format!("tls/127.0.0.1:{}", args.zenoh_port),

@@ -214,6 +214,7 @@ pub fn feed(args: FeedArgs) -> Result<()> {
         listen: listen.clone(),
         connect: args.zenoh_connect.clone(),
         config_file: args.zenoh_config.clone(),
+        ..ZenohOptions::default()
     })
     .context("opening zenoh")?;
     let grid = tick_grid(&site, &logs);

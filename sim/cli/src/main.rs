@@ -5,6 +5,7 @@ mod demo;
 mod feed;
 mod monitor;
 mod replay;
+mod router;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -47,6 +48,8 @@ enum Command {
     /// Make a site's certificate authority, a certificate per user and one for the monitor,
     /// and a zenoh config per identity for TLS with client certificates.
     Certs(certs::CertsArgs),
+    /// A site's zenoh router, for sites whose agents are clients (`[zenoh] mode = "client"`).
+    Router(router::RouterArgs),
     /// Step the filters of a recorded field run (`monitor --record`) again, in lockstep, and
     /// check that they reproduce the recorded estimates exactly.
     Replay(replay::ReplayArgs),
@@ -139,6 +142,7 @@ fn real_main() -> Result<()> {
         Command::Demo(args) => demo::demo(args),
         Command::Replay(args) => replay::replay(args),
         Command::Certs(args) => certs::certs(args),
+        Command::Router(args) => router::router(args),
         Command::CalibrateData { kind, path, out } => {
             use coloc_datasets::calibration;
             let report =

@@ -275,6 +275,7 @@ pub fn monitor(args: MonitorArgs) -> Result<()> {
         listen: args.zenoh_listen.clone(),
         connect: args.zenoh_connect.clone(),
         config_file: args.zenoh_config.clone(),
+        ..ZenohOptions::default()
     })
     .context("opening zenoh")?;
     let mut watches = Vec::new();

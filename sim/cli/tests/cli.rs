@@ -2,24 +2,8 @@
 
 use std::process::Command;
 
-fn coloc_sim() -> Command {
-    let mut c = Command::new(env!("CARGO_BIN_EXE_coloc-sim"));
-    // From the repository's root, as the README's commands are typed.
-    c.current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."));
-    c.env_remove("RUST_BACKTRACE");
-    c
-}
-
-/// Runs `cmd`, asserts it succeeded (showing both streams if not); returns stdout and stderr.
-fn run_ok(cmd: &mut Command) -> (String, String) {
-    let out = cmd.output().expect("runs");
-    let (stdout, stderr) = (
-        String::from_utf8_lossy(&out.stdout).into_owned(),
-        String::from_utf8_lossy(&out.stderr).into_owned(),
-    );
-    assert!(out.status.success(), "{stdout}\n{stderr}");
-    (stdout, stderr)
-}
+mod common;
+use common::{coloc_sim, exported_small, finished_ok, number_after, row, run_ok};
 
 #[test]
 fn broken_scenario_is_one_line_and_exit_code_2() {
@@ -245,30 +229,6 @@ fn eval_getsensordata_refuses_bad_input_in_one_line() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// The field chain with no simulator: `coloc-sim feed` plays the logs `run --export-logs`
-/// writes as two live phones over zenoh on loopback to two field agents (`coloc-sim agent
-/// --site`, the coloc-agent program), free-running; their estimates score like the lockstep
-/// decentralized run of the same world (within 20 % here; asynchronous fusion is not
-/// byte-identical), they fuse each other, and SIGTERM ends each with exit 0.
-/// `tests/scenarios/small.toml` decentralized in process, its logs exported under `dir`: the
-/// logs' folder and the lockstep run's pooled p50.
-fn exported_small(dir: &std::path::Path) -> (std::path::PathBuf, f64) {
-    let _ = std::fs::remove_dir_all(dir);
-    let (logs, run_out) = (dir.join("logs"), dir.join("run"));
-    run_ok(
-        coloc_sim()
-            .args(["run", "tests/scenarios/small.toml", "--runs", "1", "--seed", "7"])
-            .args(["--transport", "in-process", "--modes", "decentralized"])
-            .args(["--variants", "pdr-map", "--export-logs"])
-            .arg(&logs)
-            .arg("--out")
-            .arg(&run_out),
-    );
-    let summary: serde_json::Value =
-        serde_json::from_slice(&std::fs::read(run_out.join("summary.json")).expect("summary")).expect("JSON");
-    (logs, summary["results"][0]["p50_m"].as_f64().expect("p50"))
-}
-
 fn free_endpoint() -> String {
     let port = std::net::TcpListener::bind("127.0.0.1:0")
         .and_then(|l| l.local_addr())
@@ -306,32 +266,6 @@ fn stop_field_agent(mut a: std::process::Child) {
         "{status}: {err}"
     );
     assert!(took < std::time::Duration::from_secs(2), "{took:?} after SIGTERM");
-}
-
-/// Waits for `child` and asserts it succeeded (showing both streams if not); returns stdout.
-fn finished_ok(child: std::process::Child) -> String {
-    let out = child.wait_with_output().expect("the process ends");
-    let stdout = String::from_utf8_lossy(&out.stdout).into_owned();
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    stdout
-}
-
-/// The number right after `marker` in `line` (up to the next space).
-fn number_after(line: &str, marker: &str) -> Option<f64> {
-    line.split(marker).nth(1)?.split(' ').next()?.parse().ok()
-}
-
-/// The whitespace-separated fields of the first line of `stdout` starting with `name`.
-fn row(stdout: &str, name: &str) -> Vec<String> {
-    let line = stdout
-        .lines()
-        .find(|l| l.starts_with(name))
-        .unwrap_or_else(|| panic!("{name}: {stdout}"));
-    line.split_whitespace().map(str::to_string).collect()
 }
 
 /// The two users' logs played by one feeder to two field agents over zenoh, user 2's phone

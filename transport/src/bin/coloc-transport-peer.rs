@@ -93,6 +93,7 @@ fn run(args: &Args) -> Result<(), Error> {
             listen: args.listen.clone(),
             connect: args.connect.clone(),
             config_file: args.zenoh_config.clone(),
+            ..ZenohOptions::default()
         }),
     };
     let transport = open(&config)?;
