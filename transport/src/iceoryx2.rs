@@ -371,6 +371,11 @@ impl Subscriber for IceSubscriber {
         &self.topic
     }
 
+    /// iceoryx2 has no patterns: every message came under this subscriber's key.
+    fn try_recv_keyed(&mut self) -> Result<Option<(String, Vec<u8>)>, TransportError> {
+        Ok(self.try_recv()?.map(|bytes| (self.topic.key().to_string(), bytes)))
+    }
+
     fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
         match self.port.receive() {
             Ok(Some(sample)) => {

@@ -257,7 +257,12 @@ pub trait Subscriber: std::fmt::Debug {
     /// The topic.
     fn topic(&self) -> &Topic;
     /// The oldest unread message, if any; never blocks.
-    fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError>;
+    fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
+        Ok(self.try_recv_keyed()?.map(|(_, bytes)| bytes))
+    }
+    /// The oldest unread message and the key it was published under (for a pattern subscriber,
+    /// the matching topic's key), if any; never blocks.
+    fn try_recv_keyed(&mut self) -> Result<Option<(String, Vec<u8>)>, TransportError>;
     /// Whether [`Subscriber::try_recv`] would return a message now.
     fn has_pending(&self) -> Result<bool, TransportError>;
     /// Messages lost so far: dropped from a full queue (and, for iceoryx2 and zenoh, gaps in a

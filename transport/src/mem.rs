@@ -16,7 +16,8 @@ use crate::{
 
 #[derive(Debug, Default)]
 struct Queue {
-    items: VecDeque<Vec<u8>>,
+    /// Each message with the key it was published under.
+    items: VecDeque<(String, Vec<u8>)>,
     dropped: u64,
 }
 
@@ -157,7 +158,7 @@ impl Publisher for MemPublisher {
                 q.items.pop_front();
                 q.dropped += 1;
             }
-            q.items.push_back(bytes.to_vec());
+            q.items.push_back((self.topic.key().to_string(), bytes.to_vec()));
         }
         drop(subs);
         self.signal.notify();
@@ -192,7 +193,7 @@ impl Subscriber for MemSubscriber {
         &self.topic
     }
 
-    fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
+    fn try_recv_keyed(&mut self) -> Result<Option<(String, Vec<u8>)>, TransportError> {
         Ok(self
             .sub
             .queue

@@ -481,7 +481,8 @@ impl Publisher for ZPublisher {
 
 #[derive(Debug)]
 struct State {
-    queue: VecDeque<Vec<u8>>,
+    /// Each message with the key it came under.
+    queue: VecDeque<(String, Vec<u8>)>,
     dropped: u64,
     gaps: GapCounter<u64>,
 }
@@ -510,7 +511,7 @@ impl Shared {
             st.queue.pop_front();
             st.dropped += 1;
         }
-        st.queue.push_back(bytes);
+        st.queue.push_back((sample.key_expr().as_str().to_string(), bytes));
     }
 }
 
@@ -533,7 +534,7 @@ impl Subscriber for ZSubscriber {
         &self.topic
     }
 
-    fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {
+    fn try_recv_keyed(&mut self) -> Result<Option<(String, Vec<u8>)>, TransportError> {
         Ok(self
             .shared
             .state

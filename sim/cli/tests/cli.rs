@@ -617,11 +617,11 @@ fn the_site_acl_drops_a_summary_published_under_another_users_key() {
         "a summary published under another user's key was delivered"
     );
     send(format!("coloc/{run}/2/belief"), b"own");
+    // Each message of the pattern subscriber comes with the key it was published under.
+    assert!(coloc_transport::wait_any(&[beliefs.as_ref()], Duration::from_secs(10)).unwrap());
     assert_eq!(
-        recv_timeout(beliefs.as_mut(), Duration::from_secs(10))
-            .unwrap()
-            .as_deref(),
-        Some(&b"own"[..])
+        beliefs.try_recv_keyed().unwrap(),
+        Some((format!("coloc/{run}/2/belief"), b"own".to_vec()))
     );
     // The monitor reads everything and may publish nothing.
     let monitor = session("monitor", &["tls/127.0.0.1:0"], &[&ep]);

@@ -139,11 +139,20 @@ impl MessageSubscriber {
         }
     }
 
-    /// The next decodable message, if one is queued; never blocks.
+    /// The next decodable message, if one is queued; never blocks. A message from an agent
+    /// under another agent's key (`coloc/RUN/2/belief` saying it is from agent 1) is refused as
+    /// `wrong-agent`: where the network does not check who publishes where (no access control),
+    /// the key is the only claim the body can be held to.
     pub fn try_recv(&mut self) -> Result<Option<(Header, Message)>, ProtoError> {
-        while let Some(bytes) = self.inner.try_recv()? {
+        while let Some((key, bytes)) = self.inner.try_recv_keyed()? {
             match crate::json::decode_any(&bytes) {
-                Ok(m) => return Ok(Some(m)),
+                Ok((h, m)) => match (h.sender, crate::topics::agent_in_key(&key)) {
+                    (Origin::Agent(sender), Some(owner)) if sender != owner => {
+                        self.rejected += 1;
+                        *self.by_reason.entry("wrong-agent").or_default() += 1;
+                    }
+                    _ => return Ok(Some((h, m))),
+                },
                 Err(e) => {
                     self.rejected += 1;
                     *self.by_reason.entry(e.reason()).or_default() += 1;
@@ -227,5 +236,27 @@ mod tests {
         assert_eq!(publisher.messages_sent(), 2);
         assert_eq!(publisher.bytes_sent(), (n + n2) as u64);
         assert_eq!(sub.recv_timeout(Duration::from_millis(10)).unwrap(), None);
+    }
+
+    #[test]
+    fn a_message_under_another_agents_key_is_refused_as_wrong_agent() {
+        let bus = MemTransport::new();
+        let mut controls = MessageSubscriber::every_agent(&bus, "keyed", Stream::Control, 8).unwrap();
+        let (one, two) = (Origin::Agent(UserId(1)), Origin::Agent(UserId(2)));
+        let done = |agent| {
+            Message::Control(Control::Done {
+                agent: UserId(agent),
+                tick: 1,
+            })
+        };
+        // Agent 1 publishing under agent 2's key, then agent 2 under its own.
+        let mut spoof = MessagePublisher::open(&bus, "keyed", two, Stream::Control, one).unwrap();
+        spoof.send(&done(1), 1).unwrap();
+        let mut own = MessagePublisher::open(&bus, "keyed", two, Stream::Control, two).unwrap();
+        own.send(&done(2), 2).unwrap();
+        let (h, m) = controls.try_recv().unwrap().expect("agent 2 own");
+        assert_eq!((h.sender, m), (two, done(2)));
+        assert_eq!(controls.rejected_by_reason().get("wrong-agent"), Some(&1));
+        assert_eq!(controls.try_recv().unwrap(), None);
     }
 }

@@ -135,9 +135,22 @@ pub fn agent_of_key(run: &str, stream: Stream, key: &str) -> Option<UserId> {
         .strip_prefix('/')?
         .strip_prefix(run)?
         .strip_prefix('/')?;
-    let chunk = rest.strip_suffix(stream.name())?.strip_suffix('/')?;
+    agent_token(rest.strip_suffix(stream.name())?.strip_suffix('/')?)
+}
+
+/// The agent whose namespace the key `coloc/<run>/<agent>/<stream>` is in, whatever the run and
+/// stream (`None` for the world's keys and anything else).
+pub fn agent_in_key(key: &str) -> Option<UserId> {
+    match key.split('/').collect::<Vec<_>>()[..] {
+        [ROOT, _, agent, _] => agent_token(agent),
+        _ => None,
+    }
+}
+
+/// The agent an agent token names: its decimal id as `topic` writes it (no sign, no leading
+/// zero).
+fn agent_token(chunk: &str) -> Option<UserId> {
     let id: u32 = chunk.parse().ok()?;
-    // The agent's token is its decimal id as `topic` writes it: no sign, no leading zero.
     (id != WORLD_ID && id.to_string() == chunk).then_some(UserId(id))
 }
 
@@ -159,6 +172,15 @@ mod tests {
         assert!(topic("r", Origin::Agent(UserId(u32::MAX)), Stream::Belief).is_err());
         for o in [Origin::World, Origin::Agent(UserId(0)), Origin::Agent(UserId(9))] {
             assert_eq!(Origin::from_wire(o.to_wire()), o);
+        }
+        assert_eq!(agent_in_key("coloc/r1/3/belief"), Some(UserId(3)));
+        for other in [
+            "coloc/r1/world/control",
+            "coloc/r1/03/belief",
+            "coloc/r1/3",
+            "x/r1/3/belief",
+        ] {
+            assert_eq!(agent_in_key(other), None, "{other}");
         }
     }
 
