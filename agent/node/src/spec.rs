@@ -297,12 +297,21 @@ impl AgentSpec {
         serde_json::to_string_pretty(self).unwrap_or_default()
     }
 
-    /// Writes the spec to `path`.
+    /// Writes the spec to a new file `path`, readable by its owner only.
     pub fn write(&self, path: &Path) -> Result<(), SpecError> {
-        std::fs::write(path, self.to_json() + "\n").map_err(|source| SpecError::Io {
-            path: path.display().to_string(),
-            source,
-        })
+        use std::io::Write;
+        let mut opts = std::fs::OpenOptions::new();
+        // A new file only: an existing one, or a link planted in its place, is refused (O_EXCL
+        // does not follow a symlink), and nobody else may read it.
+        opts.write(true).create_new(true);
+        #[cfg(unix)]
+        std::os::unix::fs::OpenOptionsExt::mode(&mut opts, 0o600);
+        opts.open(path)
+            .and_then(|mut f| f.write_all((self.to_json() + "\n").as_bytes()))
+            .map_err(|source| SpecError::Io {
+                path: path.display().to_string(),
+                source,
+            })
     }
 }
 
@@ -347,6 +356,28 @@ mod tests {
             ranging: Some(RangeModel::gaussian(0.75, 1.1)),
             rss_floor_dbm: Some(-85.0),
         }
+    }
+
+    #[cfg(unix)]
+    #[test]
+    fn a_spec_goes_to_a_new_private_file_never_through_a_planted_link() {
+        use std::os::unix::fs::PermissionsExt;
+        let dir = std::env::temp_dir().join(format!("coloc-spec-write-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).unwrap();
+        let target = dir.join("victim");
+        std::fs::write(&target, "keep").unwrap();
+        let planted = dir.join("agent-1.json");
+        std::os::unix::fs::symlink(&target, &planted).unwrap();
+        let err = spec().write(&planted).unwrap_err().to_string();
+        assert!(err.contains("agent-1.json"), "{err}");
+        assert_eq!(std::fs::read_to_string(&target).unwrap(), "keep");
+        let fresh = dir.join("agent-2.json");
+        spec().write(&fresh).unwrap();
+        let mode = std::fs::metadata(&fresh).unwrap().permissions().mode();
+        assert_eq!(mode & 0o077, 0, "{mode:o}");
+        assert!(spec().write(&fresh).is_err(), "overwrote an existing spec");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]

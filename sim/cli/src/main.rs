@@ -307,6 +307,12 @@ fn run(args: RunArgs) -> Result<()> {
     let mut exec = agents.exec()?;
     // Bad options fail before anything is printed or written (run_with checks them again).
     exec.prepare(&sc.users.iter().map(|u| UserId(u.id)).collect::<Vec<_>>())?;
+    for w in exec
+        .perturb
+        .cooperation_warnings(sc.run.tick_s, sc.filter.peer_max_age_s)
+    {
+        eprintln!("warning: {w}");
+    }
     let opts = RunOptions {
         runs: runs.unwrap_or(sc.run.runs).max(1),
         seed: seed.unwrap_or(sc.run.seed),

@@ -71,6 +71,42 @@ fn run_writes_every_output_and_no_progress_bar_when_piped() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Settings that switch cooperation off are warned about, and an `--out` that cannot be
+/// written is an error before the simulation, not after it (a path below a plain file: root
+/// cannot write there either).
+#[test]
+fn an_unwritable_out_fails_first_and_cooperation_off_is_warned() {
+    let dir = std::env::temp_dir().join(format!("coloc-cli-unwritable-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("dir");
+    let file = dir.join("a-file");
+    std::fs::write(&file, "").expect("file");
+    let out = coloc_sim()
+        .args([
+            "run",
+            "tests/scenarios/small.toml",
+            "--runs",
+            "1",
+            "--transport",
+            "in-process",
+        ])
+        .args(["--loss", "0.999999", "--delay-ms", "1e9", "--out"])
+        .arg(file.join("out"))
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("warning: --delay-ms 1000000000: every summary arrives"),
+        "{err}"
+    );
+    assert!(err.contains("warning: --loss 0.999999:"), "{err}");
+    assert!(err.contains("a-file/out"), "{err}");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(!stdout.contains("individual"), "the simulation ran first: {stdout}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn export_logs_writes_one_readable_logfile_per_user_and_run() {
     let dir = std::env::temp_dir().join(format!("coloc-cli-export-{}", std::process::id()));

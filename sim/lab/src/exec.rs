@@ -85,6 +85,31 @@ impl Perturb {
     }
 }
 
+impl Perturb {
+    /// Why these settings leave the agents (almost) nothing to fuse from their peers, if they
+    /// do: a delay past the age at which a summary is still fused, or a loss that leaves less
+    /// than one summary a minute per peer.
+    pub fn cooperation_warnings(&self, tick_s: f64, peer_max_age_s: f64) -> Vec<String> {
+        let mut out = Vec::new();
+        let delay_s = f64::from(self.delay_ticks(tick_s)) * tick_s;
+        if delay_s > peer_max_age_s {
+            out.push(format!(
+                "--delay-ms {}: every summary arrives {delay_s} s old, past the {peer_max_age_s} s after which the filter \
+                 no longer fuses it (peer_max_age_s): cooperation is off",
+                self.delay_ms
+            ));
+        }
+        let per_minute = (1.0 - self.loss) * 60.0 / tick_s;
+        if per_minute < 1.0 {
+            out.push(format!(
+                "--loss {}: {per_minute:.2e} summaries a minute reach each peer: cooperation is all but off",
+                self.loss
+            ));
+        }
+        out
+    }
+}
+
 /// `--kill AGENT@T`: SIGKILL user `user`'s agent at `at_s` simulated seconds.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct Kill {

@@ -51,6 +51,7 @@ mod startup;
 #[cfg(test)]
 mod tests;
 
+use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::Duration;
 
@@ -138,6 +139,30 @@ fn run_id(exec: &Exec, job: &Job<'_>) -> Result<String, LabError> {
     Ok(id)
 }
 
+/// A new folder for the run's agent specs, `$TMPDIR/coloc-<run id>-<random>`: a name nobody
+/// can guess ahead, made exclusively (an existing folder or a link in its place is refused, as
+/// `mkdtemp` does) and 0700.
+fn private_dir(run_id: &str) -> Result<PathBuf, LabError> {
+    use std::io::Read;
+    let mut bytes = [0u8; 8];
+    let random = std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes));
+    let dir = std::env::temp_dir().join(format!(
+        "coloc-{run_id}-{}",
+        bytes.iter().map(|b| format!("{b:02x}")).collect::<String>()
+    ));
+    let io = |source| LabError::Io {
+        what: "creating (new, private)",
+        path: dir.clone(),
+        source,
+    };
+    random.map_err(io)?;
+    let mut builder = std::fs::DirBuilder::new();
+    #[cfg(unix)]
+    std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
+    builder.create(&dir).map_err(io)?;
+    Ok(dir)
+}
+
 /// The world's ports for the agent of `spec` (and its spec file, for processes).
 fn slot_for(
     spec: &AgentSpec,
@@ -213,13 +238,7 @@ pub(crate) fn run_over_transport(job: &Job<'_>) -> Result<ModeOutcome, LabError>
         spec_dir: None,
     };
     if exec.transport.uses_processes() {
-        let dir = std::env::temp_dir().join(format!("coloc-{run_id}"));
-        std::fs::create_dir_all(&dir).map_err(|source| LabError::Io {
-            what: "creating",
-            path: dir.clone(),
-            source,
-        })?;
-        fleet.spec_dir = Some(dir);
+        fleet.spec_dir = Some(private_dir(&run_id)?);
     }
     let world_control = MessagePublisher::open(wt.as_dyn(), &run_id, Origin::World, Stream::Control, Origin::World)?;
     let slots = specs

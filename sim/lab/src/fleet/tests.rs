@@ -210,3 +210,19 @@ fn an_agent_that_stops_answering_is_marked_lost_at_the_barrier_and_the_run_goes_
     let bytes: Vec<_> = t.bytes.iter().map(|b| (b.user, b.complete)).collect();
     assert!(bytes.contains(&(UserId(1), true)), "{bytes:?}");
 }
+
+#[cfg(unix)]
+#[test]
+fn the_spec_folder_is_new_private_and_unguessable() {
+    use std::os::unix::fs::PermissionsExt;
+    let (a, b) = (
+        super::private_dir("c1-0-r0-test").unwrap(),
+        super::private_dir("c1-0-r0-test").unwrap(),
+    );
+    assert_ne!(a, b, "the same name twice");
+    for d in [&a, &b] {
+        let mode = std::fs::metadata(d).unwrap().permissions().mode();
+        assert_eq!(mode & 0o777, 0o700, "{}: {mode:o}", d.display());
+        std::fs::remove_dir(d).unwrap();
+    }
+}
