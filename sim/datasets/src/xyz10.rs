@@ -19,6 +19,7 @@
 
 use super::{ReadError, Skipped, parse_f64, parse_u64, read_text};
 use coloc_types::{AccelSample, MagSample, P2};
+use std::collections::HashMap;
 use std::path::Path;
 
 pub use coloc_agent::{FloorPlan, parse_floor_geojson, point_in_ring};
@@ -49,6 +50,8 @@ impl RotationSample {
 pub struct Waypoint {
     pub stamp_ns: u64,
     pub pos_m: P2,
+    /// The trace's line it was read from.
+    pub line: usize,
 }
 
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -78,10 +81,16 @@ pub fn read_trace(path: &Path) -> Result<Xyz10Trace, ReadError> {
     parse_trace(&read_text(path)?, path)
 }
 
+/// Parses a trace. Besides each line's own form: each sensor's timestamps never run backwards
+/// (the logger writes each stream in order, though the streams interleave out of order), and a
+/// trace with a `startTime` header ends with its `endTime` one (without it, the file was cut).
 pub fn parse_trace(text: &str, path: &Path) -> Result<Xyz10Trace, ReadError> {
     let mut tr = Xyz10Trace::default();
+    let mut last: HashMap<String, (u64, usize)> = HashMap::new();
+    let (mut ended, mut lines) = (false, 0);
     for (i, raw) in text.lines().enumerate() {
         let line_no = i + 1;
+        lines = line_no;
         let line = raw.trim_end_matches('\r');
         if line.trim().is_empty() {
             tr.skipped.blank += 1;
@@ -89,17 +98,36 @@ pub fn parse_trace(text: &str, path: &Path) -> Result<Xyz10Trace, ReadError> {
         }
         if line.starts_with('#') {
             tr.skipped.comments += 1;
-            if let Some(v) = line.split('\t').find_map(|f| f.trim().strip_prefix("startTime:")) {
-                tr.start_ms = v.trim().parse().ok();
+            let header = |key: &str| line.split('\t').find_map(|f| f.trim().strip_prefix(key).map(str::trim));
+            if let Some(v) = header("startTime:") {
+                tr.start_ms = v.parse().ok();
             }
+            ended |= header("endTime:").is_some();
             continue;
         }
-        parse_line(line, &mut tr).map_err(|msg| ReadError::malformed(path, line_no, msg))?;
+        let bad = |msg| ReadError::malformed(path, line_no, msg);
+        let (ms, kind) = parse_line(line, line_no, &mut tr).map_err(bad)?;
+        if let Some(&(prev, prev_line)) = last.get(kind)
+            && ms < prev
+        {
+            return Err(bad(format!(
+                "{kind} at {ms} ms runs backwards (line {prev_line} was at {prev} ms)"
+            )));
+        }
+        last.insert(kind.to_string(), (ms, line_no));
+    }
+    if tr.start_ms.is_some() && !ended {
+        return Err(ReadError::malformed(
+            path,
+            lines,
+            "no `endTime` header after the `startTime` one: the trace was cut short",
+        ));
     }
     Ok(tr)
 }
 
-fn parse_line(line: &str, tr: &mut Xyz10Trace) -> Result<(), String> {
+/// Parses one data line into `tr`; returns its timestamp (ms) and type.
+fn parse_line<'l>(line: &'l str, line_no: usize, tr: &mut Xyz10Trace) -> Result<(u64, &'l str), String> {
     let f: Vec<&str> = line.split('\t').collect();
     if f.len() < 2 {
         return Err("expected `unix_ms<TAB>TYPE_…<TAB>values`".into());
@@ -153,12 +181,13 @@ fn parse_line(line: &str, tr: &mut Xyz10Trace) -> Result<(), String> {
             tr.waypoints.push(Waypoint {
                 stamp_ns,
                 pos_m: [v[0], v[1]],
+                line: line_no,
             });
         }
         other if other.starts_with("TYPE_") => tr.skipped.add(other),
         other => return Err(format!("unknown line type `{other}` (expected TYPE_…)")),
     }
-    Ok(())
+    Ok((ms, kind))
 }
 
 /// Reads `geojson_map.json`: the `floor` MultiPolygon and every other polygon as a shop, in the
@@ -186,14 +215,16 @@ mod tests {
             1001\tTYPE_ROTATION_VECTOR\t0\t0\t0.70710678\t3\n\
             1002\tTYPE_WIFI\tssid\taa:bb\t-60\t2412\t999\n\
             1002\tTYPE_BEACON\tu\t0\t0\t-56\t-78\t11.6\tmac\t1002\n\
-            1003\tTYPE_WIFI\tssid\taa:bb\t-61\t2412\t999\n";
+            1003\tTYPE_WIFI\tssid\taa:bb\t-61\t2412\t999\n\
+            #\tendTime:1003\n";
         let tr = parse_trace(text, Path::new("t.txt")).expect("valid");
         assert_eq!(tr.start_ms, Some(1000));
         assert_eq!(
             tr.waypoints,
             vec![Waypoint {
                 stamp_ns: 1_000_000_000,
-                pos_m: [1.5, 2.5]
+                pos_m: [1.5, 2.5],
+                line: 3,
             }]
         );
         assert_eq!(tr.accel[0].stamp_ns, 1_001_000_000);
@@ -204,7 +235,17 @@ mod tests {
         assert!((yaw - std::f64::consts::PI).abs() < 1e-6, "{yaw}");
         assert_eq!(tr.skipped.get("TYPE_WIFI"), 2);
         assert_eq!(tr.skipped.get("TYPE_BEACON"), 1);
-        assert_eq!(tr.skipped.comments, 2);
+        assert_eq!(tr.skipped.comments, 3);
+        // Streams interleave out of order; each one alone may not run backwards, and a trace
+        // whose `endTime` is missing was cut.
+        let interleaved = "5\tTYPE_WAYPOINT\t1\t2\n3\tTYPE_ACCELEROMETER\t0\t0\t9.8\n";
+        assert!(parse_trace(interleaved, Path::new("t.txt")).is_ok());
+        let cut = text.rsplit_once("#\tendTime").expect("end").0;
+        let e = parse_trace(cut, Path::new("t.txt")).expect_err("cut");
+        assert!(
+            e.to_string().starts_with("t.txt:10: ") && e.to_string().contains("cut short"),
+            "{e}"
+        );
     }
 
     #[test]
@@ -219,6 +260,11 @@ mod tests {
                 "unknown line type",
             ),
             ("1\tTYPE_ROTATION_VECTOR\t1\t1\t1\n", 1, "norm"),
+            (
+                "9\tTYPE_WAYPOINT\t1\t2\n4\tTYPE_ACCELEROMETER\t0\t0\t9.8\n2147483647\tTYPE_WAYPOINT\t1\t2\n5\tTYPE_WAYPOINT\t1\t2\n",
+                4,
+                "TYPE_WAYPOINT at 5 ms runs backwards (line 3 was at 2147483647 ms)",
+            ),
         ];
         for (text, line, what) in cases {
             let e = parse_trace(text, Path::new("trace.txt")).expect_err(text);

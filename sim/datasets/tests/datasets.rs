@@ -269,8 +269,9 @@ fn rtt_two_phones_cooperative_walk() {
 }
 
 /// The xyz10 reader on a trimmed copy of the real layout: the first 40 s of one walk with its
-/// floor plan is evaluated; the same copy with a line cut short is refused in one line naming
-/// the file and the line.
+/// floor plan is evaluated; the same copy with a line cut short, a waypoint off the floor, a
+/// stamp that runs backwards or its second half missing is refused in one line naming the file
+/// (and the line).
 #[test]
 fn xyz10_trimmed_copy_runs_and_a_truncated_line_is_refused() {
     let Some(root) = datasets() else { return };
@@ -314,15 +315,43 @@ fn xyz10_trimmed_copy_runs_and_a_truncated_line_is_refused() {
         .expect("an ACCE line");
     let mut broken: Vec<String> = kept.iter().map(|l| l.to_string()).collect();
     broken[at] = broken[at].split('\t').take(4).collect::<Vec<_>>().join("\t");
-    std::fs::write(&trace, broken.join("\n")).expect("broken");
-    let err = coloc_datasets::eval::run(&opts).expect_err("refused");
-    let mut msg = err.to_string();
-    let mut src_err = std::error::Error::source(&err);
-    while let Some(e) = src_err {
-        msg.push_str(&format!(": {e}"));
-        src_err = e.source();
-    }
+    let refused = |lines: &[String]| {
+        std::fs::write(&trace, lines.join("\n")).expect("broken");
+        let err = coloc_datasets::eval::run(&opts).expect_err("refused");
+        let mut msg = err.to_string();
+        let mut src_err = std::error::Error::source(&err);
+        while let Some(e) = src_err {
+            msg.push_str(&format!(": {e}"));
+            src_err = e.source();
+        }
+        assert!(!msg.contains('\n'), "{msg}");
+        msg
+    };
+    let msg = refused(&broken);
     assert!(msg.contains(&format!("{name}:{}:", at + 1)), "{msg}");
-    assert!(!msg.contains('\n'), "{msg}");
+    // A waypoint far off the floor, one stamped 2147483647 ms (before the walk), and the walk
+    // cut halfway: each refused at its line.
+    let wp = kept
+        .iter()
+        .rposition(|l| l.contains("TYPE_WAYPOINT\t"))
+        .expect("a waypoint");
+    let fields: Vec<&str> = kept[wp].split('\t').collect();
+    let mut off: Vec<String> = kept.iter().map(|l| l.to_string()).collect();
+    off[wp] = format!("{}\tTYPE_WAYPOINT\t1e300\t{}", fields[0], fields[3]);
+    let msg = refused(&off);
+    assert!(
+        msg.contains(&format!("{name}:{}: waypoint (1e300,", wp + 1)) && msg.contains("off the floor"),
+        "{msg}"
+    );
+    let mut early = off.clone();
+    early[wp] = format!("2147483647\tTYPE_WAYPOINT\t{}\t{}", fields[2], fields[3]);
+    let msg = refused(&early);
+    assert!(
+        msg.contains(&format!("{name}:{}:", wp + 1)) && msg.contains("runs backwards"),
+        "{msg}"
+    );
+    let half: Vec<String> = kept[..kept.len() / 2].iter().map(|l| l.to_string()).collect();
+    let msg = refused(&half);
+    assert!(msg.contains("cut short"), "{msg}");
     let _ = std::fs::remove_dir_all(&dir);
 }

@@ -289,6 +289,7 @@ mod tests {
             waypoints: vec![Waypoint {
                 stamp_ns: 0,
                 pos_m: [10.0, 20.0],
+                line: 1,
             }],
             ..Xyz10Trace::default()
         };

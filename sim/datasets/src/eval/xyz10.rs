@@ -245,7 +245,27 @@ pub fn load_xyz10(dir: &Path) -> Result<(FloorPlan, Vec<(String, Xyz10Trace)>), 
         let name = f
             .file_stem()
             .map_or_else(String::new, |s| s.to_string_lossy().into_owned());
-        traces.push((name, xyz10::read_trace(&f)?));
+        let trace = xyz10::read_trace(&f)?;
+        // The waypoints are the ground truth: one off the plan is a broken file, not an error
+        // of the filters to score.
+        let [x0, y0, x1, y1] = plan.bounds_m;
+        if let Some(w) = trace
+            .waypoints
+            .iter()
+            .find(|w| !(x0..=x1).contains(&w.pos_m[0]) || !(y0..=y1).contains(&w.pos_m[1]))
+        {
+            return Err(crate::ReadError::malformed(
+                &f,
+                w.line,
+                format!(
+                    // Debug: 1e300 stays short.
+                    "waypoint ({:?}, {:?}) m is off the floor plan [{x0:.1}, {y0:.1}] – [{x1:.1}, {y1:.1}] m",
+                    w.pos_m[0], w.pos_m[1]
+                ),
+            )
+            .into());
+        }
+        traces.push((name, trace));
     }
     Ok((plan, traces))
 }
