@@ -6,7 +6,7 @@ use crate::floor_map::FloorMap;
 use crate::likelihood::RangeModel;
 use crate::path_loss::PathLossModel;
 use crate::pdr::StepDetectorConfig;
-use coloc_types::{P2, TagId, UserId};
+use coloc_types::{MAX_SUMMARY_CLUSTERS, P2, TagId, UserId};
 use serde::{Deserialize, Serialize};
 use std::sync::Arc;
 use thiserror::Error;
@@ -280,8 +280,6 @@ pub enum ConfigError {
     },
 }
 
-/// The largest summary budget a user may configure (the wire format's size limit is far above).
-const MAX_SUMMARY_CLUSTERS: usize = 32;
 /// Particles per filter: a thousand times the largest setting used here, well below where an
 /// allocation of their state would abort.
 pub const MAX_PARTICLES: usize = 10_000_000;

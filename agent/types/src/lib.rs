@@ -112,6 +112,11 @@ pub struct SummaryCluster {
     pub cov_m2: [f32; 3],
 }
 
+/// The most clusters a belief summary may carry (the largest budget a filter may be given).
+pub const MAX_SUMMARY_CLUSTERS: usize = 32;
+/// The most tags one user may wear in a summary.
+pub const MAX_SUMMARY_TAGS: usize = 16;
+
 /// The compressed belief an agent publishes to its peers after every step.
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 pub struct BeliefSummary {
@@ -126,6 +131,39 @@ pub struct BeliefSummary {
     pub stamp_ns: u64,
     /// Heaviest first; empty for an agent not walking yet (or a degenerate filter).
     pub clusters: Vec<SummaryCluster>,
+}
+
+impl BeliefSummary {
+    /// Why this summary cannot be a filter's belief, if it cannot: more clusters or tags than
+    /// any filter publishes, a weight outside [0, 1] or weights that do not sum to 1, a
+    /// non-finite or implausibly far mean (beyond 10 000 km), a negative or non-finite
+    /// variance. The tolerances allow for the `f32` rounding of real summaries.
+    pub fn implausible(&self) -> Option<String> {
+        if self.clusters.len() > MAX_SUMMARY_CLUSTERS || self.tags.len() > MAX_SUMMARY_TAGS {
+            return Some(format!(
+                "{} clusters and {} tags (at most {MAX_SUMMARY_CLUSTERS} and {MAX_SUMMARY_TAGS})",
+                self.clusters.len(),
+                self.tags.len()
+            ));
+        }
+        let mut total = 0.0f64;
+        for (k, c) in self.clusters.iter().enumerate() {
+            let w = f64::from(c.weight);
+            let [xx, xy, yy] = c.cov_m2.map(f64::from);
+            let far = c.mean_m.iter().any(|m| !(m.is_finite() && m.abs() < 1e7));
+            // Not a correlation check: the remainder component, a difference of moments, can
+            // round to a slightly indefinite matrix, which the filter copes with.
+            let bad_cov = ![xx, xy, yy].iter().all(|v| v.is_finite()) || xx < -1e-3 || yy < -1e-3;
+            if !(0.0..=1.0 + 1e-6).contains(&w) || far || bad_cov {
+                return Some(format!("cluster {k} is not a belief's: {c:?}"));
+            }
+            total += w;
+        }
+        if !self.clusters.is_empty() && (total - 1.0).abs() > 1e-3 {
+            return Some(format!("weights sum to {total}, not 1"));
+        }
+        None
+    }
 }
 
 /// An agent's position estimate after one step.

@@ -205,6 +205,10 @@ pub enum CodecError {
     /// A message that cannot be written as JSON (a lockstep control message).
     #[error("a {0} message has no JSON form")]
     NoJsonForm(&'static str),
+    /// A message that decodes but cannot be what a filter sent (a belief summary with NaN,
+    /// weights that do not sum to 1, more clusters than any filter publishes…).
+    #[error("implausible content: {0}")]
+    Implausible(String),
 }
 
 impl CodecError {
@@ -219,6 +223,7 @@ impl CodecError {
             Self::TrailingBytes { .. } | Self::Malformed(_) | Self::NonCanonical | Self::NoJsonForm(_) => "malformed",
             Self::KindMismatch { .. } => "wrong-kind",
             Self::NonFinite => "non-finite",
+            Self::Implausible(_) => "implausible",
         }
     }
 }
@@ -390,7 +395,17 @@ pub fn decode_envelope(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
         MessageKind::Status => Message::Status(decode_body(payload)?),
         MessageKind::Truth => Message::Truth(decode_body(payload)?),
     };
+    check_content(&msg)?;
     Ok((header, msg))
+}
+
+/// Refuses a decoded message no honest sender makes (binary or JSON alike): a belief summary
+/// that cannot be a filter's ([`coloc_types::BeliefSummary::implausible`]).
+pub(crate) fn check_content(msg: &Message) -> Result<(), CodecError> {
+    match msg {
+        Message::Belief(b) => b.implausible().map_or(Ok(()), |why| Err(CodecError::Implausible(why))),
+        _ => Ok(()),
+    }
 }
 
 #[cfg(test)]
@@ -648,6 +663,28 @@ pub(crate) mod tests {
             encode(&h, msg),
             Err(CodecError::UnsupportedVersion { got: 1, .. })
         ));
+    }
+
+    #[test]
+    fn a_belief_no_filter_sends_is_refused_as_implausible() {
+        let c = |weight, mean_m: [f32; 2], cov_m2| SummaryCluster { weight, mean_m, cov_m2 };
+        let belief = |clusters: Vec<SummaryCluster>| {
+            Message::Belief(BeliefSummary {
+                user: UserId(2),
+                clusters,
+                ..Default::default()
+            })
+        };
+        let ok = belief(vec![c(0.7, [3.0, 4.0], [0.5, 0.1, 0.4]), c(0.3, [9.0, 1.0], [0.0; 3])]);
+        assert_eq!(decode(&enc(&ok)).unwrap().1, ok);
+        let nan = belief(vec![c(1.0, [f32::NAN, 4.0], [0.5, 0.0, 0.5])]);
+        let negative = belief(vec![c(1.0, [1.0, 4.0], [-2.0, 0.0, 0.5])]);
+        let heavy = belief(vec![c(0.9, [1.0, 4.0], [1.0, 0.0, 1.0]); 2]);
+        let crowd = belief(vec![c(1.0 / 40_000.0, [1.0, 1.0], [1.0, 0.0, 1.0]); 40_000]);
+        for bad in [nan, negative, heavy, crowd] {
+            let e = decode(&enc(&bad)).unwrap_err();
+            assert_eq!(e.reason(), "implausible", "{e}");
+        }
     }
 
     #[test]

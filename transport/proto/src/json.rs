@@ -259,6 +259,7 @@ pub fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
         })
     };
     let msg = body(&value).map_err(malformed)?;
+    crate::codec::check_content(&msg)?;
     let header = Header {
         version: JSON_VERSION,
         kind,

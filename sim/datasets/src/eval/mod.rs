@@ -73,10 +73,7 @@ pub use rtt_pair::{
     M1_TAG, M2_TAG, MIN_PEER_READINGS, PairRun, PairSetup, PeerCalibration, PeerReading, PhoneTrack, calibrate_peer,
     peer_readings, rtt_pair_filters,
 };
-pub use xyz10::{
-    HeadingSource, OPEN_MAP_MARGIN_M, START_SIGMA_M, load_xyz10, open_map, synthetic_mag, xyz10_filter,
-    xyz10_filter_track,
-};
+pub use xyz10::{HeadingSource, START_SIGMA_M, load_xyz10, open_map, synthetic_mag, xyz10_filter, xyz10_filter_track};
 
 use crate::ReadError;
 use coloc_filter::{AgentConfig, ConfigError, FilterConfig, FitError, FloorMap, MapError, PathLossModel, Variant};

@@ -207,17 +207,10 @@ fn track_with(
     Ok(track)
 }
 
-/// Margin of the wall-free map the variants without map matching run on.
-pub const OPEN_MAP_MARGIN_M: f64 = 100.0;
-
-/// No walls, the floor's bounds widened by [`OPEN_MAP_MARGIN_M`].
+/// The map of the variants without map matching: no walls, but the floor plan's bounds (a
+/// phone in the building is inside its outline, so no estimate leaves it).
 pub fn open_map(bounds_m: &[f64; 4]) -> Result<FloorMap, MapError> {
-    let m = OPEN_MAP_MARGIN_M;
-    FloorMap::new(
-        Vec::new(),
-        [bounds_m[0] - m, bounds_m[1] - m, bounds_m[2] + m, bounds_m[3] + m],
-        10.0,
-    )
+    FloorMap::new(Vec::new(), *bounds_m, 10.0)
 }
 
 fn trace_files(dir: &Path) -> Result<Vec<PathBuf>, EvalError> {
