@@ -99,12 +99,8 @@ pub fn run_with(
     outcomes.sort_by_key(|o| o.run);
 
     let results: Vec<ResultEntry> = output::results(&outcomes, &opts.modes, &opts.variants, sc);
-    let out = &opts.out;
-    std::fs::create_dir_all(out).map_err(|source| LabError::Io {
-        what: "creating",
-        path: out.clone(),
-        source,
-    })?;
+    let staging = Staging::new(&opts.out)?;
+    let out = &staging.dir;
     let rows = outcomes
         .iter()
         .flat_map(|o| o.outcomes.iter().flat_map(|v| v.rows.iter().copied()));
@@ -143,7 +139,45 @@ pub fn run_with(
         &json,
         serde_json::to_string_pretty(&summary).map_err(LabError::Json)? + "\n",
     )?;
+    staging.move_into(&opts.out)?;
     Ok(RunReport { summary, outcomes })
+}
+
+/// A folder inside the output folder that the outputs are written to first and moved out of
+/// once all of them were written: a write failing midway leaves the previous outputs whole,
+/// never a new errors.csv beside an old summary.json. Removed when dropped.
+struct Staging {
+    dir: PathBuf,
+}
+
+impl Staging {
+    fn new(out: &std::path::Path) -> Result<Self, LabError> {
+        let dir = out.join(format!(".coloc-partial-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        std::fs::create_dir_all(&dir).map_err(|source| LabError::Io {
+            what: "creating",
+            path: dir.clone(),
+            source,
+        })?;
+        Ok(Staging { dir })
+    }
+
+    /// Moves every file into `out` (a rename each, within one file system).
+    fn move_into(&self, out: &std::path::Path) -> Result<(), LabError> {
+        let io = |what, path: PathBuf| move |source| LabError::Io { what, path, source };
+        for entry in std::fs::read_dir(&self.dir).map_err(io("reading", self.dir.clone()))? {
+            let from = entry.map_err(io("reading", self.dir.clone()))?.path();
+            let to = out.join(from.file_name().unwrap_or_default());
+            std::fs::rename(&from, &to).map_err(io("moving into place", to.clone()))?;
+        }
+        Ok(())
+    }
+}
+
+impl Drop for Staging {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.dir);
+    }
 }
 
 fn write(path: &std::path::Path, text: String) -> Result<(), LabError> {
@@ -152,4 +186,39 @@ fn write(path: &std::path::Path, text: String) -> Result<(), LabError> {
         path: path.to_path_buf(),
         source,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Staging;
+
+    #[test]
+    fn outputs_reach_the_folder_together_or_not_at_all() {
+        let out = std::env::temp_dir().join(format!("coloc-staging-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        std::fs::create_dir_all(&out).unwrap();
+        std::fs::write(out.join("summary.json"), "old").unwrap();
+        // A run whose writing fails after errors.csv: nothing of it reaches the folder.
+        let failed = Staging::new(&out).unwrap();
+        std::fs::write(failed.dir.join("errors.csv"), "new").unwrap();
+        drop(failed);
+        let names = |d: &std::path::Path| {
+            let mut v: Vec<String> = std::fs::read_dir(d)
+                .unwrap()
+                .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+                .collect();
+            v.sort();
+            v
+        };
+        assert_eq!(names(&out), ["summary.json"]);
+        let done = Staging::new(&out).unwrap();
+        for f in ["errors.csv", "summary.json"] {
+            std::fs::write(done.dir.join(f), "new").unwrap();
+        }
+        done.move_into(&out).unwrap();
+        drop(done);
+        assert_eq!(names(&out), ["errors.csv", "summary.json"]);
+        assert_eq!(std::fs::read_to_string(out.join("summary.json")).unwrap(), "new");
+        std::fs::remove_dir_all(&out).unwrap();
+    }
 }
