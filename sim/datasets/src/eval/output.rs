@@ -40,10 +40,28 @@ pub fn errors_csv(points: &[ErrorPoint]) -> String {
         let _ = writeln!(
             s,
             "{},{},{},{:.3},{:.3},{:.3},{:.3},{:.3},{:.3}",
-            p.walk, p.method, p.run, p.t_s, p.true_m[0], p.true_m[1], p.estimate_m[0], p.estimate_m[1], p.error_m
+            csv_field(&p.walk),
+            csv_field(&p.method),
+            p.run,
+            p.t_s,
+            p.true_m[0],
+            p.true_m[1],
+            p.estimate_m[0],
+            p.estimate_m[1],
+            p.error_m
         );
     }
     s
+}
+
+/// A text field as CSV (RFC 4180): quoted when it holds a comma, a quote or a line break
+/// (method names such as "pdr-map (rv), motion chosen leave-one-walk-out" do).
+fn csv_field(text: &str) -> std::borrow::Cow<'_, str> {
+    if text.contains([',', '"', '\n', '\r']) {
+        format!("\"{}\"", text.replace('"', "\"\"")).into()
+    } else {
+        text.into()
+    }
 }
 
 /// Writes `summary.json`, `errors.csv`, `cdf.svg` (pooled errors per method, run 0 of filters)
@@ -115,6 +133,16 @@ fn write(path: &Path, contents: String) -> Result<(), EvalError> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_method_name_with_a_comma_stays_one_csv_field() {
+        assert_eq!(csv_field("pdr (rv)"), "pdr (rv)");
+        assert_eq!(
+            csv_field("pdr-map (rv), motion chosen"),
+            "\"pdr-map (rv), motion chosen\""
+        );
+        assert_eq!(csv_field("say \"hi\""), "\"say \"\"hi\"\"\"");
+    }
 
     #[test]
     fn in_sample_rows_say_so() {
