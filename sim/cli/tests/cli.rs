@@ -3,7 +3,7 @@
 use std::process::Command;
 
 mod common;
-use common::{coloc_sim, exported_small, finished_ok, number_after, row, run_ok};
+use common::{coloc_sim, exported_small, finished_ok, number_after, row, run_ok, scratch_dir};
 
 #[test]
 fn broken_scenario_is_one_line_and_exit_code_2() {
@@ -76,9 +76,7 @@ fn run_writes_every_output_and_no_progress_bar_when_piped() {
 /// cannot write there either).
 #[test]
 fn an_unwritable_out_fails_first_and_cooperation_off_is_warned() {
-    let dir = std::env::temp_dir().join(format!("coloc-cli-unwritable-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("dir");
+    let dir = scratch_dir("coloc-cli-unwritable");
     let file = dir.join("a-file");
     std::fs::write(&file, "").expect("file");
     let out = coloc_sim()
@@ -222,9 +220,7 @@ fn eval_getsensordata_on_exported_logs_scores_like_run() {
 
 #[test]
 fn eval_getsensordata_refuses_bad_input_in_one_line() {
-    let dir = std::env::temp_dir().join(format!("coloc-gsd-bad-{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    std::fs::create_dir_all(&dir).expect("dir");
+    let dir = scratch_dir("coloc-gsd-bad");
     let site = dir.join("site.toml");
     std::fs::write(&site, "name = \"x\"\ntick_s = 0.5\nfloor = 3\n").expect("site");
     let log = dir.join("log.txt");

@@ -14,6 +14,14 @@ pub fn coloc_sim() -> Command {
     c
 }
 
+/// A fresh, empty scratch folder `$TMPDIR/NAME-<pid>`.
+pub fn scratch_dir(name: &str) -> std::path::PathBuf {
+    let dir = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    std::fs::create_dir_all(&dir).expect("a scratch folder");
+    dir
+}
+
 /// Runs `cmd`, asserts it succeeded (showing both streams if not); returns stdout and stderr.
 pub fn run_ok(cmd: &mut Command) -> (String, String) {
     let out = cmd.output().expect("runs");
