@@ -14,6 +14,10 @@
 //!   `[`ZenohOptions::connect`] and a faster connect retry (50 ms → 1 s instead of 1 s → 4 s).
 //!   A JSON5 config file ([`ZenohOptions::config_file`]) is the base; any key it sets is left
 //!   alone (giving the same key both in the file and as an option is an error).
+//! - **Client mode** ([`ZenohOptions::mode`] or the file's `mode: "client"`): no listener at all
+//!   (`listen/endpoints: []`; one given is refused), at least one router in
+//!   `connect/endpoints`, and `connect/timeout_ms` [`CLIENT_CONNECT_TIMEOUT_MS`], after which
+//!   opening fails naming the routers. Router mode listens where it is told.
 //! - A multi-thread tokio runtime with one worker is owned by the transport (zenoh panics on a
 //!   current-thread runtime); session and declarations are resolved on it, puts are
 //!   synchronous. Do not call this API from inside an async runtime.
@@ -278,7 +282,7 @@ pub struct ZenohTransport {
 }
 
 impl ZenohTransport {
-    /// Opens a peer session (see the module docs for the settings).
+    /// Opens a session (see the module docs for the settings).
     pub fn new(options: &ZenohOptions) -> Result<Self, TransportError> {
         let config = build_config(options)?;
         let context = match config.get_json("mode").as_deref() {
