@@ -258,6 +258,10 @@ struct AgentRunArgs {
     /// summaries they hold, and message latencies are reported. Results vary from run to run.
     #[arg(long, value_name = "SPEEDUP", num_args = 0..=1, default_missing_value = "1")]
     realtime: Option<f64>,
+    /// A (seed, mode, variant) run missing more than this fraction of its estimates (agents
+    /// killed, lost, late) is incomplete: the run says so and exits 3.
+    #[arg(long, default_value_t = 0.05)]
+    max_missing: f64,
 }
 
 impl AgentRunArgs {
@@ -282,6 +286,10 @@ impl AgentRunArgs {
             barrier_timeout: secs("barrier-timeout-s", self.barrier_timeout_s)?,
             peer_timeout: secs("peer-timeout-s", self.peer_timeout_s)?,
             realtime: self.realtime,
+            max_missing_fraction: match self.max_missing {
+                f if (0.0..=1.0).contains(&f) => f,
+                f => anyhow::bail!("--max-missing must be a fraction in [0, 1], got {f}"),
+            },
             ..Exec::default()
         })
     }
@@ -349,6 +357,7 @@ fn run(args: RunArgs) -> Result<()> {
         let files = coloc_datasets::export_logs(&sc, opts.seed, opts.runs, dir).context("exporting the logfiles")?;
         println!("wrote {} GetSensorData logfiles to {}", files.len(), dir.display());
     }
+    let exec_max_missing = exec.max_missing_fraction;
     let report = coloc_lab::run_with(&sc, &opts, &exec, &|| bar.inc(1))?;
     bar.finish_and_clear();
     let s = &report.summary;
@@ -369,5 +378,16 @@ fn run(args: RunArgs) -> Result<()> {
         t.threads,
         opts.out.display()
     );
+    if !s.incomplete.is_empty() {
+        for i in &s.incomplete {
+            println!("INCOMPLETE: {i}");
+        }
+        eprintln!(
+            "error: {} of the runs lost more than {} of their estimates (--max-missing): the table is not a result",
+            s.incomplete.len(),
+            exec_max_missing
+        );
+        std::process::exit(3);
+    }
     Ok(())
 }

@@ -105,6 +105,52 @@ fn an_unwritable_out_fails_first_and_cooperation_off_is_warned() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// A run that loses an agent for good (killed at 20 s of 60, no restart: a quarter of its
+/// estimates) says it is incomplete and exits 3, its outputs written; a threshold that allows it
+/// makes it exit 0.
+#[test]
+fn a_run_that_lost_an_agent_for_good_is_incomplete_and_exits_3() {
+    let dir = scratch_dir("coloc-cli-incomplete");
+    let run = |max_missing: &str| {
+        coloc_sim()
+            .args([
+                "run",
+                "tests/scenarios/small.toml",
+                "--runs",
+                "1",
+                "--transport",
+                "iceoryx2",
+            ])
+            .args(["--modes", "decentralized", "--variants", "pdr-map", "--kill", "2@20"])
+            .args(["--max-missing", max_missing, "--out"])
+            .arg(&dir)
+            .output()
+            .expect("runs")
+    };
+    let out = run("0.05");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert_eq!(
+        out.status.code(),
+        Some(3),
+        "{stdout}{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        stdout.contains("INCOMPLETE: run 0 decentralized pdr-map:") && stdout.contains("1 agents lost for good"),
+        "{stdout}"
+    );
+    let summary: serde_json::Value =
+        serde_json::from_slice(&std::fs::read(dir.join("summary.json")).expect("summary")).expect("JSON");
+    assert_eq!(summary["incomplete"][0]["agents_lost"], 1, "{summary}");
+    let tolerated = run("0.5");
+    assert!(
+        tolerated.status.success(),
+        "{}",
+        String::from_utf8_lossy(&tolerated.stderr)
+    );
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn export_logs_writes_one_readable_logfile_per_user_and_run() {
     let dir = std::env::temp_dir().join(format!("coloc-cli-export-{}", std::process::id()));

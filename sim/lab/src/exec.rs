@@ -246,6 +246,9 @@ pub struct Exec {
     pub run_prefix: String,
     /// Free-running at this many times real time instead of lockstep (`--realtime`).
     pub realtime: Option<f64>,
+    /// A (seed, mode, variant) run missing more than this fraction of its estimates (agents
+    /// killed, lost, late) is reported incomplete.
+    pub max_missing_fraction: f64,
     /// The world's clock (start-up, barrier and shutdown timeouts, free-running pace); agent
     /// threads (`mem`) get it too.
     pub clock: Arc<dyn Clock>,
@@ -329,6 +332,7 @@ impl Default for Exec {
             startup_timeout: Duration::from_secs(60),
             run_prefix: format!("c{}", std::process::id()),
             realtime: None,
+            max_missing_fraction: 0.05,
             clock: Arc::new(SystemClock::new()),
             agent_thread: |spec, bus, opts, clock| coloc_agent::run_node(spec, bus, opts, clock),
         }

@@ -119,6 +119,7 @@ pub fn run_with(
         calibration,
         peer_calibration,
         results,
+        incomplete: output::incomplete(&outcomes, exec.max_missing_fraction),
         pdr: PdrSummary {
             steps_true: outcomes.iter().map(|o| o.steps_true).sum(),
             steps_detected: outcomes

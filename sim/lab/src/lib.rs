@@ -32,5 +32,5 @@ pub use experiment::{RunOptions, RunReport, run, run_with, work_units};
 pub use grid::window;
 pub use mode::Mode;
 pub use outcome::{AgentBytes, ErrorRow, FreeRunOutcome, ModeOutcome, Outage, SeedOutcome, TransportOutcome};
-pub use output::{ResultEntry, Summary, errors_csv, latency_table, paired_difference, table};
+pub use output::{Incomplete, ResultEntry, Summary, errors_csv, latency_table, paired_difference, table};
 pub use setup::{RadioFits, calibrate};

@@ -28,8 +28,68 @@ pub struct Summary {
     /// The user→user model, fitted apart from the anchors' (bodies on both ends of the link).
     pub peer_calibration: CalibrationSummary,
     pub results: Vec<ResultEntry>,
+    /// The (seed, mode, variant) runs that lost more estimates than `--max-missing` allows.
+    pub incomplete: Vec<Incomplete>,
     pub pdr: PdrSummary,
     pub timing: Timing,
+}
+
+/// A (seed, mode, variant) run that lost too much to be read as a result.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Incomplete {
+    pub run: u32,
+    pub mode: &'static str,
+    pub variant: &'static str,
+    /// Ticks of the users' walks without an estimate, and the estimates scored.
+    pub estimates_missing: usize,
+    pub estimates_scored: usize,
+    /// Agents that were lost and never restarted.
+    pub agents_lost: usize,
+}
+
+impl std::fmt::Display for Incomplete {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        let total = self.estimates_missing + self.estimates_scored;
+        write!(
+            f,
+            "run {} {} {}: {} of {} estimates missing ({:.1} %), {} agents lost for good",
+            self.run,
+            self.mode,
+            self.variant,
+            self.estimates_missing,
+            total,
+            100.0 * self.estimates_missing as f64 / total.max(1) as f64,
+            self.agents_lost
+        )
+    }
+}
+
+/// The runs of `outcomes` missing more than `max_fraction` of their estimates.
+pub fn incomplete(outcomes: &[SeedOutcome], max_fraction: f64) -> Vec<Incomplete> {
+    outcomes
+        .iter()
+        .flat_map(|s| s.outcomes.iter().map(move |o| (s.run, o)))
+        .filter_map(|(run, o)| {
+            let outages = o.transport.as_ref().map_or(&[][..], |t| &t.outages[..]);
+            // Free-running, the world also counts the estimates it asked for that never came.
+            let late = o
+                .transport
+                .as_ref()
+                .and_then(|t| t.free_running.as_ref())
+                .map_or(0, |f| f.estimates_missing);
+            let missing: usize = outages.iter().map(|x| x.ticks_without_estimate).sum::<usize>() + late;
+            let scored = o.rows.len();
+            let fraction = missing as f64 / (missing + scored).max(1) as f64;
+            (fraction > max_fraction).then(|| Incomplete {
+                run,
+                mode: o.mode.name(),
+                variant: o.variant.name(),
+                estimates_missing: missing,
+                estimates_scored: scored,
+                agents_lost: outages.iter().filter(|x| x.restarted_at_s.is_none()).count(),
+            })
+        })
+        .collect()
 }
 
 #[derive(Debug, Serialize)]
