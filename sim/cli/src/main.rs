@@ -45,8 +45,9 @@ enum Command {
     /// The field chain on loopback in one command: a scenario's logs played by one feeder per
     /// user to field agents over zenoh, with the monitor recording and serving its live page.
     Demo(demo::DemoArgs),
-    /// Make a site's certificate authority, a certificate per user and one for the monitor,
-    /// and a zenoh config per identity for TLS with client certificates.
+    /// Make a site's certificate authority, a certificate per user, one for the monitor (and
+    /// for the router of a site in client mode), and a zenoh config per identity for TLS with
+    /// client certificates, the site's access control and, with --passwords, user/password.
     Certs(certs::CertsArgs),
     /// A site's zenoh router, for sites whose agents are clients (`[zenoh] mode = "client"`).
     Router(router::RouterArgs),
