@@ -151,6 +151,29 @@ fn a_run_that_lost_an_agent_for_good_is_incomplete_and_exits_3() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Under `ulimit -n 300`, 12 agents over iceoryx2 (612 descriptors a process) are refused before
+/// anything starts, naming the limit and the value needed.
+#[cfg(target_os = "linux")]
+#[test]
+fn too_few_file_descriptors_for_iceoryx2_are_named_before_the_run() {
+    let out = Command::new("sh")
+        .arg("-c")
+        .arg(format!(
+            "ulimit -n 300 && exec {} run scenarios/dense-group.toml --runs 1 --transport iceoryx2 --out /nonexistent",
+            env!("CARGO_BIN_EXE_coloc-sim")
+        ))
+        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+        .output()
+        .expect("sh runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("iceoryx2 with 12 agents needs about 612 open files") && err.contains("`ulimit -n` is 300"),
+        "{err}"
+    );
+    assert!(out.stdout.is_empty(), "{}", String::from_utf8_lossy(&out.stdout));
+}
+
 #[test]
 fn export_logs_writes_one_readable_logfile_per_user_and_run() {
     let dir = std::env::temp_dir().join(format!("coloc-cli-export-{}", std::process::id()));

@@ -294,6 +294,19 @@ pub enum ExecError {
         /// The scenario's users.
         users: Vec<UserId>,
     },
+    /// Too few file descriptors for the iceoryx2 services of `users` agents.
+    #[error(
+        "iceoryx2 with {users} agents needs about {needed} open files per process (measured: 60 + 46 per agent), \
+         but `ulimit -n` is {limit}: raise it (`ulimit -n {needed}`) or use --transport zenoh"
+    )]
+    TooFewFiles {
+        /// Agents of the run.
+        users: usize,
+        /// Descriptors one process needs.
+        needed: u64,
+        /// The soft limit.
+        limit: u64,
+    },
     /// The running executable could not be located (the OS error's kind).
     #[error("locating the current executable: {0}")]
     CurrentExe(std::io::ErrorKind),
@@ -386,8 +399,37 @@ impl Exec {
             }
             remove_stale_spec_dirs();
         }
+        if self.transport == TransportChoice::Iceoryx2
+            && let Some(limit) = open_files_limit()
+        {
+            let needed = iceoryx2_files_needed(users.len());
+            check(
+                limit >= needed,
+                ExecError::TooFewFiles {
+                    users: users.len(),
+                    needed,
+                    limit,
+                },
+            )?;
+        }
         Ok(())
     }
+}
+
+/// File descriptors one process of an iceoryx2 run of `agents` agents holds, with some room:
+/// measured with `ls /proc/PID/fd` during `--realtime` runs, 157 per agent process and 150 for
+/// the world at 3 agents (tests/scenarios/small.toml), 453 and 545 at 12
+/// (scenarios/dense-group.toml): each agent's services open files for every peer's.
+fn iceoryx2_files_needed(agents: usize) -> u64 {
+    60 + 46 * agents as u64
+}
+
+/// This process's soft limit on open files (`ulimit -n`; Linux, from /proc), if known and
+/// finite. Children inherit it.
+fn open_files_limit() -> Option<u64> {
+    let limits = std::fs::read_to_string("/proc/self/limits").ok()?;
+    let line = limits.lines().find(|l| l.starts_with("Max open files"))?;
+    line.split_whitespace().nth(3)?.parse().ok()
 }
 
 /// Removes the spec directories (`$TMPDIR/coloc-c<pid>-…`) that simulators killed before
