@@ -32,6 +32,7 @@
 //!   before a subscriber's first read of an older publisher are not counted).
 
 use std::rc::Rc;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use ::iceoryx2::node::NodeView;
@@ -296,6 +297,7 @@ impl Transport for IceoryxTransport {
         });
         Ok(Box::new(IceSubscriber {
             topic: topic.clone(),
+            key: topic.key().into(),
             port,
             older,
             listener,
@@ -352,6 +354,8 @@ impl Publisher for IcePublisher {
 
 struct IceSubscriber {
     topic: Topic,
+    /// The topic's key, handed out with every message (iceoryx2 has no patterns).
+    key: Arc<str>,
     port: IoxSubscriber<ipc::Service, [u8], u64>,
     listener: IceListener,
     services: Services,
@@ -371,9 +375,8 @@ impl Subscriber for IceSubscriber {
         &self.topic
     }
 
-    /// iceoryx2 has no patterns: every message came under this subscriber's key.
-    fn try_recv_keyed(&mut self) -> Result<Option<(String, Vec<u8>)>, TransportError> {
-        Ok(self.try_recv()?.map(|bytes| (self.topic.key().to_string(), bytes)))
+    fn try_recv_keyed(&mut self) -> Result<Option<crate::Keyed>, TransportError> {
+        Ok(self.try_recv()?.map(|bytes| (Arc::clone(&self.key), bytes)))
     }
 
     fn try_recv(&mut self) -> Result<Option<Vec<u8>>, TransportError> {

@@ -252,6 +252,9 @@ pub trait Publisher: std::fmt::Debug {
     fn has_subscribers(&self) -> Result<bool, TransportError>;
 }
 
+/// A received message and the key it was published under (shared, not copied per message).
+pub type Keyed = (Arc<str>, Vec<u8>);
+
 /// Receives byte messages of one topic.
 pub trait Subscriber: std::fmt::Debug {
     /// The topic.
@@ -262,7 +265,7 @@ pub trait Subscriber: std::fmt::Debug {
     }
     /// The oldest unread message and the key it was published under (for a pattern subscriber,
     /// the matching topic's key), if any; never blocks.
-    fn try_recv_keyed(&mut self) -> Result<Option<(String, Vec<u8>)>, TransportError>;
+    fn try_recv_keyed(&mut self) -> Result<Option<crate::Keyed>, TransportError>;
     /// Whether [`Subscriber::try_recv`] would return a message now.
     fn has_pending(&self) -> Result<bool, TransportError>;
     /// Messages lost so far: dropped from a full queue (and, for iceoryx2 and zenoh, gaps in a

@@ -17,7 +17,7 @@ use crate::{
 #[derive(Debug, Default)]
 struct Queue {
     /// Each message with the key it was published under.
-    items: VecDeque<(String, Vec<u8>)>,
+    items: VecDeque<crate::Keyed>,
     dropped: u64,
 }
 
@@ -104,6 +104,7 @@ impl Transport for MemTransport {
         state.publishers.fetch_add(1, Ordering::SeqCst);
         Ok(Box::new(MemPublisher {
             topic: topic.clone(),
+            key: topic.key().into(),
             state,
             signal: self.bus.signal.clone(),
         }))
@@ -139,6 +140,8 @@ impl Transport for MemTransport {
 #[derive(Debug)]
 struct MemPublisher {
     topic: Topic,
+    /// The topic's key, shared by the messages queued (no copy per message).
+    key: Arc<str>,
     state: Arc<TopicState>,
     signal: Arc<Signal>,
 }
@@ -158,7 +161,7 @@ impl Publisher for MemPublisher {
                 q.items.pop_front();
                 q.dropped += 1;
             }
-            q.items.push_back((self.topic.key().to_string(), bytes.to_vec()));
+            q.items.push_back((Arc::clone(&self.key), bytes.to_vec()));
         }
         drop(subs);
         self.signal.notify();
@@ -193,7 +196,7 @@ impl Subscriber for MemSubscriber {
         &self.topic
     }
 
-    fn try_recv_keyed(&mut self) -> Result<Option<(String, Vec<u8>)>, TransportError> {
+    fn try_recv_keyed(&mut self) -> Result<Option<crate::Keyed>, TransportError> {
         Ok(self
             .sub
             .queue

@@ -223,16 +223,15 @@ pub fn build_config(options: &ZenohOptions) -> Result<::zenoh::Config, Transport
         }
     }
     set("connect/endpoints", json_list(&options.connect))?;
+    let file_lists = |key| user_value(&user, key).is_some_and(|v| !endpoints_of(v).is_empty());
     if mode == ZenohMode::Client.as_str() {
-        let file_listens = user_value(&user, "listen/endpoints").is_some_and(|v| !endpoints_of(v).is_empty());
-        if !options.listen.is_empty() || file_listens {
+        if !options.listen.is_empty() || file_lists("listen/endpoints") {
             return Err(unsupported(
                 "listen/endpoints",
                 "a client opens no listener: it reaches the site through the routers it connects to".into(),
             ));
         }
-        let file_connects = user_value(&user, "connect/endpoints").is_some_and(|v| !endpoints_of(v).is_empty());
-        if options.connect.is_empty() && !file_connects {
+        if options.connect.is_empty() && !file_lists("connect/endpoints") {
             return Err(unsupported(
                 "connect/endpoints",
                 "a client needs the site's router(s) to connect to".into(),
@@ -486,7 +485,7 @@ impl Publisher for ZPublisher {
 #[derive(Debug)]
 struct State {
     /// Each message with the key it came under.
-    queue: VecDeque<(String, Vec<u8>)>,
+    queue: VecDeque<crate::Keyed>,
     dropped: u64,
     gaps: GapCounter<u64>,
 }
@@ -515,7 +514,7 @@ impl Shared {
             st.queue.pop_front();
             st.dropped += 1;
         }
-        st.queue.push_back((sample.key_expr().as_str().to_string(), bytes));
+        st.queue.push_back((sample.key_expr().as_str().into(), bytes));
     }
 }
 
@@ -538,7 +537,7 @@ impl Subscriber for ZSubscriber {
         &self.topic
     }
 
-    fn try_recv_keyed(&mut self) -> Result<Option<(String, Vec<u8>)>, TransportError> {
+    fn try_recv_keyed(&mut self) -> Result<Option<crate::Keyed>, TransportError> {
         Ok(self
             .shared
             .state

@@ -3,7 +3,7 @@
 use std::process::Command;
 
 mod common;
-use common::{coloc_sim, exported_small, finished_ok, number_after, row, run_ok, scratch_dir};
+use common::{coloc_sim, exported_small, finished_ok, number_after, row, run_ok, scratch_dir, small_run};
 
 #[test]
 fn broken_scenario_is_one_line_and_exit_code_2() {
@@ -79,15 +79,7 @@ fn an_unwritable_out_fails_first_and_cooperation_off_is_warned() {
     let dir = scratch_dir("coloc-cli-unwritable");
     let file = dir.join("a-file");
     std::fs::write(&file, "").expect("file");
-    let out = coloc_sim()
-        .args([
-            "run",
-            "tests/scenarios/small.toml",
-            "--runs",
-            "1",
-            "--transport",
-            "in-process",
-        ])
+    let out = small_run("in-process")
         .args(["--loss", "0.999999", "--delay-ms", "1e9", "--out"])
         .arg(file.join("out"))
         .output()
@@ -112,15 +104,7 @@ fn an_unwritable_out_fails_first_and_cooperation_off_is_warned() {
 fn a_run_that_lost_an_agent_for_good_is_incomplete_and_exits_3() {
     let dir = scratch_dir("coloc-cli-incomplete");
     let run = |max_missing: &str| {
-        coloc_sim()
-            .args([
-                "run",
-                "tests/scenarios/small.toml",
-                "--runs",
-                "1",
-                "--transport",
-                "iceoryx2",
-            ])
+        small_run("iceoryx2")
             .args(["--modes", "decentralized", "--variants", "pdr-map", "--kill", "2@20"])
             .args(["--max-missing", max_missing, "--out"])
             .arg(&dir)
@@ -309,18 +293,8 @@ fn eval_getsensordata_refuses_bad_input_in_one_line() {
     assert!(err.contains("site.toml:3: invalid type"), "{err}");
     // The export writes a valid site.toml over the broken one: now the log is what is refused.
     run_ok(
-        coloc_sim()
-            .args([
-                "run",
-                "tests/scenarios/small.toml",
-                "--runs",
-                "1",
-                "--transport",
-                "in-process",
-                "--modes",
-                "individual",
-                "--export-logs",
-            ])
+        small_run("in-process")
+            .args(["--modes", "individual", "--export-logs"])
             .arg(&dir)
             .args(["--out"])
             .arg(dir.join("run")),
@@ -721,7 +695,10 @@ fn the_site_acl_drops_a_summary_published_under_another_users_key() {
     // Each message of the pattern subscriber comes with the key it was published under.
     assert!(coloc_transport::wait_any(&[beliefs.as_ref()], Duration::from_secs(10)).unwrap());
     assert_eq!(
-        beliefs.try_recv_keyed().unwrap(),
+        beliefs
+            .try_recv_keyed()
+            .unwrap()
+            .map(|(key, body)| (key.to_string(), body)),
         Some((format!("coloc/{run}/2/belief"), b"own".to_vec()))
     );
     // The monitor reads everything and may publish nothing.

@@ -86,7 +86,7 @@ pub fn read_trace(path: &Path) -> Result<Xyz10Trace, ReadError> {
 /// trace with a `startTime` header ends with its `endTime` one (without it, the file was cut).
 pub fn parse_trace(text: &str, path: &Path) -> Result<Xyz10Trace, ReadError> {
     let mut tr = Xyz10Trace::default();
-    let mut last: HashMap<String, (u64, usize)> = HashMap::new();
+    let mut last: HashMap<&str, (u64, usize)> = HashMap::new();
     let (mut ended, mut lines) = (false, 0);
     for (i, raw) in text.lines().enumerate() {
         let line_no = i + 1;
@@ -114,7 +114,7 @@ pub fn parse_trace(text: &str, path: &Path) -> Result<Xyz10Trace, ReadError> {
                 "{kind} at {ms} ms runs backwards (line {prev_line} was at {prev} ms)"
             )));
         }
-        last.insert(kind.to_string(), (ms, line_no));
+        last.insert(kind, (ms, line_no));
     }
     if tr.start_ms.is_some() && !ended {
         return Err(ReadError::malformed(

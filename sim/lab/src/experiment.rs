@@ -42,20 +42,6 @@ pub fn run(sc: &Scenario, opts: &RunOptions, progress: &(dyn Fn() + Sync)) -> Re
 
 /// Runs with the agents of the individual and decentralized modes where `exec` says (in this
 /// process, as threads over `mem`, or as processes over iceoryx2 or zenoh).
-/// Whether the results can be written to `out`, before minutes of simulation are spent: the
-/// folder is made and a file created and removed in it.
-pub fn check_writable(out: &std::path::Path) -> Result<(), LabError> {
-    let io = |what, path: std::path::PathBuf| move |source| LabError::Io { what, path, source };
-    std::fs::create_dir_all(out).map_err(io("creating", out.to_path_buf()))?;
-    let probe = out.join(format!(".coloc-write-check-{}", std::process::id()));
-    std::fs::OpenOptions::new()
-        .write(true)
-        .create_new(true)
-        .open(&probe)
-        .map_err(io("writing into", out.to_path_buf()))?;
-    std::fs::remove_file(&probe).map_err(io("removing", probe.clone()))
-}
-
 pub fn run_with(
     sc: &Scenario,
     opts: &RunOptions,
@@ -66,7 +52,8 @@ pub fn run_with(
     let mut exec = exec.clone();
     let users: Vec<coloc_types::UserId> = sc.users.iter().map(|u| coloc_types::UserId(u.id)).collect();
     exec.prepare(&users)?;
-    check_writable(&opts.out)?;
+    // Made before minutes of simulation are spent: it is also the check that `out` is writable.
+    let staging = Staging::new(&opts.out)?;
     let exec = &exec;
     let map = Arc::new(sc.floor_map().map_err(LabError::Map)?);
     let radio = calibrate(sc, &map).map_err(LabError::Calibration)?;
@@ -99,7 +86,6 @@ pub fn run_with(
     outcomes.sort_by_key(|o| o.run);
 
     let results: Vec<ResultEntry> = output::results(&outcomes, &opts.modes, &opts.variants, sc);
-    let staging = Staging::new(&opts.out)?;
     let out = &staging.dir;
     let rows = outcomes
         .iter()

@@ -141,8 +141,9 @@ pub fn agent_of_key(run: &str, stream: Stream, key: &str) -> Option<UserId> {
 /// The agent whose namespace the key `coloc/<run>/<agent>/<stream>` is in, whatever the run and
 /// stream (`None` for the world's keys and anything else).
 pub fn agent_in_key(key: &str) -> Option<UserId> {
-    match key.split('/').collect::<Vec<_>>()[..] {
-        [ROOT, _, agent, _] => agent_token(agent),
+    let mut chunks = key.split('/');
+    match std::array::from_fn::<_, 5, _>(|_| chunks.next()) {
+        [Some(ROOT), Some(_), Some(agent), Some(_), None] => agent_token(agent),
         _ => None,
     }
 }

@@ -14,6 +14,20 @@ pub fn coloc_sim() -> Command {
     c
 }
 
+/// `coloc-sim run tests/scenarios/small.toml --runs 1 --transport TRANSPORT`, to add to.
+pub fn small_run(transport: &str) -> Command {
+    let mut c = coloc_sim();
+    c.args([
+        "run",
+        "tests/scenarios/small.toml",
+        "--runs",
+        "1",
+        "--transport",
+        transport,
+    ]);
+    c
+}
+
 /// A fresh, empty scratch folder `$TMPDIR/NAME-<pid>`.
 pub fn scratch_dir(name: &str) -> std::path::PathBuf {
     let dir = std::env::temp_dir().join(format!("{name}-{}", std::process::id()));
@@ -39,9 +53,8 @@ pub fn exported_small(dir: &std::path::Path) -> (std::path::PathBuf, f64) {
     let _ = std::fs::remove_dir_all(dir);
     let (logs, run_out) = (dir.join("logs"), dir.join("run"));
     run_ok(
-        coloc_sim()
-            .args(["run", "tests/scenarios/small.toml", "--runs", "1", "--seed", "7"])
-            .args(["--transport", "in-process", "--modes", "decentralized"])
+        small_run("in-process")
+            .args(["--seed", "7", "--modes", "decentralized"])
             .args(["--variants", "pdr-map", "--export-logs"])
             .arg(&logs)
             .arg("--out")
