@@ -106,6 +106,15 @@ fn main() -> ExitCode {
     }
 }
 
+/// A flag raised on SIGINT or SIGTERM (the long-running field tools stop on it).
+pub(crate) fn stop_on_signals() -> Result<std::sync::Arc<std::sync::atomic::AtomicBool>> {
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
+        signal_hook::flag::register(sig, std::sync::Arc::clone(&stop)).context("installing the signal handler")?;
+    }
+    Ok(stop)
+}
+
 fn real_main() -> Result<()> {
     match Cli::parse().command {
         Command::Run(args) => run(args),

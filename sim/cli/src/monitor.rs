@@ -298,10 +298,7 @@ pub fn monitor(args: MonitorArgs) -> Result<()> {
         agents: site.users.iter().map(|u| AgentView::new(u.id.0)).collect(),
         ..View::default()
     }));
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop)).context("installing the signal handler")?;
-    }
+    let stop = crate::stop_on_signals()?;
     let server = match args.http_port {
         Some(port) => {
             let listener =

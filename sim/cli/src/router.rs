@@ -5,8 +5,7 @@
 //! until SIGINT / SIGTERM.
 
 use std::path::PathBuf;
-use std::sync::Arc;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::Ordering;
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, Result, bail};
@@ -28,10 +27,7 @@ pub struct RouterArgs {
 }
 
 pub fn router(args: RouterArgs) -> Result<()> {
-    let stop = Arc::new(AtomicBool::new(false));
-    for sig in [signal_hook::consts::SIGINT, signal_hook::consts::SIGTERM] {
-        signal_hook::flag::register(sig, Arc::clone(&stop)).context("installing the signal handler")?;
-    }
+    let stop = crate::stop_on_signals()?;
     if args.zenoh_listen.iter().any(String::is_empty) {
         bail!("--zenoh-listen must not be empty");
     }
