@@ -5,8 +5,9 @@
 //! coloc-agent --spec FILE --transport iceoryx2|zenoh --run RUN [--lockstep] [--rejoin]
 //!             [--zenoh-connect tcp/127.0.0.1:P]... [--zenoh-listen EP]... [--zenoh-config FILE]
 //!             [--max-agents N] [--peer-timeout-s S] [--world-timeout-s S] [--startup-timeout-s S]
+//!             [--key-file FILE]
 //! coloc-agent --site SITE.toml --id ID --transport zenoh|iceoryx2 [--run RUN] [--variant V]
-//!             [--seed S] [zenoh / iceoryx2 options as above]
+//!             [--seed S] [--key-file FILE] [zenoh / iceoryx2 options as above]
 //! ```
 //!
 //! With `--spec` the agent is one of a simulation's (its spec written by `coloc-sim`). With
@@ -25,7 +26,7 @@ use std::sync::Arc;
 use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
-use coloc_proto::check_run;
+use coloc_proto::{KeyError, MessageKey, check_run};
 use coloc_transport::{BackendConfig, BackendKind, IceoryxOptions, TopicError, TransportError, ZenohOptions, open};
 use thiserror::Error;
 
@@ -90,6 +91,12 @@ pub struct AgentArgs {
     /// Lockstep: give up start-up after this long.
     #[arg(long, default_value_t = 60.0)]
     pub startup_timeout_s: f64,
+    /// The run's message key: a file of 64 hex digits, mode 0600 (`coloc-sim run` writes one
+    /// per run; `coloc-sim key FILE` makes one). The agent tags what it sends with it and takes
+    /// only envelopes tagged with it (no JSON). Without it: the public key, which catches
+    /// corruption but not forgery, and JSON is taken.
+    #[arg(long)]
+    pub key_file: Option<PathBuf>,
 }
 
 /// Why the agent program could not run.
@@ -101,6 +108,9 @@ pub enum CliError {
     /// The site file.
     #[error(transparent)]
     Site(SiteError),
+    /// `--key-file`.
+    #[error("--key-file")]
+    Key(#[source] KeyError),
     /// `--id` is not a user of the site.
     #[error("--id {id}: {site} lists no such user (its [[users]]: {users:?})")]
     NotASiteUser {
@@ -245,6 +255,10 @@ pub fn run(args: &AgentArgs) -> Result<NodeReport, CliError> {
         field,
         frame: site.as_ref().map(Site::frame_id).unwrap_or_default(),
         stop,
+        key: match &args.key_file {
+            Some(path) => MessageKey::load(path).map_err(CliError::Key)?,
+            None => MessageKey::public(),
+        },
     };
     check_run(&run).map_err(CliError::Run)?;
     let transport = open(&config).map_err(|source| CliError::Open {

@@ -61,9 +61,9 @@ mod tests {
             let whole = ([150.0, -98.7], [[40.0, 0.0], [0.0, 2.0]]);
             let s = summarize(UserId(4_000_000), u64::MAX, u64::MAX, &clusters, whole, k);
             assert_eq!(s.clusters.len(), k);
-            // The budget: the envelope header, the id, the (empty) tag list, seq and stamp, then
-            // 24 bytes per cluster.
-            let budget = HEADER_LEN + 5 + 1 + 2 * 9 + 1 + 24 * k;
+            // The budget: the envelope header, the id, the (empty) tag list, seq and stamp,
+            // 24 bytes per cluster, then the envelope's tag.
+            let budget = HEADER_LEN + 5 + 1 + 2 * 9 + 1 + 24 * k + coloc_proto::TAG_LEN;
             let msg = Message::Belief(s);
             let bytes = encoded_len(&msg).expect("encodes");
             assert!(
@@ -71,7 +71,10 @@ mod tests {
                 "K = {k}: {bytes} bytes, budget {budget}"
             );
             let header = coloc_proto::Header::for_message(&msg, coloc_proto::Origin::World, 0, 0);
-            let back = decode(&encode(&header, &msg).expect("encodes")).expect("decodes").1;
+            let key = coloc_proto::MessageKey::public();
+            let back = decode(&encode(&header, &msg, &key).expect("encodes"), &key)
+                .expect("decodes")
+                .1;
             assert_eq!(back, msg);
         }
     }

@@ -64,7 +64,8 @@ use std::time::Duration;
 
 use coloc_filter::{Agent, Inbox};
 use coloc_proto::{
-    Control, Message, MessagePublisher, MessageSubscriber, NodeStats, Origin, ProtoError, Sensors, Stream, agent_of_key,
+    Control, Message, MessageKey, MessagePublisher, MessageSubscriber, NodeStats, Origin, ProtoError, Sensors, Stream,
+    agent_of_key,
 };
 use coloc_transport::{MAX_DEPTH, Subscriber, Transport, wait_any};
 use coloc_types::{BeliefSummary, UserId};
@@ -104,6 +105,9 @@ pub struct NodeOptions {
     /// Raised (by a signal handler, a test) to end the loop: the agent says `Bye` and returns
     /// [`ExitReason::Stopped`].
     pub stop: Option<Arc<AtomicBool>>,
+    /// Tags what the agent sends and checks what it takes: a run's secret key, or the public
+    /// one (integrity only; JSON accepted).
+    pub key: MessageKey,
 }
 
 impl NodeOptions {
@@ -120,6 +124,7 @@ impl NodeOptions {
             field: false,
             frame: String::new(),
             stop: None,
+            key: MessageKey::public(),
         }
     }
 
@@ -290,39 +295,44 @@ impl<'a> Node<'a> {
     ) -> Result<Self, NodeError> {
         let agent = spec.build_agent()?;
         let me = spec.user;
-        let run = opts.run.as_str();
+        let (run, key) = (opts.run.as_str(), &opts.key);
         let mine = Origin::Agent(me);
         // The world's topic first, our sensors next, the peers last: the world's matching on
         // our sensors topic then implies its control topic reaches us too.
-        let world = MessageSubscriber::open(t, run, Origin::World, Stream::Control, MAX_DEPTH)?;
-        let sensors = MessageSubscriber::open(t, run, mine, Stream::Sensors, MAX_DEPTH)?;
+        let world = MessageSubscriber::open(t, run, Origin::World, Stream::Control, MAX_DEPTH, key)?;
+        let sensors = MessageSubscriber::open(t, run, mine, Stream::Sensors, MAX_DEPTH, key)?;
         // A field agent discovers its peers (below); a listed one is not subscribed twice.
         let peer_ids = if opts.field { Vec::new() } else { spec.peer_ids() };
         let mut peers = Vec::with_capacity(peer_ids.len());
         for &user in &peer_ids {
             peers.push(PeerPort {
                 user,
-                sub: MessageSubscriber::open(t, run, Origin::Agent(user), Stream::Belief, MAX_DEPTH)?,
+                sub: MessageSubscriber::open(t, run, Origin::Agent(user), Stream::Belief, MAX_DEPTH, key)?,
                 heard: false,
                 incarnation: None,
                 lost: false,
             });
         }
         let belief = match spec.cooperation {
-            Some(_) => Some(MessagePublisher::open(t, run, mine, Stream::Belief, mine)?),
+            Some(_) => Some(MessagePublisher::open(t, run, mine, Stream::Belief, mine, key)?),
             None => None,
         };
         // A field agent speaks JSON to phones, scripts and monitors; peers keep the binary form.
+        // JSON carries no tag, so an agent with a secret key speaks binary only.
         let out = |stream| -> Result<MessagePublisher, NodeError> {
-            let p = MessagePublisher::open(t, run, mine, stream, mine)?;
-            Ok(if opts.field { p.json(me, &opts.frame) } else { p })
+            let p = MessagePublisher::open(t, run, mine, stream, mine, key)?;
+            Ok(if opts.field && !key.is_secret() {
+                p.json(me, &opts.frame)
+            } else {
+                p
+            })
         };
         let field = match opts.field {
             true => Some((Field::new(clock.now(), &peer_ids), out(Stream::Status)?)),
             false => None,
         };
         let discovery = match (opts.field, &spec.cooperation) {
-            (true, Some(_)) => Some(MessageSubscriber::every_agent(t, run, Stream::Belief, MAX_DEPTH)?),
+            (true, Some(_)) => Some(MessageSubscriber::every_agent(t, run, Stream::Belief, MAX_DEPTH, key)?),
             _ => None,
         };
         Ok(Node {

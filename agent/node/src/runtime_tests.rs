@@ -6,7 +6,9 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
 use coloc_filter::{FilterConfig, PathLossModel, Variant};
-use coloc_proto::{Control, Message, MessagePublisher, MessageSubscriber, NodeStats, Origin, Sensors, Stream};
+use coloc_proto::{
+    Control, Message, MessageKey, MessagePublisher, MessageSubscriber, NodeStats, Origin, Sensors, Stream,
+};
 use coloc_transport::mem::MemTransport;
 use coloc_types::{BeliefSummary, SensorBatch, SummaryCluster, TagId, UserId};
 
@@ -18,6 +20,11 @@ const RUN: &str = "rt";
 const TICK_NS: u64 = 500_000_000;
 const ME: UserId = UserId(1);
 const PEER: UserId = UserId(2);
+
+/// The run's secret key: the agent takes only what it tags.
+fn key() -> MessageKey {
+    MessageKey::from_bytes([5; coloc_proto::KEY_LEN])
+}
 
 fn spec() -> AgentSpec {
     AgentSpec {
@@ -76,15 +83,26 @@ impl Stage {
         let clock = Arc::new(ManualClock::new());
         let me = Origin::Agent(ME);
         let mut stage = Stage {
-            world: Some(MessagePublisher::open(&bus, RUN, Origin::World, Stream::Control, Origin::World).unwrap()),
-            sensors: MessagePublisher::open(&bus, RUN, me, Stream::Sensors, Origin::World).unwrap(),
-            control: MessageSubscriber::open(&bus, RUN, me, Stream::Control, 32).unwrap(),
-            peer: MessagePublisher::open(&bus, RUN, Origin::Agent(PEER), Stream::Belief, Origin::Agent(PEER)).unwrap(),
+            world: Some(
+                MessagePublisher::open(&bus, RUN, Origin::World, Stream::Control, Origin::World, &key()).unwrap(),
+            ),
+            sensors: MessagePublisher::open(&bus, RUN, me, Stream::Sensors, Origin::World, &key()).unwrap(),
+            control: MessageSubscriber::open(&bus, RUN, me, Stream::Control, 32, &key()).unwrap(),
+            peer: MessagePublisher::open(
+                &bus,
+                RUN,
+                Origin::Agent(PEER),
+                Stream::Belief,
+                Origin::Agent(PEER),
+                &key(),
+            )
+            .unwrap(),
             clock: Arc::clone(&clock),
             node: None,
         };
         let opts = NodeOptions {
             incarnation: 11,
+            key: key(),
             ..NodeOptions::lockstep(RUN)
         };
         stage.node = Some(std::thread::spawn(move || {
@@ -274,12 +292,21 @@ mod field {
         let me = Origin::Agent(ME);
         let topic = coloc_proto::topic(RUN, me, Stream::Sensors).unwrap();
         let mut phone = bus.publisher(&topic, Qos::Reliable).unwrap();
-        let mut estimates = MessageSubscriber::open(&bus, RUN, me, Stream::Estimate, 32).unwrap();
-        let mut status = MessageSubscriber::open(&bus, RUN, me, Stream::Status, 32).unwrap();
-        let mut control = MessageSubscriber::open(&bus, RUN, me, Stream::Control, 32).unwrap();
-        let mut peer =
-            MessagePublisher::open(&bus, RUN, Origin::Agent(PEER), Stream::Belief, Origin::Agent(PEER)).unwrap();
+        let mut estimates =
+            MessageSubscriber::open(&bus, RUN, me, Stream::Estimate, 32, &MessageKey::public()).unwrap();
+        let mut status = MessageSubscriber::open(&bus, RUN, me, Stream::Status, 32, &MessageKey::public()).unwrap();
+        let mut control = MessageSubscriber::open(&bus, RUN, me, Stream::Control, 32, &MessageKey::public()).unwrap();
+        let mut peer = MessagePublisher::open(
+            &bus,
+            RUN,
+            Origin::Agent(PEER),
+            Stream::Belief,
+            Origin::Agent(PEER),
+            &MessageKey::public(),
+        )
+        .unwrap();
         let stop = Arc::new(AtomicBool::new(false));
+        // A field agent without a key: the phone's JSON is taken.
         let opts = NodeOptions::field(RUN, Arc::clone(&stop), "rt/floor");
         let (c, b) = (Arc::clone(&clock), bus.clone());
         let node = std::thread::spawn(move || run_node(&spec(), &b, &opts, c.as_ref()));

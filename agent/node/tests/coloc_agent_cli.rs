@@ -11,7 +11,7 @@ use std::time::{Duration, Instant};
 
 use coloc_agent::{AgentSpec, AnchorSpec, MapSpec};
 use coloc_filter::{FilterConfig, PathLossModel, Variant};
-use coloc_proto::{Control, Message, MessagePublisher, MessageSubscriber, Origin, Sensors, Stream, topic};
+use coloc_proto::{Control, Message, MessageKey, MessagePublisher, MessageSubscriber, Origin, Sensors, Stream, topic};
 use coloc_transport::iceoryx2::IceoryxTransport;
 use coloc_transport::{IceoryxOptions, Qos, Transport, wait_for_publishers, wait_for_subscribers};
 use coloc_types::{AccelSample, RfidReading, SensorBatch, TagId, UserId};
@@ -172,19 +172,34 @@ fn free_running_agent_skips_bad_messages_and_leaves_on_shutdown() {
     let d = dir("free");
     let path = d.join("agent.json");
     spec().write(&path).unwrap();
+    let key = MessageKey::generate().unwrap();
+    key.write(&d.join("run.key")).unwrap();
     let run = format!("cli{}", std::process::id());
     let world = IceoryxTransport::new(&IceoryxOptions::new(2)).unwrap();
     let agent = Origin::Agent(UserId(7));
-    let mut control = MessageSubscriber::open(&world, &run, agent, Stream::Control, 32).unwrap();
-    let mut estimates = MessageSubscriber::open(&world, &run, agent, Stream::Estimate, 32).unwrap();
+    let mut control = MessageSubscriber::open(&world, &run, agent, Stream::Control, 32, &key).unwrap();
+    let mut estimates = MessageSubscriber::open(&world, &run, agent, Stream::Estimate, 32, &key).unwrap();
     let mut raw = world
         .publisher(&topic(&run, agent, Stream::Sensors).unwrap(), Qos::Reliable)
         .unwrap();
-    let mut sensors = MessagePublisher::open(&world, &run, agent, Stream::Sensors, Origin::World).unwrap();
-    let mut shutdown = MessagePublisher::open(&world, &run, Origin::World, Stream::Control, Origin::World).unwrap();
+    let mut sensors = MessagePublisher::open(&world, &run, agent, Stream::Sensors, Origin::World, &key).unwrap();
+    let mut shutdown =
+        MessagePublisher::open(&world, &run, Origin::World, Stream::Control, Origin::World, &key).unwrap();
+    // Someone without the run's key, saying Shutdown as the world.
+    let mut outsider = MessagePublisher::open(
+        &world,
+        &run,
+        Origin::World,
+        Stream::Control,
+        Origin::World,
+        &MessageKey::public(),
+    )
+    .unwrap();
     let mut child = Command::new(bin())
         .args(["--transport", "iceoryx2", "--max-agents", "2", "--run", &run, "--spec"])
         .arg(&path)
+        .arg("--key-file")
+        .arg(d.join("run.key"))
         .stdout(Stdio::null())
         .stderr(Stdio::piped())
         .spawn()
@@ -196,12 +211,14 @@ fn free_running_agent_skips_bad_messages_and_leaves_on_shutdown() {
     );
     raw.send(b"not a coloc message").unwrap();
     sensors.send(&Message::Control(Control::Shutdown), 0).unwrap(); // wrong kind for the topic
+    assert!(wait_for_subscribers(outsider.inner(), Duration::from_secs(20)).unwrap());
+    outsider.send(&Message::Control(Control::Shutdown), 0).unwrap(); // not the run's key
     three_batches_three_estimates(&mut sensors, &mut estimates, UserId(7));
     shutdown.send(&Message::Control(Control::Shutdown), 0).unwrap();
     let (agent, stats) = bye(&mut control).expect("Bye after Shutdown");
     assert_eq!(agent, UserId(7));
     assert_eq!(stats.steps, 3);
-    assert_eq!(stats.rejected_messages, 2, "{stats:?}");
+    assert_eq!(stats.rejected_messages, 3, "{stats:?}");
     assert!(stats.estimate_bytes > 0);
     drop(shutdown); // tells the agent its Bye arrived
     let status = child.wait().unwrap();
@@ -268,9 +285,10 @@ fn field_agent_runs_from_a_site_file_until_sigterm() {
     let phone = ZenohTransport::new(&ZenohOptions::endpoints(&[&ep], &[])).unwrap();
     let run = format!("field{}", std::process::id());
     let me = Origin::Agent(UserId(1));
-    let mut control = MessageSubscriber::open(&phone, &run, me, Stream::Control, 32).unwrap();
-    let mut estimates = MessageSubscriber::open(&phone, &run, me, Stream::Estimate, 32).unwrap();
-    let mut sensors = MessagePublisher::open(&phone, &run, me, Stream::Sensors, Origin::World).unwrap();
+    let mut control = MessageSubscriber::open(&phone, &run, me, Stream::Control, 32, &MessageKey::public()).unwrap();
+    let mut estimates = MessageSubscriber::open(&phone, &run, me, Stream::Estimate, 32, &MessageKey::public()).unwrap();
+    let mut sensors =
+        MessagePublisher::open(&phone, &run, me, Stream::Sensors, Origin::World, &MessageKey::public()).unwrap();
     let mut child = field_agent(&site, 1, &ep, &run);
     assert!(wait_for_subscribers(sensors.inner(), Duration::from_secs(20)).unwrap());
     assert_eq!(
@@ -346,10 +364,12 @@ fn a_field_agent_discovers_a_peer_and_forgets_it_when_it_leaves() {
     let phone = ZenohTransport::new(&ZenohOptions::endpoints(&[&ep], &[])).unwrap();
     let run = format!("disc{}", std::process::id());
     let [one, two] = [UserId(1), UserId(2)].map(Origin::Agent);
-    let mut status = MessageSubscriber::open(&phone, &run, one, Stream::Status, 32).unwrap();
-    let mut sensors =
-        [one, two].map(|o| MessagePublisher::open(&phone, &run, o, Stream::Sensors, Origin::World).unwrap());
-    let mut estimates = [one, two].map(|o| MessageSubscriber::open(&phone, &run, o, Stream::Estimate, 32).unwrap());
+    let mut status = MessageSubscriber::open(&phone, &run, one, Stream::Status, 32, &MessageKey::public()).unwrap();
+    let mut sensors = [one, two].map(|o| {
+        MessagePublisher::open(&phone, &run, o, Stream::Sensors, Origin::World, &MessageKey::public()).unwrap()
+    });
+    let mut estimates = [one, two]
+        .map(|o| MessageSubscriber::open(&phone, &run, o, Stream::Estimate, 32, &MessageKey::public()).unwrap());
     let mut agents = [1, 2].map(|id| field_agent(&site, id, &ep, &run));
     for (s, e) in sensors.iter().zip(&mut estimates) {
         assert!(wait_for_subscribers(s.inner(), Duration::from_secs(20)).unwrap());

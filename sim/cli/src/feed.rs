@@ -54,6 +54,10 @@ pub struct FeedArgs {
     /// the recording where it is then (a phone switched on late).
     #[arg(long)]
     log_zero_unix_s: Option<f64>,
+    /// The site's message key (`coloc-sim key FILE`; the agents' `--key-file`): batches are
+    /// tagged with it, and the truth is sent binary instead of JSON.
+    #[arg(long)]
+    key_file: Option<PathBuf>,
 }
 
 /// The `--clock-offset-s` values, ns per user.
@@ -224,14 +228,21 @@ pub fn feed(args: FeedArgs) -> Result<()> {
             bail!("--clock-offset-s: no logfile is user {u}");
         }
     }
+    let key = crate::message_key(args.key_file.as_deref())?;
     let mut phones = Vec::new();
     for log in logs {
         let me = Origin::Agent(log.user);
+        let truth = MessagePublisher::open(&t, &run, me, Stream::Truth, Origin::World, &key)?;
         phones.push(Phone {
-            sensors: MessagePublisher::open(&t, &run, me, Stream::Sensors, Origin::World)?,
-            truth: MessagePublisher::open(&t, &run, me, Stream::Truth, Origin::World)?.json(log.user, &site.frame_id()),
-            estimates: MessageSubscriber::open(&t, &run, me, Stream::Estimate, MAX_DEPTH)?,
-            status: MessageSubscriber::open(&t, &run, me, Stream::Status, MAX_DEPTH)?,
+            sensors: MessagePublisher::open(&t, &run, me, Stream::Sensors, Origin::World, &key)?,
+            // JSON carries no tag: a keyed site's truth goes binary.
+            truth: if key.is_secret() {
+                truth
+            } else {
+                truth.json(log.user, &site.frame_id())
+            },
+            estimates: MessageSubscriber::open(&t, &run, me, Stream::Estimate, MAX_DEPTH, &key)?,
+            status: MessageSubscriber::open(&t, &run, me, Stream::Status, MAX_DEPTH, &key)?,
             last_status: None,
             first_fused: Vec::new(),
             zero_ns: 0,

@@ -51,6 +51,12 @@ enum Command {
     Certs(certs::CertsArgs),
     /// A site's zenoh router, for sites whose agents are clients (`[zenoh] mode = "client"`).
     Router(router::RouterArgs),
+    /// Make a message key (32 bytes from the OS, as 64 hex digits, in a new file of mode 0600)
+    /// for `--key-file` of a site's agents, feeders and monitor.
+    Key {
+        /// The new file (an existing one is never overwritten).
+        file: PathBuf,
+    },
     /// Step the filters of a recorded field run (`monitor --record`) again, in lockstep, and
     /// check that they reproduce the recorded estimates exactly.
     Replay(replay::ReplayArgs),
@@ -89,6 +95,14 @@ enum Command {
         #[arg(long, value_name = "CIRCLE")]
         calibrate_on: Option<u32>,
     },
+}
+
+/// The message key in `file` (`--key-file`), or the public key without one.
+fn message_key(file: Option<&std::path::Path>) -> Result<coloc_proto::MessageKey> {
+    match file {
+        Some(path) => Ok(coloc_proto::MessageKey::load(path).context("--key-file")?),
+        None => Ok(coloc_proto::MessageKey::public()),
+    }
 }
 
 fn main() -> ExitCode {
@@ -153,6 +167,12 @@ fn real_main() -> Result<()> {
         Command::Replay(args) => replay::replay(args),
         Command::Certs(args) => certs::certs(args),
         Command::Router(args) => router::router(args),
+        Command::Key { file } => {
+            let key = coloc_proto::MessageKey::generate()?;
+            key.write(&file)?;
+            println!("wrote a new message key to {} (mode 0600)", file.display());
+            Ok(())
+        }
         Command::CalibrateData { kind, path, out } => {
             use coloc_datasets::calibration;
             let report =

@@ -52,6 +52,9 @@ pub struct MonitorArgs {
     /// Stop after this many seconds (default: at SIGINT / SIGTERM).
     #[arg(long)]
     duration_s: Option<f64>,
+    /// The site's message key (the agents' `--key-file`): only messages tagged with it count.
+    #[arg(long)]
+    key_file: Option<PathBuf>,
 }
 
 const TRAIL: usize = 120;
@@ -271,6 +274,7 @@ pub fn monitor(args: MonitorArgs) -> Result<()> {
     let run = args.run.clone().unwrap_or_else(|| site.name.clone());
     check_run(&run).with_context(|| format!("--run {run:?}"))?;
     let map = site.floor_map().context("building the site's floor map")?;
+    let key = crate::message_key(args.key_file.as_deref())?;
     let t = ZenohTransport::new(&ZenohOptions {
         listen: args.zenoh_listen.clone(),
         connect: args.zenoh_connect.clone(),
@@ -333,7 +337,7 @@ pub fn monitor(args: MonitorArgs) -> Result<()> {
                 }
                 let mut v = view.lock().unwrap_or_else(|e| e.into_inner());
                 v.messages += 1;
-                match decode(&bytes) {
+                match decode(&bytes, &key) {
                     Ok((_, msg)) => take(&mut v, &mut scores, w.user, msg),
                     Err(_) => v.rejected += 1,
                 }

@@ -17,7 +17,7 @@ use std::path::PathBuf;
 use anyhow::{Context, Result, bail};
 use coloc_agent::{estimate_report, field_spec};
 use coloc_filter::Variant;
-use coloc_proto::{EstimateReport, Header, Message, Origin, decode, encode_json_into};
+use coloc_proto::{EstimateReport, Header, Message, MessageKey, Origin, decode, encode_json_into};
 use coloc_types::{BeliefSummary, SensorBatch, UserId};
 
 /// The options of `coloc-sim replay`.
@@ -67,7 +67,7 @@ fn read(path: &PathBuf) -> Result<(BTreeMap<UserId, Recorded>, Summaries)> {
             continue;
         };
         let owner = UserId(owner);
-        let Ok((_, msg)) = decode(&m.data) else {
+        let Ok((_, msg)) = decode(&m.data, &MessageKey::public()) else {
             // Refused by the agents too (the recording keeps what was sent, garbage included).
             continue;
         };
@@ -89,7 +89,7 @@ fn as_recorded(report: &EstimateReport) -> Result<EstimateReport> {
     let header = Header::for_message(&msg, Origin::Agent(report.estimate.user), 0, 0);
     let mut out = Vec::new();
     encode_json_into(&header, &msg, report.estimate.user, "replay", &mut out)?;
-    match decode(&out)?.1 {
+    match decode(&out, &MessageKey::public())?.1 {
         Message::Estimate(mut e) => {
             e.filter_ns = 0;
             Ok(e)

@@ -520,7 +520,7 @@ fn the_monitor_records_scores_and_shows_the_agents() {
     let mut kinds = std::collections::BTreeSet::new();
     for m in mcap::MessageStream::new(&bytes).expect("MCAP") {
         let m = m.expect("a record");
-        if let Err(e) = coloc_proto::decode(&m.data) {
+        if let Err(e) = coloc_proto::decode(&m.data, &coloc_proto::MessageKey::public()) {
             panic!("{}: {e}", m.channel.topic);
         }
         kinds.insert(m.channel.topic.rsplit('/').next().expect("stream").to_string());

@@ -9,7 +9,7 @@
 use std::hint::black_box;
 
 use coloc_proto::{
-    Control, EstimateReport, Header, Message, Origin, Sensors, SummaryRef, decode, encode_into, encoded_len,
+    Control, EstimateReport, Header, Message, MessageKey, Origin, Sensors, SummaryRef, decode, encode_into, encoded_len,
 };
 use coloc_types::{
     AccelSample, BeliefSummary, Estimate, MagSample, RfidReading, SensorBatch, SummaryCluster, TagId, UserId,
@@ -107,21 +107,22 @@ fn messages() -> Vec<(&'static str, Message)> {
 }
 
 fn bench(c: &mut Criterion) {
+    let key = MessageKey::generate().unwrap();
     for (name, msg) in messages() {
         let header = Header::for_message(&msg, Origin::Agent(UserId(3)), 1234, 1_700_000_000_000_000_000);
         let mut buf = Vec::with_capacity(4096);
-        encode_into(&header, &msg, &mut buf).unwrap();
+        encode_into(&header, &msg, &key, &mut buf).unwrap();
         eprintln!("{name}: {} bytes encoded", encoded_len(&msg).unwrap());
         c.bench_function(&format!("encode/{name}"), |b| {
             b.iter(|| {
                 buf.clear();
-                encode_into(black_box(&header), black_box(&msg), &mut buf).unwrap();
+                encode_into(black_box(&header), black_box(&msg), &key, &mut buf).unwrap();
                 black_box(buf.len())
             })
         });
         let bytes = buf.clone();
         c.bench_function(&format!("decode/{name}"), |b| {
-            b.iter(|| decode(black_box(&bytes)).unwrap())
+            b.iter(|| decode(black_box(&bytes), &key).unwrap())
         });
     }
 }

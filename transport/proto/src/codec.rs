@@ -11,9 +11,11 @@
 //! | 11 | 8 | sequence number (per sender and stream) |
 //! | 19 | 8 | timestamp, ns (when the sender encoded it) |
 //! | 27 | .. | payload: the message (`messages.rs`, the vocabulary's types), bincode 2 `standard()` (varint) |
+//! | end − 16 | 16 | tag: HMAC-SHA256 of everything before it, truncated ([`crate::MessageKey`], `key.rs`) |
 //!
 //! (The JSON form of the same messages is `json.rs`.) Decoding never panics. Every failure is a [`CodecError`]: short input, wrong magic, another
-//! schema version, an unknown kind, more than [`MAX_MESSAGE_BYTES`], bytes after the payload, or
+//! schema version, an unknown kind, more than [`MAX_MESSAGE_BYTES`], a tag that the receiver's
+//! key does not verify (checked before the payload is parsed), bytes after the payload, or
 //! a payload that does not decode. The payload must also be the canonical encoding of the value
 //! it decodes to (bincode accepts over-long varints; we do not), so every accepted buffer is
 //! exactly `encode(decode(buffer))`.
@@ -23,6 +25,7 @@ use bincode::error::DecodeError;
 use serde::Serialize;
 use serde::de::DeserializeOwned;
 
+use crate::key::{MessageKey, TAG_LEN};
 use crate::messages::Message;
 use crate::topics::Origin;
 
@@ -31,8 +34,8 @@ pub const MAGIC: [u8; 4] = *b"CLOC";
 /// The schema version this build writes and the only one it reads (2: the samples are the
 /// vocabulary's types; an RFID reading no longer carries a reader number; 3: an estimate
 /// carries a heading, and agents publish a status; 4: a summary names its wearer's tags, an
-/// estimate the peer summaries its step was given).
-pub const SCHEMA_VERSION: u16 = 4;
+/// estimate the peer summaries its step was given; 5: every envelope ends with a tag).
+pub const SCHEMA_VERSION: u16 = 5;
 /// Size of the fixed envelope header in bytes.
 pub const HEADER_LEN: usize = 27;
 /// Largest accepted envelope (header + payload), bytes. Also the bincode decode limit.
@@ -209,6 +212,10 @@ pub enum CodecError {
     /// weights that do not sum to 1, more clusters than any filter publishes…).
     #[error("implausible content: {0}")]
     Implausible(String),
+    /// The tag does not verify under the receiver's key (made without the run's key, or altered
+    /// on the way), or a secret-keyed receiver got a message that carries no tag (JSON).
+    #[error("not authenticated: {0}")]
+    Unauthenticated(&'static str),
 }
 
 impl CodecError {
@@ -224,6 +231,7 @@ impl CodecError {
             Self::KindMismatch { .. } => "wrong-kind",
             Self::NonFinite => "non-finite",
             Self::Implausible(_) => "implausible",
+            Self::Unauthenticated(_) => "unauthenticated",
         }
     }
 }
@@ -254,13 +262,14 @@ fn encode_payload(msg: &Message, out: &mut Vec<u8>) -> Result<(), CodecError> {
     }
 }
 
-/// Appends the encoding of `msg` under `header` to `out` (which is not cleared).
+/// Appends the encoding of `msg` under `header`, tagged with `key`, to `out` (which is not
+/// cleared).
 ///
 /// Fails with [`CodecError::KindMismatch`] if `header.kind` is not `msg.kind()`,
 /// [`CodecError::UnsupportedVersion`] if `header.version` is not [`SCHEMA_VERSION`] and
 /// [`CodecError::Oversized`] if the envelope would exceed [`MAX_MESSAGE_BYTES`] (then `out` is
 /// left as it was).
-pub fn encode_into(header: &Header, msg: &Message, out: &mut Vec<u8>) -> Result<(), CodecError> {
+pub fn encode_into(header: &Header, msg: &Message, key: &MessageKey, out: &mut Vec<u8>) -> Result<(), CodecError> {
     if header.kind != msg.kind() {
         return Err(CodecError::KindMismatch {
             expected: header.kind,
@@ -276,6 +285,8 @@ pub fn encode_into(header: &Header, msg: &Message, out: &mut Vec<u8>) -> Result<
     let start = out.len();
     write_header(header, out);
     let result = encode_payload(msg, out);
+    let tag = key.tag(&out[start..]);
+    out.extend_from_slice(&tag);
     let len = out.len() - start;
     if result.is_err() || len > MAX_MESSAGE_BYTES {
         out.truncate(start);
@@ -290,10 +301,10 @@ pub fn encode_into(header: &Header, msg: &Message, out: &mut Vec<u8>) -> Result<
     Ok(())
 }
 
-/// Encodes `msg` under `header` (see [`encode_into`]).
-pub fn encode(header: &Header, msg: &Message) -> Result<Vec<u8>, CodecError> {
-    let mut out = Vec::with_capacity(HEADER_LEN + 64);
-    encode_into(header, msg, &mut out)?;
+/// Encodes `msg` under `header`, tagged with `key` (see [`encode_into`]).
+pub fn encode(header: &Header, msg: &Message, key: &MessageKey) -> Result<Vec<u8>, CodecError> {
+    let mut out = Vec::with_capacity(HEADER_LEN + TAG_LEN + 64);
+    encode_into(header, msg, key, &mut out)?;
     Ok(out)
 }
 
@@ -309,7 +320,7 @@ pub fn encoded_len(msg: &Message) -> Result<usize, CodecError> {
         Message::Truth(v) => bincode::serde::encode_into_writer(v, &mut sizer, config()),
     };
     r.map_err(|e| CodecError::Malformed(e.to_string()))?;
-    Ok(HEADER_LEN + sizer.bytes_written)
+    Ok(HEADER_LEN + sizer.bytes_written + TAG_LEN)
 }
 
 fn read_array<const N: usize>(bytes: &[u8], at: usize) -> Result<[u8; N], CodecError> {
@@ -381,12 +392,21 @@ fn decode_body<T: DeserializeOwned + Serialize>(payload: &[u8]) -> Result<T, Cod
     Ok(value)
 }
 
-/// Decodes one binary envelope ([`crate::decode`] takes JSON too).
-pub fn decode_envelope(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
+/// Decodes one binary envelope whose tag `key` verifies ([`crate::decode`] takes JSON too).
+pub fn decode_envelope(bytes: &[u8], key: &MessageKey) -> Result<(Header, Message), CodecError> {
     let header = decode_header(bytes)?;
-    let payload = bytes
-        .get(HEADER_LEN..)
-        .ok_or(CodecError::Truncated { len: bytes.len() })?;
+    if bytes.len() < HEADER_LEN + TAG_LEN {
+        return Err(CodecError::Truncated { len: bytes.len() });
+    }
+    let (signed, tag) = bytes.split_at(bytes.len() - TAG_LEN);
+    if !key.verify(signed, tag) {
+        return Err(CodecError::Unauthenticated(if key.is_secret() {
+            "the tag does not verify under the run's key"
+        } else {
+            "the tag does not verify (corrupted, or made with a secret key)"
+        }));
+    }
+    let payload = &signed[HEADER_LEN..];
     let msg = match header.kind {
         MessageKind::Sensors => Message::Sensors(decode_body(payload)?),
         MessageKind::Belief => Message::Belief(decode_body(payload)?),
@@ -410,7 +430,6 @@ pub(crate) fn check_content(msg: &Message) -> Result<(), CodecError> {
 
 #[cfg(test)]
 pub(crate) mod tests {
-    use super::decode_envelope as decode;
     use super::*;
     use crate::messages::{Control, EstimateReport, NodeStats, Sensors};
     use coloc_types::{
@@ -574,8 +593,22 @@ pub(crate) mod tests {
         ]
     }
 
+    /// The run key of these tests.
+    pub(crate) fn key() -> MessageKey {
+        MessageKey::from_bytes([7; crate::KEY_LEN])
+    }
+
+    fn decode(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
+        decode_envelope(bytes, &key())
+    }
+
     fn enc(msg: &Message) -> Vec<u8> {
-        encode(&Header::for_message(msg, Origin::Agent(UserId(7)), 42, 1_000), msg).unwrap()
+        encode(
+            &Header::for_message(msg, Origin::Agent(UserId(7)), 42, 1_000),
+            msg,
+            &key(),
+        )
+        .unwrap()
     }
 
     #[test]
@@ -604,65 +637,105 @@ pub(crate) mod tests {
         let bytes = encode(
             &Header::for_message(&msg, Origin::Agent(UserId(0x0102_0304)), 5, 6),
             &msg,
+            &key(),
         )
         .unwrap();
         assert_eq!(&bytes[..4], b"CLOC");
-        assert_eq!(&bytes[4..6], &[4, 0]);
+        assert_eq!(&bytes[4..6], &[5, 0]);
         assert_eq!(bytes[6], 4);
         assert_eq!(&bytes[7..11], &[4, 3, 2, 1]);
         assert_eq!(bytes[11], 5);
         assert_eq!(bytes[19], 6);
-        assert_eq!(bytes.len(), HEADER_LEN + 1);
+        assert_eq!(bytes.len(), HEADER_LEN + 1 + TAG_LEN);
+        assert_eq!(bytes[HEADER_LEN + 1..], key().tag(&bytes[..HEADER_LEN + 1]));
+    }
+
+    /// `body` (header and payload) with the tag the run's key gives it: what an insider could
+    /// send.
+    fn tagged(body: &[u8]) -> Vec<u8> {
+        let mut out = body.to_vec();
+        out.extend_from_slice(&key().tag(body));
+        out
+    }
+
+    fn untagged(bytes: &[u8]) -> &[u8] {
+        &bytes[..bytes.len() - TAG_LEN]
     }
 
     #[test]
     fn each_error() {
         let msg = &samples()[2];
         let good = enc(msg);
+        let body = untagged(&good);
         assert_eq!(decode(&[]), Err(CodecError::Truncated { len: 0 }));
         assert_eq!(decode(b"CL"), Err(CodecError::Truncated { len: 2 }));
         assert_eq!(decode(&good[..10]), Err(CodecError::Truncated { len: 10 }));
+        assert_eq!(decode(&good[..good.len() - 1]).unwrap_err().reason(), "unauthenticated");
         assert!(matches!(
-            decode(&good[..good.len() - 1]),
+            decode(&tagged(&body[..body.len() - 1])),
             Err(CodecError::Truncated { .. })
         ));
         assert!(matches!(decode(b"XLOC\x01\x00"), Err(CodecError::BadMagic { .. })));
         let mut v7 = good.clone();
         v7[4] = 7;
         let err = decode(&v7).unwrap_err();
-        assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 4 });
+        assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 5 });
         assert_eq!(
             err.to_string(),
-            "schema version 7 is not supported (this build speaks 4)"
+            "schema version 7 is not supported (this build speaks 5)"
         );
         let mut k = good.clone();
         k[6] = 9;
         assert_eq!(decode(&k), Err(CodecError::UnknownKind(9)));
-        let mut trailing = good.clone();
+        let mut trailing = body.to_vec();
         trailing.push(0);
-        assert_eq!(decode(&trailing), Err(CodecError::TrailingBytes { extra: 1 }));
+        assert_eq!(decode(&tagged(&trailing)), Err(CodecError::TrailingBytes { extra: 1 }));
         let big = vec![0u8; MAX_MESSAGE_BYTES + 1];
         assert!(matches!(decode(&big), Err(CodecError::Oversized { .. })));
         // A control payload with an unknown variant index.
-        let mut bad = enc(&Message::Control(Control::Shutdown));
+        let mut bad = untagged(&enc(&Message::Control(Control::Shutdown))).to_vec();
         bad[HEADER_LEN] = 200;
-        assert!(matches!(decode(&bad), Err(CodecError::Malformed(_))));
+        assert!(matches!(decode(&tagged(&bad)), Err(CodecError::Malformed(_))));
         // An over-long varint for the agent id (3 as a 0xfb-prefixed u16) decodes in bincode but
         // is not canonical.
-        let mut long = good[..HEADER_LEN].to_vec();
+        let mut long = body[..HEADER_LEN].to_vec();
         long.extend_from_slice(&[0xfb, 3, 0]);
-        long.extend_from_slice(&good[HEADER_LEN + 1..]);
-        assert_eq!(decode(&long), Err(CodecError::NonCanonical));
+        long.extend_from_slice(&body[HEADER_LEN + 1..]);
+        assert_eq!(decode(&tagged(&long)), Err(CodecError::NonCanonical));
         let h = Header::for_message(&Message::Control(Control::Shutdown), Origin::World, 0, 0);
-        assert!(matches!(encode(&h, msg), Err(CodecError::KindMismatch { .. })));
+        assert!(matches!(encode(&h, msg, &key()), Err(CodecError::KindMismatch { .. })));
         let h = Header {
             version: 1,
             ..Header::for_message(msg, Origin::World, 0, 0)
         };
         assert!(matches!(
-            encode(&h, msg),
+            encode(&h, msg, &key()),
             Err(CodecError::UnsupportedVersion { got: 1, .. })
         ));
+    }
+
+    #[test]
+    fn only_the_runs_key_makes_a_message_the_run_takes() {
+        let msg = &samples()[2];
+        let h = Header::for_message(msg, Origin::Agent(UserId(2)), 0, 0);
+        let other = encode(&h, msg, &MessageKey::from_bytes([8; crate::KEY_LEN])).unwrap();
+        let public = encode(&h, msg, &MessageKey::public()).unwrap();
+        for bytes in [&other, &public] {
+            let e = decode(bytes).unwrap_err();
+            assert_eq!(e.reason(), "unauthenticated", "{e}");
+        }
+        // The public key still catches corruption, and takes what it made.
+        assert_eq!(decode_envelope(&public, &MessageKey::public()).unwrap().1, *msg);
+        let mut flipped = public.clone();
+        flipped[HEADER_LEN + 2] ^= 4;
+        assert_eq!(
+            decode_envelope(&flipped, &MessageKey::public()).unwrap_err().reason(),
+            "unauthenticated"
+        );
+        assert_eq!(
+            decode_envelope(&enc(msg), &MessageKey::public()).unwrap_err().reason(),
+            "unauthenticated"
+        );
     }
 
     #[test]
@@ -702,7 +775,12 @@ pub(crate) mod tests {
         });
         let mut out = vec![1, 2, 3];
         assert!(matches!(
-            encode_into(&Header::for_message(&huge, Origin::World, 0, 0), &huge, &mut out),
+            encode_into(
+                &Header::for_message(&huge, Origin::World, 0, 0),
+                &huge,
+                &key(),
+                &mut out
+            ),
             Err(CodecError::Oversized { .. })
         ));
         assert_eq!(out, vec![1, 2, 3]);
@@ -711,62 +789,92 @@ pub(crate) mod tests {
         claim.truncate(HEADER_LEN + 1);
         claim.push(0xfd); // u64 varint follows
         claim.extend_from_slice(&(1u64 << 40).to_le_bytes());
-        assert!(decode(&claim).is_err());
+        assert!(decode(&tagged(&claim)).is_err());
     }
 
-    /// ≥ 100 000 random and mutated envelopes: never a panic; each one an error or a message
-    /// whose encoding is exactly the input.
-    #[test]
-    fn fuzz_decode_never_panics() {
-        let mut rng = ChaCha8Rng::seed_from_u64(0xC010C);
-        let valid: Vec<Vec<u8>> = samples().iter().map(enc).collect();
-        let (mut ok, mut err) = (0u32, 0u32);
-        let total = 120_000;
-        for i in 0..total {
-            let mut buf = valid[rng.random_range(0..valid.len())].clone();
-            match i % 6 {
-                0 => {
-                    let n = rng.random_range(0..300);
-                    buf = (0..n).map(|_| rng.random()).collect();
-                    if rng.random_bool(0.5) && buf.len() >= 6 {
-                        buf[..4].copy_from_slice(&MAGIC);
-                        buf[4..6].copy_from_slice(&SCHEMA_VERSION.to_le_bytes());
-                        if buf.len() > 6 {
-                            buf[6] = rng.random_range(1..=4);
-                        }
-                    }
-                }
-                1 => {
-                    for _ in 0..rng.random_range(1..4) {
-                        let at = rng.random_range(0..buf.len());
-                        buf[at] ^= 1 << rng.random_range(0..8);
-                    }
-                }
-                2 => {
-                    let at = rng.random_range(0..=buf.len());
-                    buf.insert(at, rng.random());
-                }
-                3 => {
-                    let at = rng.random_range(0..buf.len());
-                    buf.remove(at);
-                }
-                4 => {
-                    let at = rng.random_range(0..buf.len());
-                    buf.truncate(at);
-                }
-                _ => {
-                    // Mutate only the payload, keeping a valid header.
-                    if buf.len() > HEADER_LEN {
-                        let at = rng.random_range(HEADER_LEN..buf.len());
-                        buf[at] = rng.random();
+    /// One random mutation of `buf`, of kind `class` (0..6): random bytes (half of them with a
+    /// valid magic, version and kind), bit flips, an inserted, removed or replaced byte, a cut.
+    fn mutate(rng: &mut ChaCha8Rng, buf: &mut Vec<u8>, class: u32) {
+        match class {
+            0 => {
+                let n = rng.random_range(0..300);
+                *buf = (0..n).map(|_| rng.random()).collect();
+                if rng.random_bool(0.5) && buf.len() >= 6 {
+                    buf[..4].copy_from_slice(&MAGIC);
+                    buf[4..6].copy_from_slice(&SCHEMA_VERSION.to_le_bytes());
+                    if buf.len() > 6 {
+                        buf[6] = rng.random_range(1..=6);
                     }
                 }
             }
+            1 => {
+                for _ in 0..rng.random_range(1..4) {
+                    let at = rng.random_range(0..buf.len());
+                    buf[at] ^= 1 << rng.random_range(0..8);
+                }
+            }
+            2 => {
+                let at = rng.random_range(0..=buf.len());
+                buf.insert(at, rng.random());
+            }
+            3 => {
+                let at = rng.random_range(0..buf.len());
+                buf.remove(at);
+            }
+            4 => {
+                let at = rng.random_range(0..buf.len());
+                buf.truncate(at);
+            }
+            _ => {
+                if buf.len() > HEADER_LEN {
+                    let at = rng.random_range(HEADER_LEN..buf.len());
+                    buf[at] = rng.random();
+                }
+            }
+        }
+    }
+
+    /// 10⁶ random and mutated real envelopes: never a panic, and not one that differs from the
+    /// message it was made from is taken (the tag).
+    #[test]
+    fn a_million_fuzzed_envelopes_never_panic_and_no_altered_one_is_taken() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0xC010C);
+        let valid: Vec<Vec<u8>> = samples().iter().map(enc).collect();
+        let (mut altered, mut unchanged_taken) = (0u32, 0u32);
+        for i in 0..1_000_000 {
+            let original = &valid[rng.random_range(0..valid.len())];
+            let mut buf = original.clone();
+            mutate(&mut rng, &mut buf, i % 6);
+            let taken = decode(&buf).is_ok();
+            if buf == *original {
+                unchanged_taken += u32::from(taken);
+            } else {
+                altered += 1;
+                assert!(!taken, "an altered envelope was taken: {buf:02x?}");
+            }
+        }
+        eprintln!("fuzz: {altered} altered, none taken; {unchanged_taken} unchanged, taken");
+        assert!(altered > 990_000, "{altered}");
+    }
+
+    /// Mutated bytes under a valid tag (what a process holding the key could send) exercise the
+    /// payload decoder itself: never a panic; each an error or a message whose encoding is
+    /// exactly the input.
+    #[test]
+    fn fuzzed_payloads_under_a_valid_tag_never_panic() {
+        let mut rng = ChaCha8Rng::seed_from_u64(0xC010D);
+        let valid: Vec<Vec<u8>> = samples().iter().map(|m| untagged(&enc(m)).to_vec()).collect();
+        let (mut ok, mut err) = (0u32, 0u32);
+        let total = 120_000;
+        for i in 0..total {
+            let mut body = valid[rng.random_range(0..valid.len())].clone();
+            mutate(&mut rng, &mut body, i % 6);
+            let buf = tagged(&body);
             match decode(&buf) {
                 Ok((h, msg)) => {
                     ok += 1;
                     assert_eq!(
-                        encode(&h, &msg).unwrap(),
+                        encode(&h, &msg, &key()).unwrap(),
                         buf,
                         "accepted bytes must re-encode identically"
                     );
@@ -774,8 +882,7 @@ pub(crate) mod tests {
                 Err(_) => err += 1,
             }
         }
-        eprintln!("fuzz: {ok} accepted, {err} rejected");
-        assert_eq!(ok + err, total);
+        eprintln!("fuzz under a valid tag: {ok} accepted, {err} rejected");
         assert!(err > total / 2, "most mutations must be rejected ({err} of {total})");
     }
 }

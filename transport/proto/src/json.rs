@@ -28,6 +28,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::Value;
 
 use crate::codec::{CodecError, Header, MAX_MESSAGE_BYTES, MessageKind};
+use crate::key::MessageKey;
 use crate::messages::{Control, EstimateReport, Message, Sensors, Status, SummaryRef, Truth};
 use crate::topics::Origin;
 use coloc_types::{BeliefSummary, Estimate, SensorBatch, SummaryCluster, UserId};
@@ -204,11 +205,13 @@ fn parse_error(bytes: &[u8], e: &serde_json::Error) -> CodecError {
 
 /// Decodes one message in either form: JSON when the first byte that is not white space is
 /// `{`, else the binary envelope (`codec.rs`).
-pub fn decode_any(bytes: &[u8]) -> Result<(Header, Message), CodecError> {
-    if looks_like_json(bytes) {
-        decode(bytes)
-    } else {
-        crate::codec::decode_envelope(bytes)
+pub fn decode_any(bytes: &[u8], key: &MessageKey) -> Result<(Header, Message), CodecError> {
+    match (looks_like_json(bytes), key.is_secret()) {
+        (true, false) => decode(bytes),
+        (true, true) => Err(CodecError::Unauthenticated(
+            "a JSON message carries no tag, and this receiver takes only messages tagged with its run's key",
+        )),
+        (false, _) => crate::codec::decode_envelope(bytes, key),
     }
 }
 
@@ -329,7 +332,9 @@ mod tests {
             }
             encoded.expect("encodes");
             assert!(looks_like_json(&out));
-            let (h, back) = decode_any(&out).expect("decodes");
+            let (h, back) = decode_any(&out, &MessageKey::public()).expect("decodes");
+            let refused = decode_any(&out, &crate::codec::tests::key()).expect_err("a keyed receiver");
+            assert_eq!(refused.reason(), "unauthenticated");
             assert_eq!(
                 (h.version, h.seq, h.sender),
                 (JSON_VERSION, 4, Origin::Agent(UserId(2)))
@@ -406,9 +411,14 @@ mod tests {
             (b"{\"version\":1}".to_vec(), "malformed"),
         ];
         for (bytes, reason) in cases {
-            let e = decode_any(&bytes).expect_err(&String::from_utf8_lossy(&bytes));
+            let e = decode_any(&bytes, &MessageKey::public()).expect_err(&String::from_utf8_lossy(&bytes));
             assert_eq!(e.reason(), reason, "{e}: {}", String::from_utf8_lossy(&bytes));
         }
-        assert_eq!(decode_any(b"garbage").expect_err("garbage").reason(), "not-coloc");
+        assert_eq!(
+            decode_any(b"garbage", &MessageKey::public())
+                .expect_err("garbage")
+                .reason(),
+            "not-coloc"
+        );
     }
 }

@@ -4,8 +4,8 @@
 //!   ([`coloc_types::BeliefSummary`]), estimates out ([`EstimateReport`]), and the lockstep
 //!   [`Control`] messages. Samples, summaries and estimates are the vocabulary's own types.
 //! - The envelope and its codec ([`encode`], [`decode`]): magic, schema version, kind, sender,
-//!   sequence number and timestamp around a bincode payload, with a size limit; bad bytes give
-//!   a [`CodecError`], never a panic. `codec.rs` is the only file that names bincode.
+//!   sequence number and timestamp around a bincode payload, with a size limit, ending in a tag
+//!   under the run's [`MessageKey`] (`key.rs`); bad bytes give a [`CodecError`], never a panic. `codec.rs` is the only file that names bincode.
 //! - The JSON contract (`json.rs`, schemas in `schemas/`): the same messages as JSON objects, for
 //!   phones, scripts and monitors in any language; [`decode`] takes either form, a
 //!   [`MessagePublisher::json`] writes JSON.
@@ -18,6 +18,7 @@
 
 mod codec;
 mod json;
+mod key;
 mod messages;
 mod ports;
 mod topics;
@@ -27,6 +28,7 @@ pub use codec::{
     decode_header, encode, encode_into, encoded_len,
 };
 pub use json::{JSON_SCHEMAS, JSON_VERSION, decode_any as decode, encode_json_into, looks_like_json};
+pub use key::{KEY_LEN, KeyError, MessageKey, TAG_LEN, hex, random_bytes};
 pub use messages::{
     Control, EstimateReport, FilterHealth, InputStatus, Message, NodeStats, PeerStatus, Sensors, Status, SummaryRef,
     Truth, Versions,
@@ -45,6 +47,9 @@ pub enum ProtoError {
     /// An agent id that is reserved.
     #[error("agent id {0} is reserved for the world")]
     ReservedId(u32),
+    /// A key that could not be made or read.
+    #[error(transparent)]
+    Key(#[from] KeyError),
     /// A message that does not encode.
     #[error(transparent)]
     Codec(#[from] CodecError),

@@ -10,6 +10,7 @@ use coloc_types::UserId;
 
 use crate::codec::{self, CodecError, Header};
 use crate::json::encode_json_into;
+use crate::key::MessageKey;
 use crate::topics::{Origin, Stream, topic};
 use crate::{Message, ProtoError};
 
@@ -19,6 +20,7 @@ use crate::{Message, ProtoError};
 pub struct MessagePublisher {
     inner: Box<dyn Publisher>,
     sender: Origin,
+    key: MessageKey,
     /// JSON: the agent whose topic this is, and the floor frame of estimates.
     json: Option<(UserId, String)>,
     next_seq: u64,
@@ -29,23 +31,25 @@ pub struct MessagePublisher {
 
 impl MessagePublisher {
     /// A publisher of `sender` on the `stream` topic of `scope` in run `run`, with the stream's
-    /// quality of service.
+    /// quality of service, tagging its envelopes with `key`.
     pub fn open(
         transport: &dyn Transport,
         run: &str,
         scope: Origin,
         stream: Stream,
         sender: Origin,
+        key: &MessageKey,
     ) -> Result<Self, ProtoError> {
         let inner = transport.publisher(&topic(run, scope, stream)?, stream.qos())?;
-        Ok(Self::new(inner, sender))
+        Ok(Self::new(inner, sender, key))
     }
 
-    /// Wraps `inner`; envelopes name `sender`.
-    pub fn new(inner: Box<dyn Publisher>, sender: Origin) -> Self {
+    /// Wraps `inner`; envelopes name `sender` and are tagged with `key`.
+    pub fn new(inner: Box<dyn Publisher>, sender: Origin, key: &MessageKey) -> Self {
         Self {
             inner,
             sender,
+            key: key.clone(),
             json: None,
             next_seq: 0,
             buf: Vec::with_capacity(512),
@@ -71,7 +75,7 @@ impl MessagePublisher {
                 self.inner.send_as(&self.buf, Encoding::Json)?;
             }
             None => {
-                codec::encode_into(&header, msg, &mut self.buf)?;
+                codec::encode_into(&header, msg, &self.key, &mut self.buf)?;
                 self.inner.send(&self.buf)?;
             }
         }
@@ -103,6 +107,7 @@ impl MessagePublisher {
 #[derive(Debug)]
 pub struct MessageSubscriber {
     inner: Box<dyn Subscriber>,
+    key: MessageKey,
     rejected: u64,
     by_reason: BTreeMap<&'static str, u64>,
     last_error: Option<CodecError>,
@@ -110,49 +115,62 @@ pub struct MessageSubscriber {
 
 impl MessageSubscriber {
     /// A subscriber on the `stream` topic of `scope` in run `run`, holding at most `depth`
-    /// unread messages.
+    /// unread messages, taking those `key` verifies.
     pub fn open(
         transport: &dyn Transport,
         run: &str,
         scope: Origin,
         stream: Stream,
         depth: usize,
+        key: &MessageKey,
     ) -> Result<Self, ProtoError> {
-        Ok(Self::new(transport.subscriber(&topic(run, scope, stream)?, depth)?))
+        Ok(Self::new(
+            transport.subscriber(&topic(run, scope, stream)?, depth)?,
+            key,
+        ))
     }
 
     /// A subscriber on the `stream` topics of every agent of run `run` (a pattern: mem and
     /// zenoh only).
-    pub fn every_agent(transport: &dyn Transport, run: &str, stream: Stream, depth: usize) -> Result<Self, ProtoError> {
+    pub fn every_agent(
+        transport: &dyn Transport,
+        run: &str,
+        stream: Stream,
+        depth: usize,
+        key: &MessageKey,
+    ) -> Result<Self, ProtoError> {
         Ok(Self::new(
             transport.subscriber(&crate::topics::every_agent(run, stream)?, depth)?,
+            key,
         ))
     }
 
-    /// Wraps `inner`.
-    pub fn new(inner: Box<dyn Subscriber>) -> Self {
+    /// Wraps `inner`; takes the messages `key` verifies.
+    pub fn new(inner: Box<dyn Subscriber>, key: &MessageKey) -> Self {
         Self {
             inner,
+            key: key.clone(),
             rejected: 0,
             by_reason: BTreeMap::new(),
             last_error: None,
         }
     }
 
-    /// The next decodable message, if one is queued; never blocks. A message from an agent
-    /// under another agent's key (`coloc/RUN/2/belief` saying it is from agent 1) is refused as
-    /// `wrong-agent`: where the network does not check who publishes where (no access control),
-    /// the key is the only claim the body can be held to.
+    /// The next decodable message, if one is queued; never blocks. A message whose sender may
+    /// not publish under its key ([`crate::topics::may_send_on`]: `coloc/RUN/2/belief` saying it
+    /// is from agent 1, the world's control from an agent, an estimate of agent 2 from the
+    /// world) is refused as `wrong-agent`: where the network does not check who publishes where
+    /// (no access control), the key is the only claim the body can be held to.
     pub fn try_recv(&mut self) -> Result<Option<(Header, Message)>, ProtoError> {
         while let Some((key, bytes)) = self.inner.try_recv_keyed()? {
-            match crate::json::decode_any(&bytes) {
-                Ok((h, m)) => match (h.sender, crate::topics::agent_in_key(&key)) {
-                    (Origin::Agent(sender), Some(owner)) if sender != owner => {
-                        self.rejected += 1;
-                        *self.by_reason.entry("wrong-agent").or_default() += 1;
+            match crate::json::decode_any(&bytes, &self.key) {
+                Ok((h, m)) => {
+                    if crate::topics::may_send_on(&key, h.sender) {
+                        return Ok(Some((h, m)));
                     }
-                    _ => return Ok(Some((h, m))),
-                },
+                    self.rejected += 1;
+                    *self.by_reason.entry("wrong-agent").or_default() += 1;
+                }
                 Err(e) => {
                     self.rejected += 1;
                     *self.by_reason.entry(e.reason()).or_default() += 1;
@@ -211,28 +229,36 @@ mod tests {
     use coloc_transport::mem::MemTransport;
     use coloc_types::UserId;
 
+    fn key() -> MessageKey {
+        crate::codec::tests::key()
+    }
+
     #[test]
     fn typed_round_trip_and_rejects() {
         let bus = MemTransport::new();
         let me = Origin::Agent(UserId(1));
-        let mut sub = MessageSubscriber::open(&bus, "typed", me, Stream::Control, 8).unwrap();
+        let mut sub = MessageSubscriber::open(&bus, "typed", me, Stream::Control, 8, &key()).unwrap();
         let mut raw = bus
             .publisher(&topic("typed", me, Stream::Control).unwrap(), Qos::Reliable)
             .unwrap();
-        let mut publisher = MessagePublisher::open(&bus, "typed", me, Stream::Control, me).unwrap();
+        let mut publisher = MessagePublisher::open(&bus, "typed", me, Stream::Control, me, &key()).unwrap();
+        let mut outsider =
+            MessagePublisher::open(&bus, "typed", me, Stream::Control, me, &MessageKey::public()).unwrap();
         let done = Message::Control(Control::Done {
             agent: UserId(1),
             tick: 5,
         });
         let n = publisher.send(&done, 77).unwrap();
         raw.send(b"garbage").unwrap();
+        outsider.send(&Message::Control(Control::Shutdown), 78).unwrap();
         let n2 = publisher.send(&Message::Control(Control::Shutdown), 78).unwrap();
         let (h, m) = sub.recv_timeout(Duration::from_secs(1)).unwrap().unwrap();
         assert_eq!((h.sender, h.seq, h.stamp_ns, m), (me, 0, 77, done));
         let (h, m) = sub.try_recv().unwrap().unwrap();
         assert_eq!((h.seq, m), (1, Message::Control(Control::Shutdown)));
-        assert_eq!(sub.rejected(), 1);
-        assert!(matches!(sub.last_error(), Some(CodecError::BadMagic { .. })));
+        assert_eq!(sub.rejected(), 2);
+        assert_eq!(sub.rejected_by_reason().get("not-coloc"), Some(&1));
+        assert!(matches!(sub.last_error(), Some(CodecError::Unauthenticated(_))));
         assert_eq!(publisher.messages_sent(), 2);
         assert_eq!(publisher.bytes_sent(), (n + n2) as u64);
         assert_eq!(sub.recv_timeout(Duration::from_millis(10)).unwrap(), None);
@@ -241,7 +267,7 @@ mod tests {
     #[test]
     fn a_message_under_another_agents_key_is_refused_as_wrong_agent() {
         let bus = MemTransport::new();
-        let mut controls = MessageSubscriber::every_agent(&bus, "keyed", Stream::Control, 8).unwrap();
+        let mut controls = MessageSubscriber::every_agent(&bus, "keyed", Stream::Control, 8, &key()).unwrap();
         let (one, two) = (Origin::Agent(UserId(1)), Origin::Agent(UserId(2)));
         let done = |agent| {
             Message::Control(Control::Done {
@@ -250,13 +276,25 @@ mod tests {
             })
         };
         // Agent 1 publishing under agent 2's key, then agent 2 under its own.
-        let mut spoof = MessagePublisher::open(&bus, "keyed", two, Stream::Control, one).unwrap();
+        let mut spoof = MessagePublisher::open(&bus, "keyed", two, Stream::Control, one, &key()).unwrap();
         spoof.send(&done(1), 1).unwrap();
-        let mut own = MessagePublisher::open(&bus, "keyed", two, Stream::Control, two).unwrap();
+        let mut own = MessagePublisher::open(&bus, "keyed", two, Stream::Control, two, &key()).unwrap();
         own.send(&done(2), 2).unwrap();
         let (h, m) = controls.try_recv().unwrap().expect("agent 2 own");
         assert_eq!((h.sender, m), (two, done(2)));
         assert_eq!(controls.rejected_by_reason().get("wrong-agent"), Some(&1));
         assert_eq!(controls.try_recv().unwrap(), None);
+        // Under the world's key only the world speaks: an agent's Shutdown there is refused.
+        let mut world = MessageSubscriber::open(&bus, "keyed", Origin::World, Stream::Control, 8, &key()).unwrap();
+        let mut fake = MessagePublisher::open(&bus, "keyed", Origin::World, Stream::Control, one, &key()).unwrap();
+        fake.send(&Message::Control(Control::Shutdown), 3).unwrap();
+        let mut real =
+            MessagePublisher::open(&bus, "keyed", Origin::World, Stream::Control, Origin::World, &key()).unwrap();
+        real.send(&Message::Control(Control::Shutdown), 4).unwrap();
+        let (h, _) = world.try_recv().unwrap().expect("the world's own");
+        assert_eq!(
+            (h.sender, world.rejected_by_reason().get("wrong-agent")),
+            (Origin::World, Some(&1))
+        );
     }
 }

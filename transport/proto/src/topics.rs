@@ -138,13 +138,21 @@ pub fn agent_of_key(run: &str, stream: Stream, key: &str) -> Option<UserId> {
     agent_token(rest.strip_suffix(stream.name())?.strip_suffix('/')?)
 }
 
-/// The agent whose namespace the key `coloc/<run>/<agent>/<stream>` is in, whatever the run and
-/// stream (`None` for the world's keys and anything else).
-pub fn agent_in_key(key: &str) -> Option<UserId> {
+/// Whether `sender` may publish under `key` (`coloc/<run>/<scope>/<stream>`): the world's keys
+/// are the world's; an agent's keys are the agent's, but for the sensors and truth that the
+/// world (or a phone, as the world) sends it. A key of no scope makes no claim.
+pub fn may_send_on(key: &str, sender: Origin) -> bool {
     let mut chunks = key.split('/');
-    match std::array::from_fn::<_, 5, _>(|_| chunks.next()) {
-        [Some(ROOT), Some(_), Some(agent), Some(_), None] => agent_token(agent),
-        _ => None,
+    let [Some(ROOT), Some(_), Some(scope), Some(stream), None] = std::array::from_fn::<_, 5, _>(|_| chunks.next())
+    else {
+        return true;
+    };
+    let from_world = [Stream::Sensors.name(), Stream::Truth.name()].contains(&stream);
+    match (scope, agent_token(scope), sender) {
+        (WORLD, _, sender) => sender == Origin::World,
+        (_, Some(owner), Origin::Agent(u)) => u == owner,
+        (_, Some(_), Origin::World) => from_world,
+        (_, None, _) => true,
     }
 }
 
@@ -174,14 +182,15 @@ mod tests {
         for o in [Origin::World, Origin::Agent(UserId(0)), Origin::Agent(UserId(9))] {
             assert_eq!(Origin::from_wire(o.to_wire()), o);
         }
-        assert_eq!(agent_in_key("coloc/r1/3/belief"), Some(UserId(3)));
-        for other in [
-            "coloc/r1/world/control",
-            "coloc/r1/03/belief",
-            "coloc/r1/3",
-            "x/r1/3/belief",
-        ] {
-            assert_eq!(agent_in_key(other), None, "{other}");
+        let (world, three, four) = (Origin::World, Origin::Agent(UserId(3)), Origin::Agent(UserId(4)));
+        assert!(may_send_on("coloc/r1/3/belief", three));
+        assert!(!may_send_on("coloc/r1/3/belief", four));
+        assert!(!may_send_on("coloc/r1/3/estimate", world));
+        assert!(may_send_on("coloc/r1/3/sensors", world) && may_send_on("coloc/r1/3/truth", world));
+        assert!(may_send_on("coloc/r1/world/control", world));
+        assert!(!may_send_on("coloc/r1/world/control", three));
+        for other in ["coloc/r1/03/belief", "coloc/r1/3", "x/r1/3/belief"] {
+            assert!(may_send_on(other, four), "{other}");
         }
     }
 

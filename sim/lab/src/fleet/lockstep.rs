@@ -66,6 +66,7 @@ impl FleetRun<'_> {
                 continue;
             }
             s.estimate = None;
+            s.sent_tick = Some(k as u64);
             let batch = sensors_for(self.job.world, i, k as u64, tick);
             s.sensors.send(&Message::Sensors(batch), tick.now_ns())?;
         }

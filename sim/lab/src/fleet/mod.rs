@@ -57,7 +57,7 @@ use std::time::Duration;
 
 use coloc_agent::{AgentSpec, Clock};
 use coloc_filter::Agent;
-use coloc_proto::{MessagePublisher, MessageSubscriber, NodeStats, Origin, Stream};
+use coloc_proto::{MessageKey, MessagePublisher, MessageSubscriber, NodeStats, Origin, Stream};
 use coloc_transport::MAX_DEPTH;
 
 use crate::error::LabError;
@@ -143,19 +143,13 @@ fn run_id(exec: &Exec, job: &Job<'_>) -> Result<String, LabError> {
 /// can guess ahead, made exclusively (an existing folder or a link in its place is refused, as
 /// `mkdtemp` does) and 0700.
 fn private_dir(run_id: &str) -> Result<PathBuf, LabError> {
-    use std::io::Read;
-    let mut bytes = [0u8; 8];
-    let random = std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut bytes));
-    let dir = std::env::temp_dir().join(format!(
-        "coloc-{run_id}-{}",
-        bytes.iter().map(|b| format!("{b:02x}")).collect::<String>()
-    ));
+    let random = coloc_proto::random_bytes::<8>().map_err(coloc_proto::ProtoError::Key)?;
+    let dir = std::env::temp_dir().join(format!("coloc-{run_id}-{}", coloc_proto::hex(&random)));
     let io = |source| LabError::Io {
         what: "creating (new, private)",
         path: dir.clone(),
         source,
     };
-    random.map_err(io)?;
     let mut builder = std::fs::DirBuilder::new();
     #[cfg(unix)]
     std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
@@ -170,6 +164,7 @@ fn slot_for(
     run_id: &str,
     job: &Job<'_>,
     fleet: &Fleet,
+    key: &MessageKey,
 ) -> Result<Slot, LabError> {
     let (t, exec) = (wt.as_dyn(), job.setup.exec);
     let u = spec.user;
@@ -187,11 +182,12 @@ fn slot_for(
         user: u,
         spec_path,
         state: State::Starting,
-        sensors: MessagePublisher::open(t, run_id, agent, Stream::Sensors, Origin::World)?,
-        estimates: MessageSubscriber::open(t, run_id, agent, Stream::Estimate, MAX_DEPTH)?,
-        control: MessageSubscriber::open(t, run_id, agent, Stream::Control, MAX_DEPTH)?,
+        sensors: MessagePublisher::open(t, run_id, agent, Stream::Sensors, Origin::World, key)?,
+        estimates: MessageSubscriber::open(t, run_id, agent, Stream::Estimate, MAX_DEPTH, key)?,
+        control: MessageSubscriber::open(t, run_id, agent, Stream::Control, MAX_DEPTH, key)?,
         hello: false,
         done: None,
+        sent_tick: None,
         estimate: None,
         stats: NodeStats::default(),
         byes: 0,
@@ -200,9 +196,14 @@ fn slot_for(
         outage: None,
         free: exec.realtime.map(|_| FreeLog::new(stamps_ns)),
         beliefs: match (exec.realtime, job.mode) {
-            (Some(_), Mode::Decentralized) => {
-                Some(MessageSubscriber::open(t, run_id, agent, Stream::Belief, MAX_DEPTH)?)
-            }
+            (Some(_), Mode::Decentralized) => Some(MessageSubscriber::open(
+                t,
+                run_id,
+                agent,
+                Stream::Belief,
+                MAX_DEPTH,
+                key,
+            )?),
             _ => None,
         },
         unexpected: 0,
@@ -237,13 +238,27 @@ pub(crate) fn run_over_transport(job: &Job<'_>) -> Result<ModeOutcome, LabError>
         handles: (0..n).map(|_| None).collect(),
         spec_dir: None,
     };
+    // A key of the run's own, from the OS: only its world and agents can make a message it takes.
+    let key = MessageKey::generate().map_err(coloc_proto::ProtoError::Key)?;
+    let mut key_file = None;
     if exec.transport.uses_processes() {
-        fleet.spec_dir = Some(private_dir(&run_id)?);
+        let dir = private_dir(&run_id)?;
+        let path = dir.join("run.key");
+        fleet.spec_dir = Some(dir);
+        key.write(&path).map_err(coloc_proto::ProtoError::Key)?;
+        key_file = Some(path);
     }
-    let world_control = MessagePublisher::open(wt.as_dyn(), &run_id, Origin::World, Stream::Control, Origin::World)?;
+    let world_control = MessagePublisher::open(
+        wt.as_dyn(),
+        &run_id,
+        Origin::World,
+        Stream::Control,
+        Origin::World,
+        &key,
+    )?;
     let slots = specs
         .iter()
-        .map(|spec| slot_for(spec, &wt, &run_id, job, &fleet))
+        .map(|spec| slot_for(spec, &wt, &run_id, job, &fleet, &key))
         .collect::<Result<Vec<_>, _>>()?;
     let mut out = ModeOutcome::new(job.mode, job.variant);
     out.particles_total = job.setup.sc.filter.particles * n;
@@ -258,6 +273,8 @@ pub(crate) fn run_over_transport(job: &Job<'_>) -> Result<ModeOutcome, LabError>
             run_id: &run_id,
             wt: &wt,
             n,
+            key: &key,
+            key_file: key_file.as_deref(),
         },
         fleet,
         slots,

@@ -89,6 +89,8 @@ pub(super) struct Slot {
     pub(super) control: MessageSubscriber,
     pub(super) hello: bool,
     pub(super) done: Option<u64>,
+    /// The last tick whose batch went out: a `Done` past it is not the agent's.
+    pub(super) sent_tick: Option<u64>,
     pub(super) estimate: Option<EstimateReport>,
     /// What its processes reported in their `Bye`s, summed.
     pub(super) stats: NodeStats,
@@ -99,7 +101,8 @@ pub(super) struct Slot {
     /// Free-running runs: every estimate by tick, and the agent's summaries (for latency).
     pub(super) free: Option<FreeLog>,
     pub(super) beliefs: Option<MessageSubscriber>,
-    /// Messages that decoded but were not expected (wrong agent, repeated or unknown tick).
+    /// Messages that decoded but were not expected (wrong agent, repeated or unknown tick, a
+    /// `Done` for a tick not yet sent).
     pub(super) unexpected: u64,
 }
 
@@ -121,14 +124,16 @@ impl Slot {
         while let Some((_, m)) = self.control.try_recv()? {
             match m {
                 Message::Control(Control::Hello { agent, .. }) if agent == self.user => self.hello = true,
-                Message::Control(Control::Done { agent, tick }) if agent == self.user => {
+                Message::Control(Control::Done { agent, tick })
+                    if agent == self.user && self.sent_tick.is_some_and(|sent| tick <= sent) =>
+                {
                     self.done = Some(self.done.map_or(tick, |d| d.max(tick)));
                 }
                 Message::Control(Control::Bye { agent, stats }) if agent == self.user => {
                     add_stats(&mut self.stats, &stats);
                     self.byes += 1;
                 }
-                _ => {}
+                _ => self.unexpected += 1,
             }
         }
         while let Some((h, m)) = self.estimates.try_recv()? {

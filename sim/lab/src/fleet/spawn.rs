@@ -8,6 +8,7 @@ use std::sync::atomic::{AtomicU32, Ordering};
 use std::time::Duration;
 
 use coloc_agent::{AgentSpec, Clock, NodeError, NodeOptions, NodeReport};
+use coloc_proto::MessageKey;
 use coloc_transport::iceoryx2::IceoryxTransport;
 use coloc_transport::mem::MemTransport;
 use coloc_transport::zenoh::ZenohTransport;
@@ -151,6 +152,9 @@ pub(super) struct Spawner<'a> {
     pub(super) run_id: &'a str,
     pub(super) wt: &'a WorldTransport,
     pub(super) n: usize,
+    pub(super) key: &'a MessageKey,
+    /// The run's key in a 0600 file, for agent processes.
+    pub(super) key_file: Option<&'a Path>,
 }
 
 /// Incarnation ids of agent threads: a restarted thread shares its predecessor's process id.
@@ -164,6 +168,7 @@ impl Spawner<'_> {
             rejoin,
             lockstep: self.exec.realtime.is_none(),
             incarnation: THREADS.fetch_add(1, Ordering::Relaxed),
+            key: self.key.clone(),
             ..NodeOptions::lockstep(self.run_id)
         }
     }
@@ -189,6 +194,9 @@ impl Spawner<'_> {
             .arg(self.exec.startup_timeout.as_secs_f64().to_string());
         if rejoin {
             c.arg("--rejoin");
+        }
+        if let Some(k) = self.key_file {
+            c.arg("--key-file").arg(k);
         }
         c.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::inherit());
     }

@@ -58,13 +58,13 @@ struct FakeAgent {
 }
 
 impl FakeAgent {
-    fn open(spec: &AgentSpec, bus: &MemTransport, run: &str) -> Result<Self, NodeError> {
-        let me = Origin::Agent(spec.user);
+    fn open(spec: &AgentSpec, bus: &MemTransport, opts: &NodeOptions) -> Result<Self, NodeError> {
+        let (me, run, key) = (Origin::Agent(spec.user), opts.run.as_str(), &opts.key);
         Ok(FakeAgent {
-            world: MessageSubscriber::open(bus, run, Origin::World, Stream::Control, 32)?,
-            sensors: MessageSubscriber::open(bus, run, me, Stream::Sensors, 32)?,
-            control: MessagePublisher::open(bus, run, me, Stream::Control, me)?,
-            estimate: MessagePublisher::open(bus, run, me, Stream::Estimate, me)?,
+            world: MessageSubscriber::open(bus, run, Origin::World, Stream::Control, 32, key)?,
+            sensors: MessageSubscriber::open(bus, run, me, Stream::Sensors, 32, key)?,
+            control: MessagePublisher::open(bus, run, me, Stream::Control, me, key)?,
+            estimate: MessagePublisher::open(bus, run, me, Stream::Estimate, me, key)?,
             me: spec.user,
         })
     }
@@ -154,7 +154,7 @@ fn agent2_goes_silent(
     if spec.user != UserId(2) {
         return run_node(spec, bus, opts, clock);
     }
-    let mut a = FakeAgent::open(spec, bus, &opts.run)?;
+    let mut a = FakeAgent::open(spec, bus, opts)?;
     a.hello()?;
     a.serve(3)
 }
@@ -225,4 +225,161 @@ fn the_spec_folder_is_new_private_and_unguessable() {
         assert_eq!(mode & 0o777, 0o700, "{}: {mode:o}", d.display());
         std::fs::remove_dir(d).unwrap();
     }
+}
+
+/// Everything an outsider on the bus can try without the run's key, in rounds until the run
+/// ends: `Shutdown` as the world, a fake estimate and `Done { 2, 2^60 }` for agent 2, fake,
+/// NaN and 40 000-cluster beliefs for agent 2, real messages of agent 1 and 2 replayed with a
+/// byte changed, and a garbage flood on agent 2's control topic.
+fn attack(bus: &MemTransport, run: &str) {
+    use coloc_proto::MessageKey;
+    use coloc_transport::{Qos, Transport};
+    use coloc_types::{BeliefSummary, SummaryCluster};
+    let (two, one) = (Origin::Agent(UserId(2)), Origin::Agent(UserId(1)));
+    let foreign = MessageKey::generate().expect("a key");
+    let public = MessageKey::public();
+    let open = |scope, stream, sender, key: &MessageKey| {
+        MessagePublisher::open(bus, run, scope, stream, sender, key).expect("a publisher")
+    };
+    let raw = |scope, stream| {
+        bus.publisher(&coloc_proto::topic(run, scope, stream).expect("a topic"), Qos::Reliable)
+            .expect("a raw publisher")
+    };
+    let tap = |scope, stream| {
+        bus.subscriber(
+            &coloc_proto::topic(run, scope, stream).expect("a topic"),
+            coloc_transport::MAX_DEPTH,
+        )
+        .expect("a tap")
+    };
+    let mut shutdowns = [&foreign, &public].map(|k| open(Origin::World, Stream::Control, Origin::World, k));
+    let mut estimate = open(two, Stream::Estimate, two, &foreign);
+    let mut control = open(two, Stream::Control, two, &foreign);
+    let mut belief = open(two, Stream::Belief, two, &foreign);
+    let (mut garbage, mut replay_1, mut replay_2) = (
+        raw(two, Stream::Control),
+        raw(one, Stream::Belief),
+        raw(two, Stream::Estimate),
+    );
+    let (mut heard_1, mut heard_2) = (tap(one, Stream::Belief), tap(two, Stream::Estimate));
+    let cluster = |weight, mean_m| SummaryCluster {
+        weight,
+        mean_m,
+        cov_m2: [0.01, 0.0, 0.01],
+    };
+    let beliefs = [
+        vec![cluster(1.0, [19.0, 9.0])],
+        vec![cluster(1.0, [f32::NAN, 1.0])],
+        vec![cluster(1.0 / 40_000.0, [1.0, 1.0]); 40_000],
+    ];
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while !shutdowns[0].inner().has_subscribers().unwrap_or(false) && Instant::now() < deadline {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+    let mut round = 0u64;
+    while shutdowns[0].inner().has_subscribers().unwrap_or(false) && Instant::now() < deadline {
+        for s in &mut shutdowns {
+            let _ = s.send(&Message::Control(Control::Shutdown), 0);
+        }
+        let fake = EstimateReport {
+            estimate: Estimate {
+                user: UserId(2),
+                stamp_ns: round * 500_000_000,
+                ..Estimate::default()
+            },
+            ..EstimateReport::default()
+        };
+        let _ = estimate.send(&Message::Estimate(fake), 0);
+        let done = Control::Done {
+            agent: UserId(2),
+            tick: 1 << 60,
+        };
+        let _ = control.send(&Message::Control(done), 0);
+        let clusters = beliefs[(round % 3) as usize].clone();
+        let _ = belief.send(
+            &Message::Belief(BeliefSummary {
+                user: UserId(2),
+                tags: Vec::new(),
+                seq: round,
+                stamp_ns: 0,
+                clusters,
+            }),
+            0,
+        );
+        for (tap, out) in [(&mut heard_1, &mut replay_1), (&mut heard_2, &mut replay_2)] {
+            while let Ok(Some(mut bytes)) = tap.try_recv() {
+                let at = coloc_proto::HEADER_LEN + (round as usize % (bytes.len() - coloc_proto::HEADER_LEN));
+                bytes[at] ^= 0x10;
+                let _ = out.send(&bytes);
+            }
+        }
+        for i in 0..200u32 {
+            let _ = garbage.send(&i.to_le_bytes());
+        }
+        round += 1;
+        std::thread::sleep(Duration::from_millis(2));
+    }
+}
+
+/// Agent 2 runs as usual, with an outsider on the bus beside it.
+fn agent2_with_an_attacker_beside(
+    spec: &AgentSpec,
+    bus: &MemTransport,
+    opts: &NodeOptions,
+    clock: &dyn Clock,
+) -> Result<NodeReport, NodeError> {
+    if spec.user == UserId(2) {
+        let (bus, run) = (bus.clone(), opts.run.clone());
+        std::thread::spawn(move || attack(&bus, &run));
+    }
+    run_node(spec, bus, opts, clock)
+}
+
+/// One seed of decentralized `pdr`, agents as threads on the real clock: the report and
+/// errors.csv.
+fn run_decentralized(agent_thread: AgentThread) -> (RunReport, String) {
+    let out = std::env::temp_dir().join(format!(
+        "coloc-fleet-attack-{}-{:?}",
+        std::process::id(),
+        Instant::now()
+    ));
+    let opts = RunOptions {
+        runs: 1,
+        seed: 3,
+        out: out.clone(),
+        jobs: 1,
+        variants: vec![Variant::Pdr],
+        modes: vec![Mode::Decentralized],
+    };
+    let exec = Exec {
+        agent_thread,
+        ..Exec::with_transport(TransportChoice::Mem)
+    };
+    let r = run_with(&small(), &opts, &exec, &|| {}).expect("the run completes");
+    let csv = std::fs::read_to_string(out.join("errors.csv")).expect("errors.csv");
+    let _ = std::fs::remove_dir_all(out);
+    (r, csv)
+}
+
+#[test]
+fn an_outsider_without_the_runs_key_changes_nothing() {
+    let (clean, clean_csv) = run_decentralized(|s, b, o, c| run_node(s, b, o, c));
+    let (attacked, attacked_csv) = run_decentralized(agent2_with_an_attacker_beside);
+    let t = |r: &RunReport| {
+        r.outcomes[0].outcomes[0]
+            .transport
+            .clone()
+            .expect("a transport outcome")
+    };
+    let (ct, at) = (t(&clean), t(&attacked));
+    assert!(at.outages.is_empty() && at.barrier_timeouts == 0, "{at:?}");
+    assert!(
+        at.rejected_messages > 1000 + ct.rejected_messages,
+        "the attack was refused and counted: {} vs {} clean",
+        at.rejected_messages,
+        ct.rejected_messages
+    );
+    assert!(at.bytes.iter().all(|b| b.complete), "{:?}", at.bytes);
+    assert!(clean_csv.lines().count() > 200, "{}", clean_csv.lines().count());
+    assert!(clean_csv == attacked_csv, "errors.csv changed under attack");
 }
