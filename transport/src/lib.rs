@@ -236,7 +236,25 @@ pub trait Transport: std::fmt::Debug {
     /// A pattern ([`Topic::pattern`]) subscribes to every matching topic, present and future
     /// (mem, zenoh; iceoryx2 refuses it with [`TransportError::NoPatterns`]).
     fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError>;
+    /// [`Transport::subscriber`], with `admit` judging each message as it arrives, before it
+    /// takes a place in the queue: one it refuses is counted ([`Subscriber::refused`]) and can
+    /// never push out one it admits, so a flood of garbage costs CPU, not messages (mem,
+    /// zenoh). iceoryx2 keeps one queue per publisher and subscriber pair, so a flooding
+    /// publisher only ever pushes out its own messages; there every message is admitted and
+    /// judged when read.
+    fn subscriber_admitting(
+        &self,
+        topic: &Topic,
+        depth: usize,
+        admit: Admit,
+    ) -> Result<Box<dyn Subscriber>, TransportError> {
+        let _ = admit;
+        self.subscriber(topic, depth)
+    }
 }
+
+/// Whether a message may enter a subscriber's queue ([`Transport::subscriber_admitting`]).
+pub type Admit = Arc<dyn Fn(&[u8]) -> bool + Send + Sync>;
 
 /// Sends byte messages on one topic.
 pub trait Publisher: std::fmt::Debug {
@@ -271,6 +289,10 @@ pub trait Subscriber: std::fmt::Debug {
     /// Messages lost so far: dropped from a full queue (and, for iceoryx2 and zenoh, gaps in a
     /// publisher's sequence).
     fn dropped(&self) -> u64;
+    /// Messages its `admit` refused on arrival ([`Transport::subscriber_admitting`]).
+    fn refused(&self) -> u64 {
+        0
+    }
     /// Live publishers of the topic that this subscriber can see. A killed publisher process
     /// stops counting (iceoryx2: this call runs dead-node cleanup first).
     fn publishers(&mut self) -> Result<usize, TransportError>;

@@ -10,8 +10,8 @@ use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, Weak};
 
 use crate::{
-    BackendKind, Encoding, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError, WaitHandle, WaitInner,
-    check_depth, check_payload, check_publishable,
+    Admit, BackendKind, Encoding, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError, WaitHandle,
+    WaitInner, check_depth, check_payload, check_publishable,
 };
 
 #[derive(Debug, Default)]
@@ -19,12 +19,21 @@ struct Queue {
     /// Each message with the key it was published under.
     items: VecDeque<crate::Keyed>,
     dropped: u64,
+    refused: u64,
 }
 
-#[derive(Debug)]
 struct SubState {
     depth: usize,
     queue: Mutex<Queue>,
+    admit: Option<Admit>,
+}
+
+impl std::fmt::Debug for SubState {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("SubState")
+            .field("depth", &self.depth)
+            .finish_non_exhaustive()
+    }
 }
 
 #[derive(Debug, Default)]
@@ -111,10 +120,31 @@ impl Transport for MemTransport {
     }
 
     fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError> {
+        self.subscribe(topic, depth, None)
+    }
+
+    fn subscriber_admitting(
+        &self,
+        topic: &Topic,
+        depth: usize,
+        admit: Admit,
+    ) -> Result<Box<dyn Subscriber>, TransportError> {
+        self.subscribe(topic, depth, Some(admit))
+    }
+}
+
+impl MemTransport {
+    fn subscribe(
+        &self,
+        topic: &Topic,
+        depth: usize,
+        admit: Option<Admit>,
+    ) -> Result<Box<dyn Subscriber>, TransportError> {
         check_depth(depth)?;
         let sub = Arc::new(SubState {
             depth,
             queue: Mutex::new(Queue::default()),
+            admit,
         });
         let topic_state = match topic.is_pattern() {
             true => {
@@ -156,7 +186,12 @@ impl Publisher for MemPublisher {
         let mut subs = self.state.subscribers.lock().unwrap_or_else(|e| e.into_inner());
         subs.retain(|w| w.strong_count() > 0);
         for sub in subs.iter().filter_map(Weak::upgrade) {
+            let admitted = sub.admit.as_ref().is_none_or(|admit| admit(bytes));
             let mut q = sub.queue.lock().unwrap_or_else(|e| e.into_inner());
+            if !admitted {
+                q.refused += 1;
+                continue;
+            }
             if q.items.len() >= sub.depth {
                 q.items.pop_front();
                 q.dropped += 1;
@@ -218,6 +253,10 @@ impl Subscriber for MemSubscriber {
 
     fn dropped(&self) -> u64 {
         self.sub.queue.lock().unwrap_or_else(|e| e.into_inner()).dropped
+    }
+
+    fn refused(&self) -> u64 {
+        self.sub.queue.lock().unwrap_or_else(|e| e.into_inner()).refused
     }
 
     fn publishers(&mut self) -> Result<usize, TransportError> {

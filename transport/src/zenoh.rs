@@ -45,7 +45,7 @@ use ::zenoh::qos::CongestionControl;
 use ::zenoh::sample::{Sample, SampleKind};
 
 use crate::{
-    BackendKind, Encoding, GapCounter, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError,
+    Admit, BackendKind, Encoding, GapCounter, Publisher, Qos, Signal, Subscriber, Topic, Transport, TransportError,
     WaitHandle, WaitInner, ZenohMode, ZenohOptions, check_depth, check_payload, check_publishable,
 };
 
@@ -379,15 +379,37 @@ impl Transport for ZenohTransport {
     }
 
     fn subscriber(&self, topic: &Topic, depth: usize) -> Result<Box<dyn Subscriber>, TransportError> {
+        self.subscribe(topic, depth, None)
+    }
+
+    fn subscriber_admitting(
+        &self,
+        topic: &Topic,
+        depth: usize,
+        admit: Admit,
+    ) -> Result<Box<dyn Subscriber>, TransportError> {
+        self.subscribe(topic, depth, Some(admit))
+    }
+}
+
+impl ZenohTransport {
+    fn subscribe(
+        &self,
+        topic: &Topic,
+        depth: usize,
+        admit: Option<Admit>,
+    ) -> Result<Box<dyn Subscriber>, TransportError> {
         check_depth(depth)?;
         let shared = Arc::new(Shared {
             depth,
             state: Mutex::new(State {
                 queue: VecDeque::new(),
                 dropped: 0,
+                refused: 0,
                 gaps: GapCounter::new(),
             }),
             alive: Mutex::new(HashSet::new()),
+            admit,
         });
         let session = self.inner.session.clone();
         let key = topic.key().to_string();
@@ -487,20 +509,35 @@ struct State {
     /// Each message with the key it came under.
     queue: VecDeque<crate::Keyed>,
     dropped: u64,
+    refused: u64,
     gaps: GapCounter<u64>,
 }
 
-#[derive(Debug)]
 struct Shared {
     depth: usize,
     state: Mutex<State>,
     alive: Mutex<HashSet<String>>,
+    admit: Option<Admit>,
+}
+
+impl std::fmt::Debug for Shared {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Shared")
+            .field("depth", &self.depth)
+            .finish_non_exhaustive()
+    }
 }
 
 impl Shared {
     fn push(&self, sample: &Sample) {
         let bytes = sample.payload().to_bytes().into_owned();
+        let admitted = self.admit.as_ref().is_none_or(|admit| admit(&bytes));
         let mut st = self.state.lock().unwrap_or_else(|e| e.into_inner());
+        if !admitted {
+            // Before its sequence number is looked at: a forged attachment cannot hide a gap.
+            st.refused += 1;
+            return;
+        }
         if let Some(att) = sample.attachment() {
             let att = att.to_bytes();
             if let (Some(id), Some(seq)) = (
@@ -560,6 +597,10 @@ impl Subscriber for ZSubscriber {
     fn dropped(&self) -> u64 {
         let st = self.shared.state.lock().unwrap_or_else(|e| e.into_inner());
         st.dropped + st.gaps.lost()
+    }
+
+    fn refused(&self) -> u64 {
+        self.shared.state.lock().unwrap_or_else(|e| e.into_inner()).refused
     }
 
     fn publishers(&mut self) -> Result<usize, TransportError> {

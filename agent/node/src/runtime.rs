@@ -640,7 +640,7 @@ impl<'a> Node<'a> {
         let mut decoding = std::collections::BTreeMap::new();
         for sub in self.subscriptions() {
             for (reason, n) in sub.rejected_by_reason() {
-                *decoding.entry(*reason).or_insert(0) += n;
+                *decoding.entry(reason).or_insert(0) += n;
             }
         }
         let mut alive = Vec::with_capacity(self.peers.len());

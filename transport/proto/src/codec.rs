@@ -392,6 +392,14 @@ fn decode_body<T: DeserializeOwned + Serialize>(payload: &[u8]) -> Result<T, Cod
     Ok(value)
 }
 
+/// Whether `bytes` are an envelope of this schema whose tag `key` verifies, judged before the
+/// payload is parsed.
+pub(crate) fn authentic(bytes: &[u8], key: &MessageKey) -> bool {
+    decode_header(bytes).is_ok()
+        && bytes.len() >= HEADER_LEN + TAG_LEN
+        && key.verify(&bytes[..bytes.len() - TAG_LEN], &bytes[bytes.len() - TAG_LEN..])
+}
+
 /// Decodes one binary envelope whose tag `key` verifies ([`crate::decode`] takes JSON too).
 pub fn decode_envelope(bytes: &[u8], key: &MessageKey) -> Result<(Header, Message), CodecError> {
     let header = decode_header(bytes)?;

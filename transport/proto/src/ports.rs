@@ -4,8 +4,9 @@
 use std::time::{Duration, Instant};
 
 use std::collections::BTreeMap;
+use std::sync::Arc;
 
-use coloc_transport::{Encoding, Publisher, Subscriber, Transport, wait_any};
+use coloc_transport::{Admit, Encoding, Publisher, Subscriber, Topic, Transport, TransportError, wait_any};
 use coloc_types::UserId;
 
 use crate::codec::{self, CodecError, Header};
@@ -101,6 +102,24 @@ impl MessagePublisher {
     }
 }
 
+/// A byte-level subscriber for messages `key` takes. Under a secret key only what it verifies
+/// may enter the queue, so a flood of anything else never pushes out a message that counts;
+/// under the public key anyone can make a valid message, and everything is queued (and judged,
+/// reason by reason, when read).
+fn subscribe(
+    transport: &dyn Transport,
+    topic: &Topic,
+    depth: usize,
+    key: &MessageKey,
+) -> Result<Box<dyn Subscriber>, TransportError> {
+    if !key.is_secret() {
+        return transport.subscriber(topic, depth);
+    }
+    let key = key.clone();
+    let admit: Admit = Arc::new(move |bytes: &[u8]| codec::authentic(bytes, &key));
+    transport.subscriber_admitting(topic, depth, admit)
+}
+
 /// Receives [`Message`]s on one topic, binary or JSON. Messages that do not decode are skipped
 /// and counted ([`MessageSubscriber::rejected`], by reason in
 /// [`MessageSubscriber::rejected_by_reason`], [`MessageSubscriber::last_error`]), never a panic.
@@ -125,7 +144,7 @@ impl MessageSubscriber {
         key: &MessageKey,
     ) -> Result<Self, ProtoError> {
         Ok(Self::new(
-            transport.subscriber(&topic(run, scope, stream)?, depth)?,
+            subscribe(transport, &topic(run, scope, stream)?, depth, key)?,
             key,
         ))
     }
@@ -139,10 +158,8 @@ impl MessageSubscriber {
         depth: usize,
         key: &MessageKey,
     ) -> Result<Self, ProtoError> {
-        Ok(Self::new(
-            transport.subscriber(&crate::topics::every_agent(run, stream)?, depth)?,
-            key,
-        ))
+        let pattern = crate::topics::every_agent(run, stream)?;
+        Ok(Self::new(subscribe(transport, &pattern, depth, key)?, key))
     }
 
     /// Wraps `inner`; takes the messages `key` verifies.
@@ -195,14 +212,19 @@ impl MessageSubscriber {
         }
     }
 
-    /// Messages that arrived but did not decode.
+    /// Messages that arrived but did not decode (those refused on arrival included).
     pub fn rejected(&self) -> u64 {
-        self.rejected
+        self.rejected + self.inner.refused()
     }
 
-    /// The messages that did not decode, by [`CodecError::reason`].
-    pub fn rejected_by_reason(&self) -> &BTreeMap<&'static str, u64> {
-        &self.by_reason
+    /// The messages that did not decode, by [`CodecError::reason`] (those refused on arrival
+    /// as `unauthenticated`).
+    pub fn rejected_by_reason(&self) -> BTreeMap<&'static str, u64> {
+        let mut by_reason = self.by_reason.clone();
+        if let n @ 1.. = self.inner.refused() {
+            *by_reason.entry("unauthenticated").or_default() += n;
+        }
+        by_reason
     }
 
     /// Why the last rejected message did not decode.
@@ -225,6 +247,7 @@ impl MessageSubscriber {
 mod tests {
     use super::*;
     use crate::Control;
+    use crate::HEADER_LEN;
     use coloc_transport::Qos;
     use coloc_transport::mem::MemTransport;
     use coloc_types::UserId;
@@ -256,12 +279,35 @@ mod tests {
         assert_eq!((h.sender, h.seq, h.stamp_ns, m), (me, 0, 77, done));
         let (h, m) = sub.try_recv().unwrap().unwrap();
         assert_eq!((h.seq, m), (1, Message::Control(Control::Shutdown)));
-        assert_eq!(sub.rejected(), 2);
-        assert_eq!(sub.rejected_by_reason().get("not-coloc"), Some(&1));
-        assert!(matches!(sub.last_error(), Some(CodecError::Unauthenticated(_))));
+        // Both refused on arrival, never queued.
+        assert_eq!((sub.rejected(), sub.inner().refused()), (2, 2));
+        assert_eq!(sub.rejected_by_reason().get("unauthenticated"), Some(&2));
         assert_eq!(publisher.messages_sent(), 2);
         assert_eq!(publisher.bytes_sent(), (n + n2) as u64);
         assert_eq!(sub.recv_timeout(Duration::from_millis(10)).unwrap(), None);
+    }
+
+    #[test]
+    fn a_flood_of_garbage_pushes_out_no_message_of_the_run() {
+        let bus = MemTransport::new();
+        let me = Origin::Agent(UserId(2));
+        let mut sub = MessageSubscriber::open(&bus, "flood", me, Stream::Control, 4, &key()).unwrap();
+        let mut raw = bus
+            .publisher(&topic("flood", me, Stream::Control).unwrap(), Qos::Reliable)
+            .unwrap();
+        let mut real = MessagePublisher::open(&bus, "flood", me, Stream::Control, me, &key()).unwrap();
+        let done = Message::Control(Control::Done {
+            agent: UserId(2),
+            tick: 3,
+        });
+        real.send(&done, 0).unwrap();
+        let mut forged = crate::encode(&Header::for_message(&done, me, 9, 0), &done, &key()).unwrap();
+        forged[HEADER_LEN] ^= 1;
+        for i in 0..10_000u32 {
+            raw.send(if i % 2 == 0 { &forged } else { b"garbage" }).unwrap();
+        }
+        assert_eq!(sub.try_recv().unwrap().map(|(_, m)| m), Some(done));
+        assert_eq!((sub.rejected(), sub.inner().dropped()), (10_000, 0));
     }
 
     #[test]
