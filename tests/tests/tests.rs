@@ -1,5 +1,6 @@
 //! The end-to-end tests: one test binary of modules, so the workspace links it once.
 
+mod attacks;
 mod determinism;
 mod faults;
 mod invalid_scenarios;

@@ -67,7 +67,7 @@ use coloc_proto::{
     Control, Message, MessageKey, MessagePublisher, MessageSubscriber, NodeStats, Origin, ProtoError, Sensors, Stream,
     agent_of_key,
 };
-use coloc_transport::{MAX_DEPTH, Subscriber, Transport, wait_any};
+use coloc_transport::{MAX_DEPTH, Qos, Subscriber, Transport, wait_any};
 use coloc_types::{BeliefSummary, UserId};
 use thiserror::Error;
 
@@ -314,7 +314,17 @@ impl<'a> Node<'a> {
             });
         }
         let belief = match spec.cooperation {
-            Some(_) => Some(MessagePublisher::open(t, run, mine, Stream::Belief, mine, key)?),
+            // In lockstep a summary is part of the tick's result: it blocks on a congested
+            // link rather than drop (free-running, a newer one supersedes a dropped one).
+            Some(_) => {
+                let qos = if opts.lockstep {
+                    Qos::Reliable
+                } else {
+                    Stream::Belief.qos()
+                };
+                let inner = t.publisher(&coloc_proto::topic(run, mine, Stream::Belief)?, qos)?;
+                Some(MessagePublisher::new(inner, mine, key))
+            }
             None => None,
         };
         // A field agent speaks JSON to phones, scripts and monitors; peers keep the binary form.

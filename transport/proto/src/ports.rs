@@ -11,7 +11,11 @@ use coloc_types::UserId;
 
 use crate::codec::{self, CodecError, Header};
 use crate::json::encode_json_into;
-use crate::key::MessageKey;
+use crate::key::{MessageKey, TAG_LEN};
+
+/// How many of the latest envelopes a subscriber remembers to refuse their replays: at a
+/// message per tick of 0.5 s, the last 34 minutes of a topic.
+const REPLAY_WINDOW: usize = 4096;
 use crate::topics::{Origin, Stream, topic};
 use crate::{Message, ProtoError};
 
@@ -127,6 +131,9 @@ fn subscribe(
 pub struct MessageSubscriber {
     inner: Box<dyn Subscriber>,
     key: MessageKey,
+    /// Tags of the last [`REPLAY_WINDOW`] envelopes taken: one seen again is a replay.
+    seen: std::collections::HashSet<[u8; TAG_LEN]>,
+    seen_order: std::collections::VecDeque<[u8; TAG_LEN]>,
     rejected: u64,
     by_reason: BTreeMap<&'static str, u64>,
     last_error: Option<CodecError>,
@@ -167,6 +174,8 @@ impl MessageSubscriber {
         Self {
             inner,
             key: key.clone(),
+            seen: std::collections::HashSet::new(),
+            seen_order: std::collections::VecDeque::new(),
             rejected: 0,
             by_reason: BTreeMap::new(),
             last_error: None,
@@ -182,11 +191,15 @@ impl MessageSubscriber {
         while let Some((key, bytes)) = self.inner.try_recv_keyed()? {
             match crate::json::decode_any(&bytes, &self.key) {
                 Ok((h, m)) => {
-                    if crate::topics::may_send_on(&key, h.sender) {
+                    let refusal = if !crate::topics::may_send_on(&key, h.sender) {
+                        "wrong-agent"
+                    } else if !self.first_time(&bytes) {
+                        "replayed"
+                    } else {
                         return Ok(Some((h, m)));
-                    }
+                    };
                     self.rejected += 1;
-                    *self.by_reason.entry("wrong-agent").or_default() += 1;
+                    *self.by_reason.entry(refusal).or_default() += 1;
                 }
                 Err(e) => {
                     self.rejected += 1;
@@ -196,6 +209,27 @@ impl MessageSubscriber {
             }
         }
         Ok(None)
+    }
+
+    /// Whether an envelope's tag is new to this subscriber (and now remembered): a valid
+    /// envelope sent again, by an outsider who recorded it, is refused as `replayed` (JSON
+    /// carries no tag and is not checked).
+    fn first_time(&mut self, bytes: &[u8]) -> bool {
+        if crate::json::looks_like_json(bytes) || bytes.len() < TAG_LEN {
+            return true;
+        }
+        let mut tag = [0u8; TAG_LEN];
+        tag.copy_from_slice(&bytes[bytes.len() - TAG_LEN..]);
+        if !self.seen.insert(tag) {
+            return false;
+        }
+        self.seen_order.push_back(tag);
+        if self.seen_order.len() > REPLAY_WINDOW
+            && let Some(old) = self.seen_order.pop_front()
+        {
+            self.seen.remove(&old);
+        }
+        true
     }
 
     /// The next decodable message, waiting up to `timeout`.
@@ -306,8 +340,13 @@ mod tests {
         for i in 0..10_000u32 {
             raw.send(if i % 2 == 0 { &forged } else { b"garbage" }).unwrap();
         }
-        assert_eq!(sub.try_recv().unwrap().map(|(_, m)| m), Some(done));
+        assert_eq!(sub.try_recv().unwrap().map(|(_, m)| m), Some(done.clone()));
         assert_eq!((sub.rejected(), sub.inner().dropped()), (10_000, 0));
+        // The real message recorded and sent again: a replay, refused.
+        let recorded = crate::encode(&Header::for_message(&done, me, 0, 0), &done, &key()).unwrap();
+        raw.send(&recorded).unwrap();
+        assert_eq!(sub.try_recv().unwrap(), None);
+        assert_eq!(sub.rejected_by_reason().get("replayed"), Some(&1));
     }
 
     #[test]

@@ -307,7 +307,10 @@ fn attack(bus: &MemTransport, run: &str) {
             0,
         );
         for (tap, out) in [(&mut heard_1, &mut replay_1), (&mut heard_2, &mut replay_2)] {
-            while let Ok(Some(mut bytes)) = tap.try_recv() {
+            // At most a few a round: the tap hears the replays too. Each sent again as it was, and
+            // with a byte changed.
+            for mut bytes in std::iter::from_fn(|| tap.try_recv().ok().flatten()).take(8) {
+                let _ = out.send(&bytes);
                 let at = coloc_proto::HEADER_LEN + (round as usize % (bytes.len() - coloc_proto::HEADER_LEN));
                 bytes[at] ^= 0x10;
                 let _ = out.send(&bytes);

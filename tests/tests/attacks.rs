@@ -1,0 +1,230 @@
+//! An outsider on the network of a run over zenoh, as an attacker on the same host would be: it
+//! finds the world's zenoh listener, joins it as one more peer, learns the run's keys from the
+//! traffic, and then, without the run's key, says `Shutdown` as the world, sends agent 2 a fake
+//! estimate, `Done { 2, 2^60 }`, fake, NaN and 40 000-cluster beliefs, replays agent 1's and 2's
+//! real messages with a byte changed, and floods agent 2's control topic with garbage. The run
+//! completes, every agent is heard to the end, the attack is counted, and `errors.csv` is
+//! byte-identical to the same run in this process with nobody attacking.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
+
+use coloc_filter::Variant;
+use coloc_lab::Mode;
+use coloc_lab::{AgentProgram, Exec, TransportChoice};
+use coloc_lab::{RunOptions, run_with};
+use coloc_proto::{Control, EstimateReport, HEADER_LEN, Message, MessageKey, MessagePublisher, Origin, Stream};
+use coloc_transport::zenoh::ZenohTransport;
+use coloc_transport::{MAX_DEPTH, Qos, Topic, Transport, ZenohOptions, loopback_endpoint};
+use coloc_types::{BeliefSummary, Estimate, SummaryCluster, UserId};
+use coloc_world::Scenario;
+
+/// The loopback TCP ports this process listens on (from `/proc`: its sockets' inodes, matched
+/// in the kernel's table of listening sockets).
+fn listening_ports() -> HashSet<u16> {
+    let inodes: HashSet<String> = std::fs::read_dir("/proc/self/fd")
+        .map(|d| {
+            d.flatten()
+                .filter_map(|e| std::fs::read_link(e.path()).ok())
+                .filter_map(|l| {
+                    let l = l.to_string_lossy().to_string();
+                    Some(l.strip_prefix("socket:[")?.strip_suffix(']')?.to_string())
+                })
+                .collect()
+        })
+        .unwrap_or_default();
+    let table = std::fs::read_to_string("/proc/self/net/tcp").unwrap_or_default();
+    table
+        .lines()
+        .skip(1)
+        .filter_map(|line| {
+            let f: Vec<&str> = line.split_whitespace().collect();
+            let (local, state, inode) = (f.get(1)?, f.get(3)?, f.get(9)?);
+            let (addr, port) = local.split_once(':')?;
+            (*state == "0A" && addr == "0100007F" && inodes.contains(*inode))
+                .then(|| u16::from_str_radix(port, 16).ok())
+                .flatten()
+        })
+        .collect()
+}
+
+/// The run id of the first message seen under `coloc/<prefix>…`.
+fn learn_run(t: &ZenohTransport, prefix: &str, stop: &AtomicBool) -> Option<String> {
+    let mut tap = t.subscriber(&Topic::pattern("coloc/*/*/*").ok()?, MAX_DEPTH).ok()?;
+    while !stop.load(Ordering::Relaxed) {
+        while let Ok(Some((key, _))) = tap.try_recv_keyed() {
+            if let Some(run) = key.split('/').nth(1).filter(|r| r.starts_with(prefix)) {
+                return Some(run.to_string());
+            }
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    None
+}
+
+/// Joins the world that starts listening after `before` was taken, then attacks run `prefix…`
+/// until `stop`. Returns how many attack rounds it made.
+fn attacker(before: HashSet<u16>, prefix: &str, stop: &AtomicBool) -> u64 {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    let ports = loop {
+        let new: Vec<u16> = listening_ports().difference(&before).copied().collect();
+        if !new.is_empty() || Instant::now() > deadline || stop.load(Ordering::Relaxed) {
+            break new;
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    };
+    let eps: Vec<String> = ports.iter().map(|p| loopback_endpoint(*p)).collect();
+    let eps: Vec<&str> = eps.iter().map(String::as_str).collect();
+    let Ok(t) = ZenohTransport::new(&ZenohOptions::endpoints(&[], &eps)) else {
+        return 0;
+    };
+    let Some(run) = learn_run(&t, prefix, stop) else {
+        return 0;
+    };
+    let (two, one) = (Origin::Agent(UserId(2)), Origin::Agent(UserId(1)));
+    let foreign = MessageKey::generate().expect("a key");
+    let public = MessageKey::public();
+    let open = |scope, stream, sender, key: &MessageKey| {
+        MessagePublisher::open(&t, &run, scope, stream, sender, key).expect("a publisher")
+    };
+    let topic = |scope, stream| coloc_proto::topic(&run, scope, stream).expect("a topic");
+    let raw = |scope, stream| {
+        t.publisher(&topic(scope, stream), Qos::Latest)
+            .expect("a raw publisher")
+    };
+    let mut shutdowns = [&foreign, &public].map(|k| open(Origin::World, Stream::Control, Origin::World, k));
+    let mut estimate = open(two, Stream::Estimate, two, &foreign);
+    let mut control = open(two, Stream::Control, two, &foreign);
+    let mut belief = open(two, Stream::Belief, two, &foreign);
+    let mut garbage = raw(two, Stream::Control);
+    let mut replays =
+        [(one, Stream::Belief), (two, Stream::Estimate), (one, Stream::Sensors)].map(|(scope, stream)| {
+            let tap = t.subscriber(&topic(scope, stream), MAX_DEPTH).expect("a tap");
+            (tap, raw(scope, stream))
+        });
+    let cluster = |weight, mean_m| SummaryCluster {
+        weight,
+        mean_m,
+        cov_m2: [0.01, 0.0, 0.01],
+    };
+    let beliefs = [
+        vec![cluster(1.0, [19.0, 9.0])],
+        vec![cluster(1.0, [f32::NAN, 1.0])],
+        vec![cluster(1.0 / 40_000.0, [1.0, 1.0]); 40_000],
+    ];
+    let mut round = 0u64;
+    while !stop.load(Ordering::Relaxed) {
+        for s in &mut shutdowns {
+            let _ = s.send(&Message::Control(Control::Shutdown), 0);
+        }
+        let fake = EstimateReport {
+            estimate: Estimate {
+                user: UserId(2),
+                stamp_ns: round * 500_000_000,
+                ..Estimate::default()
+            },
+            ..EstimateReport::default()
+        };
+        let _ = estimate.send(&Message::Estimate(fake), 0);
+        let done = Control::Done {
+            agent: UserId(2),
+            tick: 1 << 60,
+        };
+        let _ = control.send(&Message::Control(done), 0);
+        // The 960 KB belief once every 40 rounds: often enough to be tried many times, not so
+        // often that the attack becomes a bandwidth flood (which congests the loopback links
+        // until zenoh drops real summaries, a network-level attack no key check can stop).
+        let clusters = beliefs[if round % 40 == 39 { 2 } else { (round % 2) as usize }].clone();
+        let summary = BeliefSummary {
+            user: UserId(2),
+            tags: Vec::new(),
+            seq: round,
+            stamp_ns: 0,
+            clusters,
+        };
+        let _ = belief.send(&Message::Belief(summary), 0);
+        for (tap, out) in &mut replays {
+            // At most a few a round: the tap hears the replays too. Each sent again as it was, and
+            // with a byte changed.
+            for mut bytes in std::iter::from_fn(|| tap.try_recv().ok().flatten()).take(8) {
+                let _ = out.send(&bytes);
+                if bytes.len() > HEADER_LEN {
+                    let at = HEADER_LEN + (round as usize % (bytes.len() - HEADER_LEN));
+                    bytes[at] ^= 0x10;
+                    let _ = out.send(&bytes);
+                }
+            }
+        }
+        for i in 0..100u32 {
+            let _ = garbage.send(&i.to_le_bytes());
+        }
+        round += 1;
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    round
+}
+
+fn options(out: PathBuf) -> RunOptions {
+    RunOptions {
+        runs: 1,
+        seed: 5,
+        out,
+        jobs: 1,
+        variants: vec![Variant::Pdr],
+        modes: vec![Mode::Decentralized],
+    }
+}
+
+fn errors_csv(dir: &Path) -> String {
+    std::fs::read_to_string(dir.join("errors.csv")).expect("errors.csv")
+}
+
+#[test]
+fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
+    let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
+    let base = std::env::temp_dir().join(format!("coloc-attacks-{}", std::process::id()));
+    let (clean_dir, attacked_dir) = (base.join("in-process"), base.join("attacked"));
+    run_with(&sc, &options(clean_dir.clone()), &Exec::default(), &|| {}).expect("the clean run");
+    let prefix = format!("atk{}", std::process::id());
+    let exec = Exec {
+        program: Some(AgentProgram::next_to_current_exe().unwrap_or_else(|e| panic!("{e:#}"))),
+        run_prefix: prefix.clone(),
+        ..Exec::with_transport(TransportChoice::Zenoh)
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let before = listening_ports();
+    let (s, p) = (Arc::clone(&stop), prefix.clone());
+    let attack = std::thread::spawn(move || attacker(before, &p, &s));
+    let report = run_with(&sc, &options(attacked_dir.clone()), &exec, &|| {});
+    stop.store(true, Ordering::Relaxed);
+    let rounds = attack.join().expect("the attacker");
+    let report = report.expect("the attacked run completes");
+    let t = report.outcomes[0].outcomes[0]
+        .transport
+        .clone()
+        .expect("a transport outcome");
+    eprintln!("attack: {rounds} rounds; {t:?}");
+    assert!(
+        rounds > 20,
+        "the attacker found the run and attacked it ({rounds} rounds)"
+    );
+    assert!(t.outages.is_empty() && t.barrier_timeouts == 0, "{t:?}");
+    assert!(
+        t.bytes.iter().all(|b| b.complete),
+        "every agent said Bye: {:?}",
+        t.bytes
+    );
+    assert!(
+        t.rejected_messages > 100 * rounds / 2,
+        "the attack was refused and counted: {} messages over {rounds} rounds",
+        t.rejected_messages
+    );
+    assert!(
+        errors_csv(&clean_dir) == errors_csv(&attacked_dir),
+        "errors.csv changed under attack"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
