@@ -4,7 +4,8 @@
 //! estimate, `Done { 2, 2^60 }`, fake, NaN and 40 000-cluster beliefs, replays agent 1's and 2's
 //! real messages with a byte changed, and floods agent 2's control topic with garbage. The run
 //! completes, every agent is heard to the end, the attack is counted, and `errors.csv` is
-//! byte-identical to the same run in this process with nobody attacking.
+//! byte-identical to the same run in this process with nobody attacking. The same attack from a
+//! thread on the bus of agents that are threads (`mem`) too.
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -12,11 +13,13 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::time::{Duration, Instant};
 
+use coloc_agent::{AgentSpec, Clock, NodeError, NodeOptions, NodeReport, run_node};
 use coloc_filter::Variant;
 use coloc_lab::Mode;
 use coloc_lab::{AgentProgram, Exec, TransportChoice};
 use coloc_lab::{RunOptions, run_with};
 use coloc_proto::{Control, EstimateReport, HEADER_LEN, Message, MessageKey, MessagePublisher, Origin, Stream};
+use coloc_transport::mem::MemTransport;
 use coloc_transport::zenoh::ZenohTransport;
 use coloc_transport::{MAX_DEPTH, Qos, Topic, Transport, ZenohOptions, loopback_endpoint};
 use coloc_types::{BeliefSummary, Estimate, SummaryCluster, UserId};
@@ -65,8 +68,8 @@ fn learn_run(t: &ZenohTransport, prefix: &str, stop: &AtomicBool) -> Option<Stri
     None
 }
 
-/// Joins the world that starts listening after `before` was taken, then attacks run `prefix…`
-/// until `stop`. Returns how many attack rounds it made.
+/// Joins the world that starts listening after `before` was taken, learns the id of run
+/// `prefix…` from its traffic, then attacks it until `stop`. Returns how many rounds it made.
 fn attacker(before: HashSet<u16>, prefix: &str, stop: &AtomicBool) -> u64 {
     let deadline = Instant::now() + Duration::from_secs(60);
     let ports = loop {
@@ -84,13 +87,18 @@ fn attacker(before: HashSet<u16>, prefix: &str, stop: &AtomicBool) -> u64 {
     let Some(run) = learn_run(&t, prefix, stop) else {
         return 0;
     };
+    attack(&t, &run, stop)
+}
+
+/// Attack rounds on run `run` over `t` until `stop`; returns how many.
+fn attack(t: &dyn Transport, run: &str, stop: &AtomicBool) -> u64 {
     let (two, one) = (Origin::Agent(UserId(2)), Origin::Agent(UserId(1)));
     let foreign = MessageKey::generate().expect("a key");
     let public = MessageKey::public();
     let open = |scope, stream, sender, key: &MessageKey| {
-        MessagePublisher::open(&t, &run, scope, stream, sender, key).expect("a publisher")
+        MessagePublisher::open(t, run, scope, stream, sender, key).expect("a publisher")
     };
-    let topic = |scope, stream| coloc_proto::topic(&run, scope, stream).expect("a topic");
+    let topic = |scope, stream| coloc_proto::topic(run, scope, stream).expect("a topic");
     let raw = |scope, stream| {
         t.publisher(&topic(scope, stream), Qos::Latest)
             .expect("a raw publisher")
@@ -167,6 +175,23 @@ fn attacker(before: HashSet<u16>, prefix: &str, stop: &AtomicBool) -> u64 {
     round
 }
 
+/// Raised once the mem run under attack has ended.
+static MEM_RUN_OVER: AtomicBool = AtomicBool::new(false);
+
+/// Agent 2 runs as usual, with an outsider on the bus beside it.
+fn agent2_with_an_attacker_beside(
+    spec: &AgentSpec,
+    bus: &MemTransport,
+    opts: &NodeOptions,
+    clock: &dyn Clock,
+) -> Result<NodeReport, NodeError> {
+    if spec.user == UserId(2) {
+        let (bus, run) = (bus.clone(), opts.run.clone());
+        std::thread::spawn(move || attack(&bus, &run, &MEM_RUN_OVER));
+    }
+    run_node(spec, bus, opts, clock)
+}
+
 fn options(out: PathBuf) -> RunOptions {
     RunOptions {
         runs: 1,
@@ -221,6 +246,38 @@ fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
         t.rejected_messages > 100 * rounds / 2,
         "the attack was refused and counted: {} messages over {rounds} rounds",
         t.rejected_messages
+    );
+    assert!(
+        errors_csv(&clean_dir) == errors_csv(&attacked_dir),
+        "errors.csv changed under attack"
+    );
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+/// The same attack from a thread on the bus of agents that are threads (`--transport mem`).
+/// Without the run's key the test fails: replace the world's key by the public one and the
+/// spoofed `Shutdown` ends every agent at the first tick.
+#[test]
+fn an_outsider_on_the_mem_bus_without_the_runs_key_changes_nothing() {
+    let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
+    let base = std::env::temp_dir().join(format!("coloc-attacks-mem-{}", std::process::id()));
+    let (clean_dir, attacked_dir) = (base.join("in-process"), base.join("attacked"));
+    run_with(&sc, &options(clean_dir.clone()), &Exec::default(), &|| {}).expect("the clean run");
+    let exec = Exec {
+        agent_thread: agent2_with_an_attacker_beside,
+        ..Exec::with_transport(TransportChoice::Mem)
+    };
+    let report = run_with(&sc, &options(attacked_dir.clone()), &exec, &|| {});
+    MEM_RUN_OVER.store(true, Ordering::Relaxed);
+    let report = report.expect("the attacked run completes");
+    let t = report.outcomes[0].outcomes[0]
+        .transport
+        .clone()
+        .expect("a transport outcome");
+    assert!(t.outages.is_empty() && t.barrier_timeouts == 0, "{t:?}");
+    assert!(
+        t.rejected_messages > 10_000,
+        "the attack was refused and counted: {t:?}"
     );
     assert!(
         errors_csv(&clean_dir) == errors_csv(&attacked_dir),

@@ -31,13 +31,14 @@ pub enum KeyError {
     #[error("the OS random source failed")]
     Random,
     /// A key file could not be read or written.
-    #[error("{what} key file {path}: {source}")]
+    #[error("{what} key file {path}")]
     Io {
         /// What was being done.
         what: &'static str,
         /// The file.
         path: String,
         /// The cause.
+        #[source]
         source: std::io::Error,
     },
     /// A key file that does not hold one key.
