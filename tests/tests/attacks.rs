@@ -203,6 +203,14 @@ fn options(out: PathBuf) -> RunOptions {
     }
 }
 
+/// The world refused the forged and the replayed messages it was sent, and counted each reason.
+fn assert_refused_by_reason(t: &coloc_lab::TransportOutcome) {
+    for reason in ["unauthenticated", "replayed"] {
+        let n = t.world_rejected_by_reason.get(reason).copied().unwrap_or(0);
+        assert!(n > 0, "no {reason} refusals: {:?}", t.world_rejected_by_reason);
+    }
+}
+
 fn errors_csv(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("errors.csv")).expect("errors.csv")
 }
@@ -247,6 +255,7 @@ fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
         "the attack was refused and counted: {} messages over {rounds} rounds",
         t.rejected_messages
     );
+    assert_refused_by_reason(&t);
     assert!(
         errors_csv(&clean_dir) == errors_csv(&attacked_dir),
         "errors.csv changed under attack"
@@ -279,6 +288,7 @@ fn an_outsider_on_the_mem_bus_without_the_runs_key_changes_nothing() {
         t.rejected_messages > 10_000,
         "the attack was refused and counted: {t:?}"
     );
+    assert_refused_by_reason(&t);
     assert!(
         errors_csv(&clean_dir) == errors_csv(&attacked_dir),
         "errors.csv changed under attack"

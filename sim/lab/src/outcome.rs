@@ -182,6 +182,10 @@ pub struct TransportOutcome {
     pub transport_dropped: u64,
     /// Messages that did not decode or were unexpected.
     pub rejected_messages: u64,
+    /// What the world itself refused, by reason (`unauthenticated`, `wrong-agent`, `replayed`,
+    /// …, `unexpected`: decoded but not the agent's or not due); the agents' own refusals are
+    /// in `rejected_messages` and, by reason, on their status.
+    pub world_rejected_by_reason: std::collections::BTreeMap<String, u64>,
     /// Agents that were killed or failed.
     pub outages: Vec<Outage>,
     /// Free-running runs (`--realtime`): pacing, missing estimates, latencies (raw samples,

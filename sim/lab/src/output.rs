@@ -153,6 +153,9 @@ pub struct TransportEntry {
     /// Messages the transport reported lost; messages rejected (bad bytes, wrong kind).
     pub transport_dropped: u64,
     pub rejected_messages: u64,
+    /// What the world itself refused, by reason (the agents' refusals are counted in
+    /// `rejected_messages` and by reason on their status).
+    pub world_rejected_by_reason: std::collections::BTreeMap<String, u64>,
     /// Every outage (killed or failed agent), with the run it happened in.
     pub outages: Vec<OutageEntry>,
     /// Free-running runs (`--realtime`) only.
@@ -341,6 +344,7 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         peers_marked_lost: 0,
         transport_dropped: 0,
         rejected_messages: 0,
+        world_rejected_by_reason: std::collections::BTreeMap::new(),
         outages: Vec::new(),
         free_running: None,
     };
@@ -358,6 +362,9 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         e.peers_marked_lost += t.peers_marked_lost;
         e.transport_dropped += t.transport_dropped;
         e.rejected_messages += t.rejected_messages;
+        for (reason, n) in &t.world_rejected_by_reason {
+            *e.world_rejected_by_reason.entry(reason.clone()).or_default() += n;
+        }
         for b in t.bytes.iter().filter(|b| b.complete) {
             agents += 1;
             let k = &mut e.bytes_per_agent_per_s;

@@ -84,6 +84,31 @@ impl FleetRun<'_> {
                     + s.unexpected
             })
             .sum();
+        let mut world_rejected_by_reason = std::collections::BTreeMap::<String, u64>::new();
+        for s in slots.iter() {
+            let subs = [Some(&s.control), Some(&s.estimates), s.beliefs.as_ref()];
+            for (reason, n) in subs
+                .into_iter()
+                .flatten()
+                .flat_map(MessageSubscriber::rejected_by_reason)
+            {
+                *world_rejected_by_reason.entry(reason.to_string()).or_default() += n;
+            }
+            if s.unexpected > 0 {
+                *world_rejected_by_reason.entry("unexpected".to_string()).or_default() += s.unexpected;
+            }
+        }
+        if world_rejected > 0 {
+            let reasons: Vec<String> = world_rejected_by_reason
+                .iter()
+                .map(|(r, n)| format!("{r} {n}"))
+                .collect();
+            eprintln!(
+                "note: run {}: the world refused {world_rejected} messages ({})",
+                self.run_id,
+                reasons.join(", ")
+            );
+        }
         TransportOutcome {
             transport: self.exec.transport.name(),
             run_id: self.run_id.to_string(),
@@ -94,6 +119,7 @@ impl FleetRun<'_> {
             summaries_lost: stats(|s| s.summaries_lost),
             transport_dropped: stats(|s| s.transport_dropped) + world_dropped,
             rejected_messages: stats(|s| s.rejected_messages) + world_rejected,
+            world_rejected_by_reason,
             outages: std::mem::take(&mut self.outages),
             free_running,
         }
