@@ -178,12 +178,8 @@ pub fn write_tls_config(dir: &Path, name: &str, extra: &IdentityConfig, force: b
 
 /// A random password: 128 bits from the system's generator, as hex.
 fn random_password() -> Result<String> {
-    use std::io::Read;
-    let mut bytes = [0u8; 16];
-    std::fs::File::open("/dev/urandom")
-        .and_then(|mut f| f.read_exact(&mut bytes))
-        .context("reading /dev/urandom for a password")?;
-    Ok(bytes.iter().map(|b| format!("{b:02x}")).collect())
+    let bytes = coloc_proto::random_bytes::<16>().context("drawing a password")?;
+    Ok(coloc_proto::hex(&bytes))
 }
 
 /// Writes the authority and `names`' certificates under `dir`, made absolute. Returns the
