@@ -78,9 +78,11 @@ fn the_paper_table_in_three_modes() {
             dec.coverage90
         );
         let mean = dec.summary_bytes_mean.expect("decentralized reports bytes");
-        // The envelope, ids and stamps, then 24 bytes per cluster, at most 8 clusters.
+        // The envelope's header and tag, ids and stamps, then 24 bytes per cluster, at most 8
+        // clusters.
+        let envelope = (coloc_proto::HEADER_LEN + coloc_proto::TAG_LEN) as f64;
         assert!(
-            mean > 27.0 + 24.0 && mean <= 27.0 + 24.0 + 24.0 * 8.0,
+            mean > envelope + 24.0 && mean <= envelope + 24.0 + 24.0 * 8.0,
             "{mean} bytes per summary"
         );
         assert!(dec.peer_updates > 0 && alone.peer_updates == 0 && alone.unused_readings > 0);
