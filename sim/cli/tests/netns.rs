@@ -382,7 +382,7 @@ fn the_field_chain_runs_across_network_namespaces_over_mtls() {
         logs: &logs,
         certs: &site_certs,
         run,
-        speed: "4",
+        speed: "2",
         ns: None,
         port: free_port,
     };
