@@ -215,12 +215,39 @@ fn errors_csv(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("errors.csv")).expect("errors.csv")
 }
 
-#[test]
-fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
+/// The small scenario's seed in this process with nobody attacking (written under `base`), and
+/// the folder the attacked run writes to.
+fn clean_run(base: &Path) -> (Scenario, PathBuf, PathBuf) {
     let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
-    let base = std::env::temp_dir().join(format!("coloc-attacks-{}", std::process::id()));
     let (clean_dir, attacked_dir) = (base.join("in-process"), base.join("attacked"));
     run_with(&sc, &options(clean_dir.clone()), &Exec::default(), &|| {}).expect("the clean run");
+    (sc, clean_dir, attacked_dir)
+}
+
+/// The attacked run's transport outcome, once it is checked to have lost no agent.
+fn transport_of(report: Result<coloc_lab::RunReport, coloc_lab::LabError>) -> coloc_lab::TransportOutcome {
+    let report = report.expect("the attacked run completes");
+    let t = report.outcomes[0].outcomes[0]
+        .transport
+        .clone()
+        .expect("a transport outcome");
+    assert!(t.outages.is_empty() && t.barrier_timeouts == 0, "{t:?}");
+    t
+}
+
+/// The refusals counted by reason, and the same errors as with nobody attacking.
+fn assert_nothing_changed(t: &coloc_lab::TransportOutcome, clean_dir: &Path, attacked_dir: &Path) {
+    assert_refused_by_reason(t);
+    assert!(
+        errors_csv(clean_dir) == errors_csv(attacked_dir),
+        "errors.csv changed under attack"
+    );
+}
+
+#[test]
+fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
+    let base = std::env::temp_dir().join(format!("coloc-attacks-{}", std::process::id()));
+    let (sc, clean_dir, attacked_dir) = clean_run(&base);
     let prefix = format!("atk{}", std::process::id());
     let exec = Exec {
         program: Some(AgentProgram::next_to_current_exe().unwrap_or_else(|e| panic!("{e:#}"))),
@@ -234,17 +261,12 @@ fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
     let report = run_with(&sc, &options(attacked_dir.clone()), &exec, &|| {});
     stop.store(true, Ordering::Relaxed);
     let rounds = attack.join().expect("the attacker");
-    let report = report.expect("the attacked run completes");
-    let t = report.outcomes[0].outcomes[0]
-        .transport
-        .clone()
-        .expect("a transport outcome");
+    let t = transport_of(report);
     eprintln!("attack: {rounds} rounds; {t:?}");
     assert!(
         rounds > 20,
         "the attacker found the run and attacked it ({rounds} rounds)"
     );
-    assert!(t.outages.is_empty() && t.barrier_timeouts == 0, "{t:?}");
     assert!(
         t.bytes.iter().all(|b| b.complete),
         "every agent said Bye: {:?}",
@@ -255,11 +277,7 @@ fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
         "the attack was refused and counted: {} messages over {rounds} rounds",
         t.rejected_messages
     );
-    assert_refused_by_reason(&t);
-    assert!(
-        errors_csv(&clean_dir) == errors_csv(&attacked_dir),
-        "errors.csv changed under attack"
-    );
+    assert_nothing_changed(&t, &clean_dir, &attacked_dir);
     let _ = std::fs::remove_dir_all(&base);
 }
 
@@ -268,30 +286,19 @@ fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
 /// spoofed `Shutdown` ends every agent at the first tick.
 #[test]
 fn an_outsider_on_the_mem_bus_without_the_runs_key_changes_nothing() {
-    let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
     let base = std::env::temp_dir().join(format!("coloc-attacks-mem-{}", std::process::id()));
-    let (clean_dir, attacked_dir) = (base.join("in-process"), base.join("attacked"));
-    run_with(&sc, &options(clean_dir.clone()), &Exec::default(), &|| {}).expect("the clean run");
+    let (sc, clean_dir, attacked_dir) = clean_run(&base);
     let exec = Exec {
         agent_thread: agent2_with_an_attacker_beside,
         ..Exec::with_transport(TransportChoice::Mem)
     };
     let report = run_with(&sc, &options(attacked_dir.clone()), &exec, &|| {});
     MEM_RUN_OVER.store(true, Ordering::Relaxed);
-    let report = report.expect("the attacked run completes");
-    let t = report.outcomes[0].outcomes[0]
-        .transport
-        .clone()
-        .expect("a transport outcome");
-    assert!(t.outages.is_empty() && t.barrier_timeouts == 0, "{t:?}");
+    let t = transport_of(report);
     assert!(
         t.rejected_messages > 10_000,
         "the attack was refused and counted: {t:?}"
     );
-    assert_refused_by_reason(&t);
-    assert!(
-        errors_csv(&clean_dir) == errors_csv(&attacked_dir),
-        "errors.csv changed under attack"
-    );
+    assert_nothing_changed(&t, &clean_dir, &attacked_dir);
     let _ = std::fs::remove_dir_all(&base);
 }

@@ -255,10 +255,7 @@ pub fn run(args: &AgentArgs) -> Result<NodeReport, CliError> {
         field,
         frame: site.as_ref().map(Site::frame_id).unwrap_or_default(),
         stop,
-        key: match &args.key_file {
-            Some(path) => MessageKey::load(path).map_err(CliError::Key)?,
-            None => MessageKey::public(),
-        },
+        key: MessageKey::from_file(args.key_file.as_deref()).map_err(CliError::Key)?,
     };
     check_run(&run).map_err(CliError::Run)?;
     let transport = open(&config).map_err(|source| CliError::Open {

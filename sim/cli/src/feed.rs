@@ -228,7 +228,7 @@ pub fn feed(args: FeedArgs) -> Result<()> {
             bail!("--clock-offset-s: no logfile is user {u}");
         }
     }
-    let key = crate::message_key(args.key_file.as_deref())?;
+    let key = coloc_proto::MessageKey::from_file(args.key_file.as_deref()).context("--key-file")?;
     let mut phones = Vec::new();
     for log in logs {
         let me = Origin::Agent(log.user);

@@ -97,14 +97,6 @@ enum Command {
     },
 }
 
-/// The message key in `file` (`--key-file`), or the public key without one.
-fn message_key(file: Option<&std::path::Path>) -> Result<coloc_proto::MessageKey> {
-    match file {
-        Some(path) => Ok(coloc_proto::MessageKey::load(path).context("--key-file")?),
-        None => Ok(coloc_proto::MessageKey::public()),
-    }
-}
-
 fn main() -> ExitCode {
     match real_main() {
         Ok(()) => ExitCode::SUCCESS,

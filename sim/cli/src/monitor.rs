@@ -274,7 +274,7 @@ pub fn monitor(args: MonitorArgs) -> Result<()> {
     let run = args.run.clone().unwrap_or_else(|| site.name.clone());
     check_run(&run).with_context(|| format!("--run {run:?}"))?;
     let map = site.floor_map().context("building the site's floor map")?;
-    let key = crate::message_key(args.key_file.as_deref())?;
+    let key = coloc_proto::MessageKey::from_file(args.key_file.as_deref()).context("--key-file")?;
     let t = ZenohTransport::new(&ZenohOptions {
         listen: args.zenoh_listen.clone(),
         connect: args.zenoh_connect.clone(),

@@ -150,6 +150,11 @@ impl MessageKey {
         writeln!(f, "{}", hex(&self.bytes)).map_err(|e| io("writing", e))
     }
 
+    /// The key in `file` (a `--key-file`), or the public key when none is given.
+    pub fn from_file(file: Option<&Path>) -> Result<Self, KeyError> {
+        file.map_or_else(|| Ok(Self::public()), Self::load)
+    }
+
     /// Reads a secret key written by [`MessageKey::write`]; a file that group or others can
     /// read is refused.
     pub fn load(path: &Path) -> Result<Self, KeyError> {
