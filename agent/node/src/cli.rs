@@ -18,7 +18,8 @@
 //! and exits 0.
 //!
 //! Exit status: 0 after the world's `Shutdown` or a field agent's signal; 3 when the world
-//! vanished or went silent; 1 on an error (bad spec or site, transport failure, start-up
+//! vanished (a lockstep process: its parent, the world, ended) or went silent (nothing from it
+//! for `--world-timeout-s`, 60 s: a paused world is waited for that long); 1 on an error (bad spec or site, transport failure, start-up
 //! timeout), with the reason on stderr.
 
 use std::path::{Path, PathBuf};
@@ -85,8 +86,9 @@ pub struct AgentArgs {
     /// Lockstep: mark a peer lost after waiting this long for its summary.
     #[arg(long, default_value_t = 5.0)]
     pub peer_timeout_s: f64,
-    /// Leave when nothing came from the world for this long (0: never).
-    #[arg(long, default_value_t = 30.0)]
+    /// Leave when nothing came from the world for this long (0: never): a paused world is
+    /// waited for this long.
+    #[arg(long, default_value_t = 60.0)]
     pub world_timeout_s: f64,
     /// Lockstep: give up start-up after this long.
     #[arg(long, default_value_t = 60.0)]
@@ -256,6 +258,8 @@ pub fn run(args: &AgentArgs) -> Result<NodeReport, CliError> {
         frame: site.as_ref().map(Site::frame_id).unwrap_or_default(),
         stop,
         key: MessageKey::from_file(args.key_file.as_deref()).map_err(CliError::Key)?,
+        // A lockstep agent process is started by its world.
+        world_parent: args.lockstep.then(std::os::unix::process::parent_id),
     };
     check_run(&run).map_err(CliError::Run)?;
     let transport = open(&config).map_err(|source| CliError::Open {
@@ -297,7 +301,7 @@ pub fn status(args: &AgentArgs) -> u8 {
                 0
             }
             ExitReason::WorldVanished => {
-                eprintln!("coloc-agent: the world vanished (its control topic has no publisher); exiting");
+                eprintln!("coloc-agent: the world is gone (its process ended or its control topic closed); exiting");
                 3
             }
             ExitReason::WorldSilent => {

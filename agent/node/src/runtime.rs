@@ -108,6 +108,11 @@ pub struct NodeOptions {
     /// Tags what the agent sends and checks what it takes: a run's secret key, or the public
     /// one (integrity only; JSON accepted).
     pub key: MessageKey,
+    /// Lockstep agent processes: the process id of the world, their parent. While it lives, a
+    /// world gone from the bus is taken as paused (zenoh drops a stopped process after its
+    /// 10 s link lease) and waited for up to `world_timeout`; `None` (agent threads, whose
+    /// world cannot pause alone): a world gone from the bus is gone.
+    pub world_parent: Option<u32>,
 }
 
 impl NodeOptions {
@@ -117,7 +122,7 @@ impl NodeOptions {
             run: run.to_string(),
             lockstep: true,
             peer_timeout: Duration::from_secs(5),
-            world_timeout: Some(Duration::from_secs(30)),
+            world_timeout: Some(Duration::from_secs(60)),
             startup_timeout: Duration::from_secs(60),
             rejoin: false,
             incarnation: std::process::id(),
@@ -125,6 +130,7 @@ impl NodeOptions {
             frame: String::new(),
             stop: None,
             key: MessageKey::public(),
+            world_parent: None,
         }
     }
 
@@ -207,6 +213,12 @@ const PING_EVERY: Duration = Duration::from_millis(20);
 const LIVENESS_EVERY: Duration = Duration::from_secs(1);
 const PEER_LIVENESS_EVERY: Duration = Duration::from_millis(100);
 const IDLE_WAIT: Duration = Duration::from_millis(200);
+/// Lockstep: an agent that answered a batch and has had no next one for this long says `Hello`
+/// (again every [`RECALL_EVERY`]): if the world still waits for its answer, the answer or the
+/// batch was lost (a process paused past zenoh's link lease loses what was in flight), and the
+/// world sends the batch again. A world waiting for a slow peer ignores it.
+const RECALL_AFTER: Duration = Duration::from_secs(2);
+const RECALL_EVERY: Duration = Duration::from_secs(1);
 /// Longest stay after `Bye` (see [`Node::linger`]).
 const LINGER: Duration = Duration::from_secs(2);
 /// A field agent's stay after `Bye`: zenoh sends asynchronously, and a session closed at once
@@ -242,7 +254,14 @@ struct Node<'a> {
     shutdown: bool,
     last_from_world: Duration,
     world_seen: bool,
+    /// Lockstep: when the last `Done` went out, and when the agent last asked for the next batch
+    /// (see [`RECALL_AFTER`]).
+    answered_at: Option<Duration>,
+    recalled_at: Duration,
     prev: Option<(u64, u64)>,
+    /// Lockstep: the estimate sent for the tick of `prev`, sent again when the world repeats
+    /// that tick's batch (its first answer was lost).
+    last_estimate: Option<coloc_proto::EstimateReport>,
     started: bool,
     stats: NodeStats,
     /// Messages that decoded but were of the wrong kind or sender.
@@ -363,7 +382,10 @@ impl<'a> Node<'a> {
             shutdown: false,
             last_from_world: clock.now(),
             world_seen: false,
+            answered_at: None,
+            recalled_at: Duration::ZERO,
             prev: None,
+            last_estimate: None,
             started: false,
             stats: NodeStats::default(),
             mismatched: 0,
@@ -625,10 +647,11 @@ impl<'a> Node<'a> {
             self.publish_status()?;
             if now >= next_liveness {
                 next_liveness = now + LIVENESS_EVERY;
-                if !self.opts.field && self.world_seen && self.world.inner_mut().publishers()? == 0 {
+                if self.world_vanished()? {
                     return Ok(ExitReason::WorldVanished);
                 }
             }
+            self.recall_batch(now)?;
             let wait = if self.opts.lockstep && !self.started {
                 self.ping()?;
                 PING_EVERY
@@ -639,6 +662,31 @@ impl<'a> Node<'a> {
             };
             self.wait(wait)?;
         }
+    }
+
+    /// Whether the world is gone: its control topic has no publisher (an agent thread), or the
+    /// world, this process's parent ([`NodeOptions::world_parent`]), ended. A world process only
+    /// away from the bus (paused) is waited for, up to `world_timeout` of silence.
+    fn world_vanished(&mut self) -> Result<bool, NodeError> {
+        if self.opts.field || !self.world_seen {
+            return Ok(false);
+        }
+        Ok(match self.opts.world_parent {
+            Some(parent) => parent != std::os::unix::process::parent_id(),
+            None => self.world.inner_mut().publishers()? == 0,
+        })
+    }
+
+    /// Lockstep: asks for the next batch once it is [`RECALL_AFTER`] late.
+    fn recall_batch(&mut self, now: Duration) -> Result<(), NodeError> {
+        let Some(answered) = self.answered_at else {
+            return Ok(());
+        };
+        if now.saturating_sub(answered) >= RECALL_AFTER && now.saturating_sub(self.recalled_at) >= RECALL_EVERY {
+            self.recalled_at = now;
+            self.send_control(self.hello())?;
+        }
+        Ok(())
     }
 
     /// A field agent's status, when one is due, with its peers' presence as the bus sees it.
@@ -735,6 +783,9 @@ impl<'a> Node<'a> {
     }
 
     fn process(&mut self, b: Sensors) -> Result<(), NodeError> {
+        if self.opts.lockstep && self.prev.is_some_and(|(tick, _)| b.tick <= tick) {
+            return self.answer_again(b.tick);
+        }
         if self.opts.lockstep
             && b.active
             && !self.peers.is_empty()
@@ -752,6 +803,7 @@ impl<'a> Node<'a> {
         } else {
             self.inbox.deliver_all()
         };
+        self.last_estimate = None;
         if b.active {
             let t0 = self.clock.now();
             let o = self.agent.step(&b.batch, &peers);
@@ -765,7 +817,9 @@ impl<'a> Node<'a> {
                 f.on_step(self.clock.now(), &o);
             }
             let e = estimate_report(self.me, &o, &peers, summary_bytes, filter_ns);
-            self.estimate.send(&Message::Estimate(e), self.clock.wall_ns())?;
+            self.estimate
+                .send(&Message::Estimate(e.clone()), self.clock.wall_ns())?;
+            self.last_estimate = Some(e);
         } else if let Some(p) = self.belief.as_mut() {
             let empty = BeliefSummary {
                 user: self.me,
@@ -777,12 +831,27 @@ impl<'a> Node<'a> {
             p.send(&Message::Belief(empty), self.clock.wall_ns())?;
         }
         if self.opts.lockstep {
-            self.send_control(Control::Done {
-                agent: self.me,
-                tick: b.tick,
-            })?;
+            self.send_done(b.tick)?;
         }
         self.prev = Some((b.tick, stamp_ns));
+        Ok(())
+    }
+
+    /// The world sent a batch again: the answer to the last one was lost (a pause), so it is
+    /// sent again, in new envelopes; an older batch needs nothing.
+    fn answer_again(&mut self, tick: u64) -> Result<(), NodeError> {
+        if self.prev.is_none_or(|(last, _)| last != tick) {
+            return Ok(());
+        }
+        if let Some(e) = self.last_estimate.clone() {
+            self.estimate.send(&Message::Estimate(e), self.clock.wall_ns())?;
+        }
+        self.send_done(tick)
+    }
+
+    fn send_done(&mut self, tick: u64) -> Result<(), NodeError> {
+        self.send_control(Control::Done { agent: self.me, tick })?;
+        self.answered_at = Some(self.clock.now());
         Ok(())
     }
 

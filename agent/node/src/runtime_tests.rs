@@ -67,6 +67,7 @@ fn spec() -> AgentSpec {
 
 /// The world and the peer, as the agent under test sees them.
 struct Stage {
+    bus: MemTransport,
     clock: Arc<ManualClock>,
     world: Option<MessagePublisher>,
     sensors: MessagePublisher,
@@ -79,6 +80,11 @@ impl Stage {
     /// Starts the agent and takes it through start-up (the peer pings until the agent says
     /// `Hello` to the world).
     fn start() -> Stage {
+        Self::start_with(None)
+    }
+
+    /// [`Stage::start`], the agent an agent process whose world is `world_parent`.
+    fn start_with(world_parent: Option<u32>) -> Stage {
         let bus = MemTransport::new();
         let clock = Arc::new(ManualClock::new());
         let me = Origin::Agent(ME);
@@ -97,12 +103,14 @@ impl Stage {
                 &key(),
             )
             .unwrap(),
+            bus: bus.clone(),
             clock: Arc::clone(&clock),
             node: None,
         };
         let opts = NodeOptions {
             incarnation: 11,
             key: key(),
+            world_parent,
             ..NodeOptions::lockstep(RUN)
         };
         stage.node = Some(std::thread::spawn(move || {
@@ -160,15 +168,37 @@ impl Stage {
 
     /// The agent's next `Done` within `wait` (real time), skipping other control messages.
     fn done(&mut self, wait: Duration) -> Option<u64> {
+        self.next_control(wait, |c| match c {
+            Control::Done { tick, .. } => Some(tick),
+            _ => None,
+        })
+    }
+
+    /// The agent's next control message that `pick` takes, within `wait` (real time).
+    fn next_control<T>(&mut self, wait: Duration, mut pick: impl FnMut(Control) -> Option<T>) -> Option<T> {
         let deadline = Instant::now() + wait;
         while Instant::now() < deadline {
-            if let Some((_, Message::Control(Control::Done { tick, .. }))) =
-                self.control.recv_timeout(Duration::from_millis(10)).unwrap()
+            if let Some((_, Message::Control(c))) = self.control.recv_timeout(Duration::from_millis(10)).unwrap()
+                && let Some(t) = pick(c)
             {
-                return Some(tick);
+                return Some(t);
             }
         }
         None
+    }
+
+    /// Advances the clock by `by` in steps of 100 ms (each step a real 5 ms), so the agent sees
+    /// time pass as a running process would, not as one jump (a pause).
+    fn pass(&self, by: Duration) {
+        let step = Duration::from_millis(100);
+        for _ in 0..(by.as_millis() / step.as_millis()) {
+            self.clock.advance(step);
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
+
+    fn running(&self) -> bool {
+        self.node.as_ref().is_some_and(|n| !n.is_finished())
     }
 
     /// `Shutdown`, then the agent's `Bye`; the agent leaves once the world's topic closes.
@@ -246,7 +276,7 @@ fn a_peer_that_restarts_is_marked_lost_until_it_publishes_again() {
 }
 
 #[test]
-fn a_world_that_vanishes_ends_the_agent() {
+fn a_world_that_vanishes_ends_an_agent_thread() {
     let mut s = Stage::start();
     s.tick(0);
     assert_eq!(s.done(SOON), Some(0));
@@ -254,6 +284,51 @@ fn a_world_that_vanishes_ends_the_agent() {
     s.clock.advance(Duration::from_secs(2));
     let report = s.node.take().unwrap().join().unwrap().unwrap();
     assert_eq!(report.exit, ExitReason::WorldVanished);
+}
+
+/// An agent that answered and has no next batch 2 s later asks for it (`Hello`, every second),
+/// and answers a repeated batch again without stepping twice: the world lost its answer.
+#[test]
+fn an_agent_whose_next_batch_is_late_asks_for_it_and_answers_a_repeated_batch_again() {
+    let mut s = Stage::start();
+    s.tick(0);
+    assert_eq!(s.done(SOON), Some(0));
+    let hello =
+        |s: &mut Stage, wait| s.next_control(wait, |c| matches!(c, Control::Hello { agent: ME, .. }).then_some(()));
+    s.pass(Duration::from_millis(1500));
+    assert_eq!(hello(&mut s, NOT_YET), None, "1.5 s late is not yet late");
+    s.pass(Duration::from_millis(1000));
+    assert_eq!(hello(&mut s, SOON), Some(()), "no Hello 2.5 s after its Done");
+    s.tick(0);
+    assert_eq!(s.done(SOON), Some(0), "a repeated batch is answered again");
+    s.summary(0);
+    s.tick(1);
+    assert_eq!(s.done(SOON), Some(1));
+    let stats = s.shut_down();
+    assert_eq!(stats.steps, 2, "a repeated batch is answered, not stepped: {stats:?}");
+}
+
+/// An agent process whose world (its parent) still lives takes a world gone from the bus as
+/// paused (zenoh drops a stopped process after its 10 s link lease): it waits, carries on when
+/// the world is back, and leaves only after `world_timeout` (60 s) of silence.
+#[test]
+fn an_agent_process_waits_for_a_world_gone_from_the_bus_up_to_the_world_timeout() {
+    let mut s = Stage::start_with(Some(std::os::unix::process::parent_id()));
+    s.tick(0);
+    assert_eq!(s.done(SOON), Some(0));
+    s.world = None;
+    s.pass(Duration::from_secs(50));
+    assert!(s.running(), "a world away for 50 s is waited for");
+    s.world = Some(MessagePublisher::open(&s.bus, RUN, Origin::World, Stream::Control, Origin::World, &key()).unwrap());
+    s.summary(0);
+    s.tick(1);
+    assert_eq!(s.done(SOON), Some(1), "the agent carries on once the world is back");
+    s.world = None;
+    s.pass(Duration::from_secs(59));
+    assert!(s.running(), "59 s of silence is within the 60 s world timeout");
+    s.pass(Duration::from_secs(2));
+    let report = s.node.take().unwrap().join().unwrap().unwrap();
+    assert_eq!(report.exit, ExitReason::WorldSilent);
 }
 
 /// A field agent over `mem`: the test plays the phone (raw bytes, JSON and binary) and a peer

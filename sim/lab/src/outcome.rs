@@ -174,6 +174,9 @@ pub struct TransportOutcome {
     pub bytes: Vec<AgentBytes>,
     /// Agents the world marked lost because their `Done` did not come in time.
     pub barrier_timeouts: usize,
+    /// Batches sent again to an agent that asked for its batch after a pause (its or the
+    /// world's).
+    pub batches_resent: u64,
     /// Times an agent marked a peer lost (from the agents' `Bye`).
     pub peers_marked_lost: u64,
     /// Peer summaries dropped by `--loss` (from the agents' `Bye`).

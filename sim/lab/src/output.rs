@@ -148,6 +148,8 @@ pub struct TransportEntry {
     pub bytes_per_agent_per_s: KindBytes,
     /// Agents the world marked lost at a barrier timeout (0 in a healthy run).
     pub barrier_timeouts: usize,
+    /// Batches sent again after a pause (an agent's or the world's; 0 in a healthy run).
+    pub batches_resent: u64,
     /// Times an agent marked a peer lost.
     pub peers_marked_lost: u64,
     /// Messages the transport reported lost; messages rejected (bad bytes, wrong kind).
@@ -341,6 +343,7 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         wall_s: 0.0,
         bytes_per_agent_per_s: KindBytes::default(),
         barrier_timeouts: 0,
+        batches_resent: 0,
         peers_marked_lost: 0,
         transport_dropped: 0,
         rejected_messages: 0,
@@ -359,6 +362,7 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         any = true;
         e.wall_s += t.wall_s;
         e.barrier_timeouts += t.barrier_timeouts;
+        e.batches_resent += t.batches_resent;
         e.peers_marked_lost += t.peers_marked_lost;
         e.transport_dropped += t.transport_dropped;
         e.rejected_messages += t.rejected_messages;

@@ -13,6 +13,9 @@ use crate::grid::Tick;
 
 /// How often the barrier checks for exited agents and its timeout.
 const BARRIER_CHECK: Duration = Duration::from_millis(20);
+/// A barrier wait that overran by this much means the world's process was not running
+/// (stopped, or starved): that time is not held against the agents.
+const PAUSE_GAP: Duration = Duration::from_secs(2);
 
 impl FleetRun<'_> {
     /// Every tick of the run, in lockstep.
@@ -76,8 +79,14 @@ impl FleetRun<'_> {
     /// Waits for `Done` (and the estimate) from every live agent; an agent whose process exited,
     /// or that sent nothing within `barrier_timeout`, is marked lost.
     pub(super) fn barrier(&mut self, tick: u64, t: &Tick) -> Result<(), LabError> {
-        let started = self.clock.now();
+        let mut started = self.clock.now();
         let mut next_check = started;
+        let mut last_pass = started;
+        // A `Hello` heard before this tick's batch asked for an earlier one.
+        for s in &mut self.slots {
+            s.recalled = false;
+        }
+        let mut resent = vec![false; self.slots.len()];
         loop {
             for s in self.slots.iter_mut().filter(|s| s.state == State::Active) {
                 s.pump(t.now_ns(), self.clock)?;
@@ -89,6 +98,35 @@ impl FleetRun<'_> {
                 return Ok(());
             }
             let now = self.clock.now();
+            let gap = now.saturating_sub(last_pass);
+            last_pass = now;
+            if gap > BARRIER_CHECK + PAUSE_GAP {
+                started += gap;
+                eprintln!(
+                    "note: run {}: the world did not run for {:.1} s at tick {tick}; its barrier waits that much longer",
+                    self.run_id,
+                    gap.as_secs_f64()
+                );
+                continue;
+            }
+            for i in 0..self.slots.len() {
+                if waiting(self, i) && std::mem::take(&mut self.slots[i].recalled) {
+                    // It asks for a batch it answered, or never got: one of the two was lost
+                    // (a process paused past zenoh's link lease loses what was in flight).
+                    let batch = sensors_for(self.job.world, i, tick, t);
+                    self.slots[i].sensors.send(&Message::Sensors(batch), t.now_ns())?;
+                    self.slots[i].resent += 1;
+                    if !std::mem::replace(&mut resent[i], true) {
+                        // It is alive: its wait starts again, once a tick (its own barrier may
+                        // still wait out peer summaries lost meanwhile).
+                        started = now;
+                        eprintln!(
+                            "note: run {}: agent {} asked for tick {tick} again (its answer or the batch was lost); sent again",
+                            self.run_id, self.slots[i].user.0
+                        );
+                    }
+                }
+            }
             let timed_out = now.saturating_sub(started) >= self.exec.barrier_timeout;
             if now < next_check && !timed_out {
                 wait_slots(

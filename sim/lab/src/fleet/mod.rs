@@ -186,6 +186,8 @@ fn slot_for(
         estimates: MessageSubscriber::open(t, run_id, agent, Stream::Estimate, MAX_DEPTH, key)?,
         control: MessageSubscriber::open(t, run_id, agent, Stream::Control, MAX_DEPTH, key)?,
         hello: false,
+        recalled: false,
+        resent: 0,
         done: None,
         sent_tick: None,
         estimate: None,

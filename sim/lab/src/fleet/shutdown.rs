@@ -115,6 +115,7 @@ impl FleetRun<'_> {
             wall_s: self.clock.now().saturating_sub(self.started).as_secs_f64(),
             bytes,
             barrier_timeouts: self.barrier_timeouts,
+            batches_resent: self.slots.iter().map(|s| s.resent).sum(),
             peers_marked_lost: stats(|s| u64::from(s.peers_marked_lost)),
             summaries_lost: stats(|s| s.summaries_lost),
             transport_dropped: stats(|s| s.transport_dropped) + world_dropped,

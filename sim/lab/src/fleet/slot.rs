@@ -88,6 +88,11 @@ pub(super) struct Slot {
     pub(super) estimates: MessageSubscriber,
     pub(super) control: MessageSubscriber,
     pub(super) hello: bool,
+    /// A `Hello` after the first: the agent was paused or lost the world for a while and asks
+    /// for the batch it waits for again.
+    pub(super) recalled: bool,
+    /// Batches sent to it again.
+    pub(super) resent: u64,
     pub(super) done: Option<u64>,
     /// The last tick whose batch went out: a `Done` past it is not the agent's.
     pub(super) sent_tick: Option<u64>,
@@ -123,7 +128,10 @@ impl Slot {
     pub(super) fn pump(&mut self, now_ns: u64, clock: &dyn Clock) -> Result<(), LabError> {
         while let Some((_, m)) = self.control.try_recv()? {
             match m {
-                Message::Control(Control::Hello { agent, .. }) if agent == self.user => self.hello = true,
+                Message::Control(Control::Hello { agent, .. }) if agent == self.user => {
+                    self.recalled = self.hello;
+                    self.hello = true;
+                }
                 Message::Control(Control::Done { agent, tick })
                     if agent == self.user && self.sent_tick.is_some_and(|sent| tick <= sent) =>
                 {
@@ -144,6 +152,8 @@ impl Slot {
                     self.estimate = Some(e);
                     true
                 }
+                // An answer sent again for a batch sent again, after the first one arrived.
+                (Message::Estimate(e), None) if e.estimate.stamp_ns < now_ns && self.resent > 0 => true,
                 _ => false,
             };
             self.unexpected += u64::from(!kept);
