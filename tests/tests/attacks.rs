@@ -4,8 +4,9 @@
 //! estimate, `Done { 2, 2^60 }`, fake, NaN and 40 000-cluster beliefs, replays agent 1's and 2's
 //! real messages with a byte changed, and floods agent 2's control topic with garbage. The run
 //! completes, every agent is heard to the end, the attack is counted, and `errors.csv` is
-//! byte-identical to the same run in this process with nobody attacking. The same attack from a
-//! thread on the bus of agents that are threads (`mem`) too.
+//! byte-identical to the same run in this process with nobody attacking. The same attack over
+//! iceoryx2 (the outsider reads the run's id in an agent's command line and opens its services),
+//! and from a thread on the bus of agents that are threads (`mem`).
 
 use std::collections::HashSet;
 use std::path::{Path, PathBuf};
@@ -19,9 +20,10 @@ use coloc_lab::Mode;
 use coloc_lab::{AgentProgram, Exec, TransportChoice};
 use coloc_lab::{RunOptions, run_with};
 use coloc_proto::{Control, EstimateReport, HEADER_LEN, Message, MessageKey, MessagePublisher, Origin, Stream};
+use coloc_transport::iceoryx2::IceoryxTransport;
 use coloc_transport::mem::MemTransport;
 use coloc_transport::zenoh::ZenohTransport;
-use coloc_transport::{MAX_DEPTH, Qos, Topic, Transport, ZenohOptions, loopback_endpoint};
+use coloc_transport::{IceoryxOptions, MAX_DEPTH, Qos, Topic, Transport, ZenohOptions, loopback_endpoint};
 use coloc_types::{BeliefSummary, Estimate, SummaryCluster, UserId};
 use coloc_world::Scenario;
 
@@ -88,6 +90,32 @@ fn attacker(before: HashSet<u16>, prefix: &str, stop: &AtomicBool) -> u64 {
         return 0;
     };
     attack(&t, &run, stop)
+}
+
+/// The `--run` and `--max-agents` of a running `coloc-agent` whose run starts with `prefix`, as
+/// any user of the host reads them in `/proc/PID/cmdline`.
+fn run_from_cmdlines(prefix: &str, stop: &AtomicBool) -> Option<(String, usize)> {
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
+        for e in std::fs::read_dir("/proc").ok()?.flatten() {
+            let Ok(cmdline) = std::fs::read(e.path().join("cmdline")) else {
+                continue;
+            };
+            let args: Vec<String> = cmdline
+                .split(|&b| b == 0)
+                .map(|a| String::from_utf8_lossy(a).into_owned())
+                .collect();
+            let after = |flag: &str| Some(args.get(args.iter().position(|a| a == flag)? + 1)?.clone());
+            if let (Some(run), Some(n)) = (after("--run"), after("--max-agents"))
+                && run.starts_with(prefix)
+                && let Ok(n) = n.parse()
+            {
+                return Some((run, n));
+            }
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    None
 }
 
 /// Attack rounds on run `run` over `t` until `stop`; returns how many.
@@ -175,6 +203,41 @@ fn attack(t: &dyn Transport, run: &str, stop: &AtomicBool) -> u64 {
     round
 }
 
+/// The attacked run over `choice` (agents as processes, run ids starting `prefix`) beside the
+/// `attacker`, which returns its rounds: the rounds and the run's transport outcome, checked to
+/// have lost no agent and heard every one to the end.
+fn attacked_run(
+    sc: &Scenario,
+    out: &Path,
+    choice: TransportChoice,
+    prefix: &str,
+    attacker: impl FnOnce(&AtomicBool) -> u64 + Send + 'static,
+) -> (u64, coloc_lab::TransportOutcome) {
+    let exec = Exec {
+        program: Some(AgentProgram::next_to_current_exe().unwrap_or_else(|e| panic!("{e:#}"))),
+        run_prefix: prefix.to_string(),
+        ..Exec::with_transport(choice)
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let s = Arc::clone(&stop);
+    let attack = std::thread::spawn(move || attacker(&s));
+    let report = run_with(sc, &options(out.to_path_buf()), &exec, &|| {});
+    stop.store(true, Ordering::Relaxed);
+    let rounds = attack.join().expect("the attacker");
+    let t = transport_of(report);
+    eprintln!("attack: {rounds} rounds; {t:?}");
+    assert!(
+        rounds > 20,
+        "the attacker found the run and attacked it ({rounds} rounds)"
+    );
+    assert!(
+        t.bytes.iter().all(|b| b.complete),
+        "every agent said Bye: {:?}",
+        t.bytes
+    );
+    (rounds, t)
+}
+
 /// Raised once the mem run under attack has ended.
 static MEM_RUN_OVER: AtomicBool = AtomicBool::new(false);
 
@@ -215,10 +278,13 @@ fn errors_csv(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("errors.csv")).expect("errors.csv")
 }
 
-/// The small scenario's seed in this process with nobody attacking (written under `base`), and
+/// The small scenario (150 s of it) in this process with nobody attacking (written under `base`), and
 /// the folder the attacked run writes to.
 fn clean_run(base: &Path) -> (Scenario, PathBuf, PathBuf) {
-    let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
+    let mut sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
+    // 150 s instead of 60 (about 6 s of wall time): an outsider slowed by a loaded machine
+    // still finds the run while it lasts.
+    sc.run.duration_s = 150.0;
     let (clean_dir, attacked_dir) = (base.join("in-process"), base.join("attacked"));
     run_with(&sc, &options(clean_dir.clone()), &Exec::default(), &|| {}).expect("the clean run");
     (sc, clean_dir, attacked_dir)
@@ -249,33 +315,43 @@ fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
     let base = std::env::temp_dir().join(format!("coloc-attacks-{}", std::process::id()));
     let (sc, clean_dir, attacked_dir) = clean_run(&base);
     let prefix = format!("atk{}", std::process::id());
-    let exec = Exec {
-        program: Some(AgentProgram::next_to_current_exe().unwrap_or_else(|e| panic!("{e:#}"))),
-        run_prefix: prefix.clone(),
-        ..Exec::with_transport(TransportChoice::Zenoh)
-    };
-    let stop = Arc::new(AtomicBool::new(false));
     let before = listening_ports();
-    let (s, p) = (Arc::clone(&stop), prefix.clone());
-    let attack = std::thread::spawn(move || attacker(before, &p, &s));
-    let report = run_with(&sc, &options(attacked_dir.clone()), &exec, &|| {});
-    stop.store(true, Ordering::Relaxed);
-    let rounds = attack.join().expect("the attacker");
-    let t = transport_of(report);
-    eprintln!("attack: {rounds} rounds; {t:?}");
-    assert!(
-        rounds > 20,
-        "the attacker found the run and attacked it ({rounds} rounds)"
-    );
-    assert!(
-        t.bytes.iter().all(|b| b.complete),
-        "every agent said Bye: {:?}",
-        t.bytes
-    );
+    let p = prefix.clone();
+    let (rounds, t) = attacked_run(&sc, &attacked_dir, TransportChoice::Zenoh, &prefix, move |stop| {
+        attacker(before, &p, stop)
+    });
     assert!(
         t.rejected_messages > 100 * rounds / 2,
         "the attack was refused and counted: {} messages over {rounds} rounds",
         t.rejected_messages
+    );
+    assert_nothing_changed(&t, &clean_dir, &attacked_dir);
+    let _ = std::fs::remove_dir_all(&base);
+}
+
+/// The same attack over iceoryx2: the outsider reads the run's id and agent count in an agent's
+/// command line and opens the run's services as one more process would. iceoryx2 keeps one queue
+/// per publisher and subscriber pair, and the world and the agents check every sample's tag.
+#[test]
+fn an_outsider_on_the_iceoryx2_bus_without_the_runs_key_changes_nothing() {
+    let base = std::env::temp_dir().join(format!("coloc-attacks-iox-{}", std::process::id()));
+    let (sc, clean_dir, attacked_dir) = clean_run(&base);
+    let prefix = format!("atki{}", std::process::id());
+    let p = prefix.clone();
+    let (rounds, t) = attacked_run(&sc, &attacked_dir, TransportChoice::Iceoryx2, &prefix, move |stop| {
+        let Some((run, max_agents)) = run_from_cmdlines(&p, stop) else {
+            return 0;
+        };
+        let t = IceoryxTransport::new(&IceoryxOptions::new(max_agents)).expect("an iceoryx2 node");
+        attack(&t, &run, stop)
+    });
+    // Most of the garbage flood never reaches a check: the outsider's own queue to the world
+    // overflows, and iceoryx2 drops (and counts) what does not fit.
+    assert!(
+        t.rejected_messages + t.transport_dropped > 100 * rounds / 2,
+        "the attack was refused or dropped, and counted: {} refused, {} dropped over {rounds} rounds",
+        t.rejected_messages,
+        t.transport_dropped
     );
     assert_nothing_changed(&t, &clean_dir, &attacked_dir);
     let _ = std::fs::remove_dir_all(&base);
