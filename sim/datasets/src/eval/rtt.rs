@@ -245,19 +245,6 @@ fn phone_setup(
                 best = (p50, m);
             }
         }
-        let walks: &[f64] = if best.1.velocity_sigma_mps == 0.0 {
-            &RANDOM_WALK_CANDIDATES
-        } else {
-            &VELOCITY_RANDOM_WALKS
-        };
-        let with_walk = |s: f64| RttTuning {
-            random_walk_sigma_m_per_sqrt_s: s,
-            ..best.1
-        };
-        let (p50, s) = past_the_edge((best.0, best.1.random_walk_sigma_m_per_sqrt_s), walks, |s| {
-            p50_of(with_walk(s), ranging)
-        })?;
-        best = (p50, with_walk(s));
         for c in RSS_COHERENCE_CANDIDATES {
             let m = RttTuning {
                 rss_coherence_s: c,
@@ -275,17 +262,14 @@ fn phone_setup(
     let rtt_fixes_cal = scan_fixes(calib_log, map.bounds_m(), |s| {
         rtt_multilateration(s, aps, cal.rtt_bias_m)
     });
-    let kalman_p50 = |q: f64| -> Result<f64, EvalError> {
-        Ok(p50_p90(&kalman_errors(&rtt_fixes_cal, q, cal.rtt_sigma_m.max(0.3)).0).0)
-    };
     let mut best_q = (f64::INFINITY, KALMAN_ACCEL_CANDIDATES[0]);
     for &q in &KALMAN_ACCEL_CANDIDATES {
-        let p50 = kalman_p50(q)?;
+        let e = kalman_errors(&rtt_fixes_cal, q, cal.rtt_sigma_m.max(0.3)).0;
+        let (p50, _) = p50_p90(&e);
         if p50 < best_q.0 {
             best_q = (p50, q);
         }
     }
-    let best_q = past_the_edge(best_q, &KALMAN_ACCEL_CANDIDATES, kalman_p50)?;
     Ok(PhoneSetup {
         cal,
         motion: best_rw.1,
@@ -295,39 +279,6 @@ fn phone_setup(
         kalman_accel_sigma: best_q.1,
     })
 }
-
-/// A grid's best value `(score, value)` that lies on the grid's edge is not known to be the best:
-/// past the edge the value is doubled (or halved, below it) while the score, lower is better,
-/// improves, at most [`PAST_THE_EDGE_STEPS`] times. Only the calibration circle's score is used,
-/// so the grid's extent is chosen the way its points are.
-fn past_the_edge(
-    mut best: (f64, f64),
-    grid: &[f64],
-    mut score: impl FnMut(f64) -> Result<f64, EvalError>,
-) -> Result<(f64, f64), EvalError> {
-    let (lo, hi) = grid
-        .iter()
-        .fold((f64::INFINITY, f64::NEG_INFINITY), |(l, h), &v| (l.min(v), h.max(v)));
-    let factor = if best.1 == hi {
-        2.0
-    } else if best.1 == lo {
-        0.5
-    } else {
-        return Ok(best);
-    };
-    for _ in 0..PAST_THE_EDGE_STEPS {
-        let v = best.1 * factor;
-        let s = score(v)?;
-        if s >= best.0 {
-            break;
-        }
-        best = (s, v);
-    }
-    Ok(best)
-}
-
-/// How far [`past_the_edge`] goes: 2⁴ = 16× the grid's extreme.
-const PAST_THE_EDGE_STEPS: usize = 4;
 
 /// Accumulates table rows, error points and pooled errors (by group: `all`, and per phone).
 #[derive(Default)]
@@ -831,29 +782,4 @@ fn kalman_errors(fixes: &[(u64, Option<P2>, P2)], accel_sigma: f64, fix_sigma: f
     let smoothed = cv_kalman(&input, accel_sigma, fix_sigma);
     let joined: Vec<(u64, Option<P2>, P2)> = smoothed.iter().zip(fixes).map(|(s, f)| (f.0, s.1, f.2)).collect();
     fix_errors(&joined)
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn a_best_value_on_the_grids_edge_is_followed_past_it_while_it_improves() {
-        let grid = [0.1, 0.2, 0.4];
-        // Minimum at 1.6: from the top edge, doubled twice, and the third doubling (3.2) is worse.
-        let mut tried = Vec::new();
-        let got = past_the_edge((0.5, 0.4), &grid, |v| {
-            tried.push(v);
-            Ok((v.ln() - 1.6f64.ln()).abs())
-        })
-        .unwrap();
-        assert_eq!(got.1, 1.6);
-        assert_eq!(tried, [0.8, 1.6, 3.2]);
-        // From the bottom edge it halves.
-        let got = past_the_edge((1.0, 0.1), &grid, |v| Ok(v)).unwrap();
-        assert!((got.1 - 0.1 / 16.0).abs() < 1e-12, "{got:?}");
-        // Inside the grid nothing is tried.
-        let got = past_the_edge((0.3, 0.2), &grid, |_| -> Result<f64, EvalError> { panic!("tried") }).unwrap();
-        assert_eq!(got, (0.3, 0.2));
-    }
 }
