@@ -266,11 +266,17 @@ fn options(out: PathBuf) -> RunOptions {
     }
 }
 
-/// The world refused the forged and the replayed messages it was sent, and counted each reason.
+/// The world and the agents refused the forged and the replayed messages they were sent, and
+/// counted each reason.
 fn assert_refused_by_reason(t: &coloc_lab::TransportOutcome) {
-    for reason in ["unauthenticated", "replayed"] {
-        let n = t.world_rejected_by_reason.get(reason).copied().unwrap_or(0);
-        assert!(n > 0, "no {reason} refusals: {:?}", t.world_rejected_by_reason);
+    for (who, by_reason) in [
+        ("world", &t.world_rejected_by_reason),
+        ("agents", &t.agents_rejected_by_reason),
+    ] {
+        for reason in ["unauthenticated", "replayed"] {
+            let n = by_reason.get(reason).copied().unwrap_or(0);
+            assert!(n > 0, "the {who}: no {reason} refusals: {by_reason:?}");
+        }
     }
 }
 

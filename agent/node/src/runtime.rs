@@ -166,7 +166,7 @@ pub enum ExitReason {
 }
 
 /// What the agent did.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct NodeReport {
     /// How it ended.
     pub exit: ExitReason,
@@ -264,8 +264,8 @@ struct Node<'a> {
     last_estimate: Option<coloc_proto::EstimateReport>,
     started: bool,
     stats: NodeStats,
-    /// Messages that decoded but were of the wrong kind or sender.
-    mismatched: u64,
+    /// Messages that decoded but were of the wrong kind or sender, by reason.
+    mismatched: std::collections::BTreeMap<&'static str, u64>,
     last_ping: Option<Duration>,
     /// A field agent's status and clocks, with its status publisher.
     field: Option<(Field, MessagePublisher)>,
@@ -290,7 +290,7 @@ pub fn run_node(
     let exit = node.run_loop()?;
     node.fill_stats();
     if matches!(exit, ExitReason::Shutdown | ExitReason::Stopped) {
-        let stats = node.stats;
+        let stats = node.stats.clone();
         node.send_control(Control::Bye { agent: node.me, stats })?;
         node.fill_stats();
         if exit == ExitReason::Shutdown {
@@ -388,7 +388,7 @@ impl<'a> Node<'a> {
             last_estimate: None,
             started: false,
             stats: NodeStats::default(),
-            mismatched: 0,
+            mismatched: Default::default(),
             last_ping: None,
             field,
             discovery,
@@ -498,7 +498,7 @@ impl<'a> Node<'a> {
             match m {
                 Message::Control(Control::Shutdown) => self.shutdown = true,
                 Message::Control(_) => {}
-                _ => self.mismatched += 1,
+                _ => self.refuse("wrong-kind"),
             }
         }
         while let Some((h, m)) = self.sensors.try_recv()? {
@@ -515,12 +515,7 @@ impl<'a> Node<'a> {
                     }
                     self.batches.push_back(b);
                 }
-                (_, reason) => {
-                    self.mismatched += 1;
-                    if let Some((f, _)) = self.field.as_mut() {
-                        f.reject(reason.unwrap_or("wrong-kind"));
-                    }
-                }
+                (_, reason) => self.refuse(reason.unwrap_or("wrong-kind")),
             }
         }
         let received = self.pump_peers()?;
@@ -552,7 +547,7 @@ impl<'a> Node<'a> {
         for p in &mut self.peers {
             while let Some((h, m)) = p.sub.try_recv()? {
                 if h.sender != Origin::Agent(p.user) {
-                    self.mismatched += 1;
+                    *self.mismatched.entry("wrong-agent").or_default() += 1;
                     continue;
                 }
                 match m {
@@ -577,7 +572,10 @@ impl<'a> Node<'a> {
                         }
                         p.incarnation = Some(incarnation);
                     }
-                    _ => self.mismatched += 1,
+                    Message::Belief(_) | Message::Control(Control::Hello { .. }) => {
+                        *self.mismatched.entry("wrong-agent").or_default() += 1;
+                    }
+                    _ => *self.mismatched.entry("wrong-kind").or_default() += 1,
                 }
             }
         }
@@ -593,13 +591,17 @@ impl<'a> Node<'a> {
         let Some(sub) = self.discovery.as_mut() else {
             return Ok(());
         };
-        while let Some((h, m)) = sub.try_recv()? {
+        let mut arrived = Vec::new();
+        while let Some(m) = sub.try_recv()? {
+            arrived.push(m);
+        }
+        for (h, m) in arrived {
             let from = match h.sender {
                 // Our own summaries come back through the pattern.
                 Origin::Agent(u) if u == self.me => continue,
                 Origin::Agent(u) => u,
                 Origin::World => {
-                    self.mismatched += 1;
+                    self.refuse("wrong-agent");
                     continue;
                 }
             };
@@ -612,15 +614,18 @@ impl<'a> Node<'a> {
                     received.push(b);
                 }
                 Message::Control(Control::Hello { agent, .. }) if agent == from => {}
-                _ => {
-                    self.mismatched += 1;
-                    if let Some((f, _)) = self.field.as_mut() {
-                        f.reject("wrong-agent");
-                    }
-                }
+                _ => self.refuse("wrong-agent"),
             }
         }
         Ok(())
+    }
+
+    /// Counts a message that decoded but was not for us or not of its topic's kind.
+    fn refuse(&mut self, reason: &'static str) {
+        *self.mismatched.entry(reason).or_default() += 1;
+        if let Some((f, _)) = self.field.as_mut() {
+            f.reject(reason);
+        }
     }
 
     fn run_loop(&mut self) -> Result<ExitReason, NodeError> {
@@ -873,14 +878,27 @@ impl<'a> Node<'a> {
         s.estimate_bytes = self.estimate.bytes_sent();
         s.control_bytes = self.control.bytes_sent();
         s.summaries_lost = self.inbox.lost();
-        let (mut rejected, mut dropped) = (0, 0);
+        let mut dropped = 0;
+        let mut by_reason: std::collections::BTreeMap<String, u64> = std::collections::BTreeMap::new();
+        let mut count = |reason: &str, n: u64| {
+            if n > 0 {
+                *by_reason.entry(reason.to_string()).or_default() += n;
+            }
+        };
         for sub in self.subscriptions() {
-            rejected += sub.rejected();
+            for (reason, n) in sub.rejected_by_reason() {
+                count(reason, n);
+            }
             dropped += sub.inner().dropped();
         }
+        for (reason, &n) in &self.mismatched {
+            count(reason, n);
+        }
+        count("unknown-peer", self.inbox.unknown());
         let s = &mut self.stats;
         s.transport_dropped = dropped;
-        s.rejected_messages = rejected + self.mismatched + self.inbox.unknown();
+        s.rejected_messages = by_reason.values().sum();
+        s.rejected_by_reason = by_reason;
     }
 }
 

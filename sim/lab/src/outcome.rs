@@ -186,9 +186,11 @@ pub struct TransportOutcome {
     /// Messages that did not decode or were unexpected.
     pub rejected_messages: u64,
     /// What the world itself refused, by reason (`unauthenticated`, `wrong-agent`, `replayed`,
-    /// …, `unexpected`: decoded but not the agent's or not due); the agents' own refusals are
-    /// in `rejected_messages` and, by reason, on their status.
+    /// …, `unexpected`: decoded but not the agent's or not due).
     pub world_rejected_by_reason: std::collections::BTreeMap<String, u64>,
+    /// What the agents refused, by reason (from their `Bye`s; `unknown-peer`: a summary from
+    /// no peer of theirs).
+    pub agents_rejected_by_reason: std::collections::BTreeMap<String, u64>,
     /// Agents that were killed or failed.
     pub outages: Vec<Outage>,
     /// Free-running runs (`--realtime`): pacing, missing estimates, latencies (raw samples,

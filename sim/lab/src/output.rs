@@ -155,9 +155,9 @@ pub struct TransportEntry {
     /// Messages the transport reported lost; messages rejected (bad bytes, wrong kind).
     pub transport_dropped: u64,
     pub rejected_messages: u64,
-    /// What the world itself refused, by reason (the agents' refusals are counted in
-    /// `rejected_messages` and by reason on their status).
+    /// What the world itself and the agents refused, by reason (together: `rejected_messages`).
     pub world_rejected_by_reason: std::collections::BTreeMap<String, u64>,
+    pub agents_rejected_by_reason: std::collections::BTreeMap<String, u64>,
     /// Every outage (killed or failed agent), with the run it happened in.
     pub outages: Vec<OutageEntry>,
     /// Free-running runs (`--realtime`) only.
@@ -348,6 +348,7 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         transport_dropped: 0,
         rejected_messages: 0,
         world_rejected_by_reason: std::collections::BTreeMap::new(),
+        agents_rejected_by_reason: std::collections::BTreeMap::new(),
         outages: Vec::new(),
         free_running: None,
     };
@@ -368,6 +369,9 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         e.rejected_messages += t.rejected_messages;
         for (reason, n) in &t.world_rejected_by_reason {
             *e.world_rejected_by_reason.entry(reason.clone()).or_default() += n;
+        }
+        for (reason, n) in &t.agents_rejected_by_reason {
+            *e.agents_rejected_by_reason.entry(reason.clone()).or_default() += n;
         }
         for b in t.bytes.iter().filter(|b| b.complete) {
             agents += 1;

@@ -34,8 +34,9 @@ pub const MAGIC: [u8; 4] = *b"CLOC";
 /// The schema version this build writes and the only one it reads (2: the samples are the
 /// vocabulary's types; an RFID reading no longer carries a reader number; 3: an estimate
 /// carries a heading, and agents publish a status; 4: a summary names its wearer's tags, an
-/// estimate the peer summaries its step was given; 5: every envelope ends with a tag).
-pub const SCHEMA_VERSION: u16 = 5;
+/// estimate the peer summaries its step was given; 5: every envelope ends with a tag; 6: an
+/// agent's `Bye` counts what it refused by reason).
+pub const SCHEMA_VERSION: u16 = 6;
 /// Size of the fixed envelope header in bytes.
 pub const HEADER_LEN: usize = 27;
 /// Largest accepted envelope (header + payload), bytes. Also the bincode decode limit.
@@ -595,6 +596,7 @@ pub(crate) mod tests {
                     transport_dropped: 2,
                     summaries_lost: 3,
                     peers_marked_lost: 4,
+                    rejected_by_reason: [("replayed".to_string(), 1)].into(),
                 },
             }),
             Message::Control(Control::Shutdown),

@@ -150,7 +150,7 @@ pub fn encode_json_into(
             },
         ),
         Message::Control(c @ (Control::Hello { .. } | Control::Bye { .. })) => {
-            write(out, &head, ControlBody { control: *c })
+            write(out, &head, ControlBody { control: c.clone() })
         }
         Message::Control(_) => Err(CodecError::NoJsonForm("lockstep control")),
     };

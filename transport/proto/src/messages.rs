@@ -59,7 +59,7 @@ pub struct SummaryRef {
 }
 
 /// What an agent process sent and lost, reported when it leaves ([`Control::Bye`]).
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
 pub struct NodeStats {
     /// Envelope bytes sent on the belief topic (summaries and presence pings).
     pub belief_bytes: u64,
@@ -77,10 +77,13 @@ pub struct NodeStats {
     pub summaries_lost: u64,
     /// Times a peer was marked lost (barrier timeout or its publisher vanished).
     pub peers_marked_lost: u32,
+    /// `rejected_messages` by reason (`unauthenticated`, `replayed`, `wrong-agent`,
+    /// `implausible`, …).
+    pub rejected_by_reason: std::collections::BTreeMap<String, u64>,
 }
 
 /// Control messages of a lockstep run.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Control {
     /// An agent process is up and subscribed (on the agent's control topic). Also sent on its
     /// belief topic as a presence ping during start-up, so peers can tell their subscription

@@ -98,16 +98,23 @@ impl FleetRun<'_> {
                 *world_rejected_by_reason.entry("unexpected".to_string()).or_default() += s.unexpected;
             }
         }
-        if world_rejected > 0 {
-            let reasons: Vec<String> = world_rejected_by_reason
-                .iter()
-                .map(|(r, n)| format!("{r} {n}"))
-                .collect();
-            eprintln!(
-                "note: run {}: the world refused {world_rejected} messages ({})",
-                self.run_id,
-                reasons.join(", ")
-            );
+        let mut agents_rejected_by_reason = std::collections::BTreeMap::<String, u64>::new();
+        for (reason, n) in slots.iter().flat_map(|s| &s.stats.rejected_by_reason) {
+            *agents_rejected_by_reason.entry(reason.clone()).or_default() += n;
+        }
+        for (who, by_reason) in [
+            ("world", &world_rejected_by_reason),
+            ("agents", &agents_rejected_by_reason),
+        ] {
+            let total: u64 = by_reason.values().sum();
+            if total > 0 {
+                let reasons: Vec<String> = by_reason.iter().map(|(r, n)| format!("{r} {n}")).collect();
+                eprintln!(
+                    "note: run {}: the {who} refused {total} messages ({})",
+                    self.run_id,
+                    reasons.join(", ")
+                );
+            }
         }
         TransportOutcome {
             transport: self.exec.transport.name(),
@@ -121,6 +128,7 @@ impl FleetRun<'_> {
             transport_dropped: stats(|s| s.transport_dropped) + world_dropped,
             rejected_messages: stats(|s| s.rejected_messages) + world_rejected,
             world_rejected_by_reason,
+            agents_rejected_by_reason,
             outages: std::mem::take(&mut self.outages),
             free_running,
         }
