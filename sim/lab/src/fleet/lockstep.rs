@@ -109,14 +109,14 @@ impl FleetRun<'_> {
                 );
                 continue;
             }
-            for i in 0..self.slots.len() {
+            for (i, was_resent) in resent.iter_mut().enumerate() {
                 if waiting(self, i) && std::mem::take(&mut self.slots[i].recalled) {
                     // It asks for a batch it answered, or never got: one of the two was lost
                     // (a process paused past zenoh's link lease loses what was in flight).
                     let batch = sensors_for(self.job.world, i, tick, t);
                     self.slots[i].sensors.send(&Message::Sensors(batch), t.now_ns())?;
                     self.slots[i].resent += 1;
-                    if !std::mem::replace(&mut resent[i], true) {
+                    if !std::mem::replace(was_resent, true) {
                         // It is alive: its wait starts again, once a tick (its own barrier may
                         // still wait out peer summaries lost meanwhile).
                         started = now;
