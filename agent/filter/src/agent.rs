@@ -7,7 +7,7 @@ use crate::config::{AgentConfig, ConfigError, DoubleCounting, validate_filter, v
 use crate::events::{Event, merge, usable_rss_dbm};
 use crate::geometry::dist_m;
 use crate::joint::JointFilter;
-use crate::likelihood::{PeerSpread, RSS_OUTLIER_SPAN_DB, RangeLikelihood, RssLikelihood};
+use crate::likelihood::{PeerSpread, RangeLikelihood, RssLikelihood};
 use crate::link_memory::LinkMemory;
 use crate::motion::MotionFrontEnd;
 use crate::output::AgentOutput;
@@ -16,14 +16,6 @@ use crate::particles::ParticleSet;
 use crate::rng::stream;
 use coloc_types::{BeliefSummary, P2, RangeReading, RfidReading, SensorBatch};
 use std::sync::Arc;
-
-/// `peer_trust_rate`: the prior that a peer's summary holds where it is (0.95), as log-odds; the
-/// log-odds are kept within ±6 (0.25 % to 99.75 %) so that no peer is written off, or trusted,
-/// for good.
-const PEER_TRUST_PRIOR_LN_ODDS: f64 = 2.944_438_979_166_440_4;
-const PEER_TRUST_MAX_LN_ODDS: f64 = 6.0;
-/// The density of a peer reading under a summary that says nothing of where the peer is.
-const UNINFORMED_RSS_DENSITY: f64 = 1.0 / RSS_OUTLIER_SPAN_DB;
 
 /// One user's filter. See the crate docs for what a step does.
 #[derive(Debug)]
@@ -42,8 +34,6 @@ pub struct Agent {
     seq: u64,
     /// When each peer's tag was last fused.
     heard: std::collections::BTreeMap<coloc_types::UserId, u64>,
-    /// Per peer, the log-odds that its summaries hold where it is (`peer_trust_rate`).
-    peer_trust: std::collections::BTreeMap<coloc_types::UserId, f64>,
     /// When each tag was last heard, for the readings' shadowing correlation.
     links: LinkMemory,
     /// The compass heading of the last step (dead-reckoning variants).
@@ -99,7 +89,6 @@ impl Agent {
             last_motion_ns: None,
             seq: 0,
             heard: std::collections::BTreeMap::new(),
-            peer_trust: std::collections::BTreeMap::new(),
             links: LinkMemory::default(),
             heading_rad: None,
         })
@@ -287,25 +276,12 @@ impl Agent {
             age_s: age_s(summary),
             share,
         };
-        let ln_peer = |p| l.ln_peer(rss, p, summary, spread);
-        if f.peer_trust_rate > 0.0 {
-            let trust = self.peer_trust.entry(summary.user).or_insert(PEER_TRUST_PRIOR_LN_ODDS);
-            let right = 1.0 / (1.0 + (-*trust).exp());
-            let fuse = |ln_l: f64| link * omega * (right * ln_l.exp() + (1.0 - right) * UNINFORMED_RSS_DENSITY).ln();
-            if let Some(predictive) = self
-                .filter
-                .weight_predicting(0, ln_peer, fuse, r.stamp_ns, &mut out.recoveries)
-            {
-                let evidence = link * (predictive / UNINFORMED_RSS_DENSITY).max(f64::MIN_POSITIVE).ln();
-                let next = PEER_TRUST_PRIOR_LN_ODDS
-                    + (1.0 - f.peer_trust_rate) * (*trust - PEER_TRUST_PRIOR_LN_ODDS)
-                    + evidence;
-                *trust = next.clamp(-PEER_TRUST_MAX_LN_ODDS, PEER_TRUST_MAX_LN_ODDS);
-            }
-        } else {
-            self.filter
-                .weight(0, |p| link * omega * ln_peer(p), r.stamp_ns, &mut out.recoveries);
-        }
+        self.filter.weight(
+            0,
+            |p| link * omega * l.ln_peer(rss, p, summary, spread),
+            r.stamp_ns,
+            &mut out.recoveries,
+        );
         out.peer_updates += 1;
         match out.peer_updates_by.iter_mut().find(|(u, _)| *u == summary.user) {
             Some((_, n)) => *n += 1,

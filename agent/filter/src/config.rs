@@ -147,14 +147,6 @@ pub struct FilterConfig {
     pub peer_drift_sigma_m_per_sqrt_s: f64,
     /// Summaries older than this are ignored (the peer is considered gone).
     pub peer_max_age_s: f64,
-    /// Whether a peer's summary holds where the peer is, as a two-state belief per peer (0: off,
-    /// every summary is taken as right). Each reading of the peer's tag moves the log-odds that
-    /// the summary is right by the reading's Bayes factor against a summary that says nothing
-    /// (the belief's predictive density of the reading over a uniform one across 60 dB), and
-    /// this fraction of the way back to the prior (0.95) per reading; a reading is fused as the
-    /// mixture of the two. A peer whose summary keeps contradicting what we hear of it (a peer
-    /// that locked onto the wrong corridor) then stops pulling us there.
-    pub peer_trust_rate: f64,
 }
 
 /// The double-counting rule. A peer's summary already holds what that peer learnt from us and
@@ -221,7 +213,6 @@ impl Default for FilterConfig {
             lost_track_max_fraction: 0.25,
             peer_drift_sigma_m_per_sqrt_s: 1.0,
             peer_max_age_s: 5.0,
-            peer_trust_rate: 0.0,
         }
     }
 }
@@ -300,7 +291,7 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
     let pos = |name, v: f64| (name, v, positive(v), "positive");
     let nonneg = |name, v: f64| (name, v, non_negative(v), "≥ 0");
     let d = &f.step_detector;
-    let checks: [(&'static str, f64, bool, &'static str); 23] = [
+    let checks: [(&'static str, f64, bool, &'static str); 22] = [
         (
             "particles",
             f.particles as f64,
@@ -316,12 +307,6 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
         ),
         nonneg("peer_drift_sigma_m_per_sqrt_s", f.peer_drift_sigma_m_per_sqrt_s),
         pos("peer_max_age_s", f.peer_max_age_s),
-        (
-            "peer_trust_rate",
-            f.peer_trust_rate,
-            (0.0..1.0).contains(&f.peer_trust_rate),
-            "in [0, 1)",
-        ),
         ("weinberg_k", f.weinberg_k, positive(f.weinberg_k), "positive"),
         nonneg("step_length_sigma_m", f.step_length_sigma_m),
         nonneg("heading_sigma_rad", f.heading_sigma_rad),

@@ -312,31 +312,6 @@ impl JointFilter {
         self.weight(u, ln_likelihood, stamp_ns, recoveries);
     }
 
-    /// Adds `fuse(ln_likelihood(position of user u))` to each particle's log-weight and returns
-    /// the belief's predictive likelihood of the reading before the update, `Σ w·L` over
-    /// normalized weights with `L = exp(ln_likelihood)` (`None`: no belief yet).
-    pub fn weight_predicting(
-        &mut self,
-        u: usize,
-        ln_likelihood: impl Fn(P2) -> f64,
-        fuse: impl Fn(f64) -> f64,
-        stamp_ns: u64,
-        recoveries: &mut Vec<Recovery>,
-    ) -> Option<f64> {
-        let set = self.set.as_mut()?;
-        let users = set.users;
-        let (mut sw, mut swl) = (0.0, 0.0);
-        for (p, w) in set.log_w.iter_mut().enumerate() {
-            let l = ln_likelihood(set.pos_m[p * users + u]);
-            let before = w.exp();
-            sw += before;
-            swl += before * l.exp();
-            *w += fuse(l);
-        }
-        self.ensure_alive(stamp_ns, recoveries);
-        (sw > 0.0).then(|| swl / sw)
-    }
-
     /// Adds `ln_likelihood(particle index, position of user u)`: for a likelihood that also
     /// depends on something paired with each particle (another filter's particle, say).
     pub fn weight_indexed(

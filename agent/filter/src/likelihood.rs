@@ -10,7 +10,7 @@ use coloc_types::{BeliefSummary, P2};
 use std::f64::consts::{LN_10, TAU};
 
 /// The RSS span over which an outlier reading is uniformly distributed.
-pub(crate) const RSS_OUTLIER_SPAN_DB: f64 = 60.0;
+const RSS_OUTLIER_SPAN_DB: f64 = 60.0;
 /// The range span over which an outlier range is uniformly distributed.
 const RANGE_OUTLIER_SPAN_M: f64 = 50.0;
 
