@@ -154,6 +154,12 @@ impl Agent {
             own.init();
         }
         for (_, ev) in merge([(0, batch)]) {
+            // A sample from before the previous batch's end comes too late: the belief has moved
+            // past it (a phone clock that stepped back, a batch sent twice).
+            if self.last_tick_ns.is_some_and(|last| ev.stamp_ns() < last) {
+                out.rejected_samples += 1;
+                continue;
+            }
             match ev {
                 Event::Accel(_) | Event::Mag(_) => {
                     let Some(step) = self.motion.feed(ev, &mut out.steps, &mut out.rejected_samples) else {
@@ -253,7 +259,12 @@ impl Agent {
         }
         let f = &self.cfg.filter;
         let age_s = |s: &BeliefSummary| r.stamp_ns.saturating_sub(s.stamp_ns) as f64 * 1e-9;
-        let fresh = |s: &&BeliefSummary| !s.clusters.is_empty() && age_s(s) <= f.peer_max_age_s;
+        // A summary stamped after the reading by more than peer_max_age_s is no more fresh than
+        // one that much older: a sender's clock or stamp gone wrong.
+        let ahead_s = |s: &BeliefSummary| s.stamp_ns.saturating_sub(r.stamp_ns) as f64 * 1e-9;
+        let fresh = |s: &&BeliefSummary| {
+            !s.clusters.is_empty() && age_s(s) <= f.peer_max_age_s && ahead_s(s) <= f.peer_max_age_s
+        };
         let summary = match self.cfg.cooperation {
             Some(_) => peers.iter().filter(fresh).find(|s| s.tags.contains(&r.tag)),
             None => None,
@@ -394,6 +405,62 @@ mod tests {
         assert_eq!(out.rejected_samples, 3);
         assert_eq!(out.rss_updates, 0);
         assert!(out.estimate_m.iter().all(|v| v.is_finite()));
+    }
+
+    #[test]
+    fn samples_from_before_the_previous_batch_are_rejected_and_counted() {
+        let mut a = agent(Variant::Rss, vec![], [0.0, 0.0, 20.0, 20.0]);
+        let reading = |stamp_ns| RfidReading {
+            stamp_ns,
+            tag: TagId(1),
+            rss_dbm: [Some(-60.0), None],
+        };
+        let mut first = tick(1, false);
+        first.rfid.push(reading(first.stamp_ns));
+        assert_eq!(a.step(&first, &[]).rss_updates, 1);
+        // The next batch repeats the first one's reading, and holds one of its own.
+        let mut next = tick(2, false);
+        next.rfid = vec![reading(first.stamp_ns - 1), reading(next.stamp_ns)];
+        let out = a.step(&next, &[]);
+        assert_eq!((out.rejected_samples, out.rss_updates), (1, 1));
+    }
+
+    #[test]
+    fn a_summary_stamped_far_after_the_reading_is_not_fused() {
+        let mut a = agent(Variant::Rss, vec![], [0.0, 0.0, 40.0, 40.0]);
+        let model = a.cfg.path_loss;
+        a.cfg.cooperation = Some(Cooperation {
+            path_loss: model,
+            tags: vec![TagId(101)],
+        });
+        a.peer_rss = Some(RssLikelihood::new(model, a.cfg.filter.rss_outlier_prob));
+        let fused = |a: &mut Agent, k: u64, ahead_s: u64| {
+            let stamp_ns = k * 500_000_000;
+            let summary = BeliefSummary {
+                user: UserId(2),
+                tags: vec![TagId(102)],
+                seq: k,
+                stamp_ns: stamp_ns + ahead_s * 1_000_000_000,
+                clusters: vec![SummaryCluster {
+                    weight: 1.0,
+                    mean_m: [10.0, 10.0],
+                    cov_m2: [0.5, 0.0, 0.5],
+                }],
+            };
+            let batch = SensorBatch {
+                stamp_ns,
+                rfid: vec![RfidReading {
+                    stamp_ns,
+                    tag: TagId(102),
+                    rss_dbm: [Some(-50.0), None],
+                }],
+                ..SensorBatch::default()
+            };
+            let o = a.step(&batch, &[summary]);
+            (o.peer_updates, o.unused_readings)
+        };
+        assert_eq!(fused(&mut a, 1, 60), (0, 1), "a summary from a minute ahead");
+        assert_eq!(fused(&mut a, 2, 1), (1, 0), "a summary a second ahead (clocks differ)");
     }
 
     #[test]

@@ -12,6 +12,17 @@ pub(crate) enum Event<'a> {
     Range(&'a RangeReading),
 }
 
+impl Event<'_> {
+    pub(crate) fn stamp_ns(&self) -> u64 {
+        match self {
+            Event::Accel(s) => s.stamp_ns,
+            Event::Mag(s) => s.stamp_ns,
+            Event::Rfid(s) => s.stamp_ns,
+            Event::Range(s) => s.stamp_ns,
+        }
+    }
+}
+
 /// Every sample of `batches` (tagged with their user's index), by time; ties go accelerometer,
 /// magnetometer, radio, range, then by user, then in batch order.
 pub(crate) fn merge<'a>(batches: impl IntoIterator<Item = (usize, &'a SensorBatch)>) -> Vec<(usize, Event<'a>)> {
