@@ -651,7 +651,7 @@ pub(crate) mod tests {
         )
         .unwrap();
         assert_eq!(&bytes[..4], b"CLOC");
-        assert_eq!(&bytes[4..6], &[5, 0]);
+        assert_eq!(&bytes[4..6], &[6, 0]);
         assert_eq!(bytes[6], 4);
         assert_eq!(&bytes[7..11], &[4, 3, 2, 1]);
         assert_eq!(bytes[11], 5);
@@ -689,10 +689,10 @@ pub(crate) mod tests {
         let mut v7 = good.clone();
         v7[4] = 7;
         let err = decode(&v7).unwrap_err();
-        assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 5 });
+        assert_eq!(err, CodecError::UnsupportedVersion { got: 7, supported: 6 });
         assert_eq!(
             err.to_string(),
-            "schema version 7 is not supported (this build speaks 5)"
+            "schema version 7 is not supported (this build speaks 6)"
         );
         let mut k = good.clone();
         k[6] = 9;
