@@ -158,6 +158,40 @@ fn too_few_file_descriptors_for_iceoryx2_are_named_before_the_run() {
     assert!(out.stdout.is_empty(), "{}", String::from_utf8_lossy(&out.stdout));
 }
 
+/// With a 4 MB /dev/shm (a tmpfs in a mount namespace of the test's own), 3 agents over iceoryx2
+/// (about 10 MB) are refused before anything starts, naming both sizes. Skipped, saying so,
+/// where the test may not make a mount namespace (not root).
+#[cfg(target_os = "linux")]
+#[test]
+fn too_little_shared_memory_for_iceoryx2_is_named_before_the_run() {
+    if !Command::new("unshare")
+        .args(["-m", "true"])
+        .status()
+        .is_ok_and(|s| s.success())
+    {
+        eprintln!("skipped: this process may not make a mount namespace (`unshare -m` failed)");
+        return;
+    }
+    let out = Command::new("unshare")
+        .args(["-m", "sh", "-c"])
+        .arg(format!(
+            "mount -t tmpfs -o size=4m tmpfs /dev/shm && exec {} run tests/scenarios/small.toml --runs 1 \
+             --transport iceoryx2 --out /nonexistent",
+            env!("CARGO_BIN_EXE_coloc-sim")
+        ))
+        .current_dir(concat!(env!("CARGO_MANIFEST_DIR"), "/../.."))
+        .output()
+        .expect("unshare runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(
+        err.contains("iceoryx2 with 3 agents needs about 10 MB of shared memory")
+            && err.contains("but 4 MB is free in /dev/shm"),
+        "{err}"
+    );
+    assert!(out.stdout.is_empty(), "{}", String::from_utf8_lossy(&out.stdout));
+}
+
 #[test]
 fn export_logs_writes_one_readable_logfile_per_user_and_run() {
     let dir = std::env::temp_dir().join(format!("coloc-cli-export-{}", std::process::id()));

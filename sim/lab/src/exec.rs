@@ -307,6 +307,20 @@ pub enum ExecError {
         /// The soft limit.
         limit: u64,
     },
+    /// Too little free shared memory for the iceoryx2 services of `users` agents.
+    #[error(
+        "iceoryx2 with {users} agents needs about {needed_mb} MB of shared memory (5 publishers per agent, each \
+         with a queue for every subscriber; measured: 10 MB at 3 agents, 119 MB at 12), but {free_mb} MB is \
+         free in /dev/shm: free or enlarge it (`mount -o remount,size=… /dev/shm`) or use --transport zenoh"
+    )]
+    TooLittleSharedMemory {
+        /// Agents of the run.
+        users: usize,
+        /// What the run's services take, MB.
+        needed_mb: u64,
+        /// Free in /dev/shm, MB.
+        free_mb: u64,
+    },
     /// The running executable could not be located (the OS error's kind).
     #[error("locating the current executable: {0}")]
     CurrentExe(std::io::ErrorKind),
@@ -412,6 +426,19 @@ impl Exec {
                 },
             )?;
         }
+        if self.transport == TransportChoice::Iceoryx2
+            && let Some(free) = shared_memory_free_bytes()
+        {
+            let needed = iceoryx2_shared_memory_needed(users.len());
+            check(
+                free >= needed,
+                ExecError::TooLittleSharedMemory {
+                    users: users.len(),
+                    needed_mb: needed.div_ceil(1 << 20),
+                    free_mb: free >> 20,
+                },
+            )?;
+        }
         Ok(())
     }
 }
@@ -422,6 +449,28 @@ impl Exec {
 /// (scenarios/dense-group.toml): each agent's services open files for every peer's.
 fn iceoryx2_files_needed(agents: usize) -> u64 {
     60 + 46 * agents as u64
+}
+
+/// Shared memory an iceoryx2 run of `agents` agents maps: about 5 publishers per agent (its
+/// belief, estimate and control, the world's sensors and control for it), each with a queue of
+/// `MAX_DEPTH + 1` slots of [`INITIAL_SLICE_BYTES`] for each of the `agents + 2` subscribers a
+/// service allows. Measured with `du -sb /dev/shm` during `--realtime` runs: 10.1 MB at 3 agents
+/// (the formula: 10.1), 119 MB at 12 (113); issue 16 saw 2.0 GB at 60 (2.5).
+///
+/// [`INITIAL_SLICE_BYTES`]: coloc_transport::iceoryx2::INITIAL_SLICE_BYTES
+fn iceoryx2_shared_memory_needed(agents: usize) -> u64 {
+    let per_queue = (coloc_transport::MAX_DEPTH as u64 + 1) * coloc_transport::iceoryx2::INITIAL_SLICE_BYTES as u64;
+    5 * agents as u64 * (agents as u64 + 2) * per_queue
+}
+
+/// Free bytes in /dev/shm, where iceoryx2 keeps its segments (from `df`; `None` if unknown).
+fn shared_memory_free_bytes() -> Option<u64> {
+    let out = std::process::Command::new("df")
+        .args(["-B1", "--output=avail", "/dev/shm"])
+        .stderr(std::process::Stdio::null())
+        .output()
+        .ok()?;
+    String::from_utf8_lossy(&out.stdout).lines().nth(1)?.trim().parse().ok()
 }
 
 /// This process's soft limit on open files (`ulimit -n`; Linux, from /proc), if known and
@@ -465,6 +514,24 @@ fn remove_stale_spec_dirs() {
         });
         if ours {
             let _ = std::fs::remove_dir_all(e.path());
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_shared_memory_estimate_is_within_ten_percent_of_what_runs_mapped() {
+        let mb = |agents| iceoryx2_shared_memory_needed(agents) as f64 / 1e6;
+        for (agents, measured_mb) in [(3, 10.1), (12, 119.2)] {
+            let ratio = mb(agents) / measured_mb;
+            assert!(
+                (0.9..1.1).contains(&ratio),
+                "{agents} agents: {} MB against {measured_mb}",
+                mb(agents)
+            );
         }
     }
 }
