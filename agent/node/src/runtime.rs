@@ -29,6 +29,11 @@
 //!    and its estimate, and sends `Done{tick}`.
 //! 3. On `Shutdown` it sends `Bye` with its [`NodeStats`], waits (at most 2 s) until the world
 //!    closes its control topic, and returns.
+//! 4. **Pauses**: an agent that answered and has had no next batch for [`RECALL_AFTER`] says
+//!    `Hello` on its control topic every [`RECALL_EVERY`]; a world that still waits for its
+//!    answer sends the batch again (a process stopped past zenoh's link lease loses what was
+//!    in flight on its links). A batch of a tick already stepped is answered again (estimate
+//!    and `Done`, in new envelopes), never stepped twice.
 //!
 //! Because every agent publishes a summary every tick and the barrier waits for exactly the
 //! summaries of the previous tick, each filter fuses the same summaries as the in-process
@@ -52,9 +57,11 @@
 //!
 //! # Leaving
 //!
-//! `Shutdown` ends the loop. So does a world that vanished (its control topic has no publisher
-//! left, checked every second while idle) or went silent for `world_timeout`: the agent never
-//! outlives its world by more than that. Undecodable messages and messages of the wrong kind
+//! `Shutdown` ends the loop. So does a world that vanished, checked every second while idle: for
+//! an agent process of a lockstep run ([`NodeOptions::world_parent`]) its parent, the world,
+//! ended; for an agent thread its control topic has no publisher left. And a world that went
+//! silent for `world_timeout` (60 s by default, so a world process paused that long is waited
+//! for): the agent never outlives its world by more than that. Undecodable messages and messages of the wrong kind
 //! or sender are counted and skipped. Every wait and timeout reads the injected [`Clock`].
 
 use std::collections::VecDeque;

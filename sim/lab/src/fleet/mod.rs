@@ -28,9 +28,16 @@
 //! - **No agent outlives the world**: the agents are held by a guard that SIGKILLs and reaps
 //!   them when dropped (normal end, error, panic). On Ctrl-C the terminal signals the whole
 //!   process group, agents included. If the world is killed alone (SIGKILL), every agent
-//!   leaves within about a second: its loop checks that the world's control topic still has
-//!   a publisher (and gives up after 30 s of silence in any case). iceoryx2 resources of dead
-//!   processes are removed when a transport starts and again when a run ends ([`shutdown`]).
+//!   leaves within about a second: a lockstep agent process checks that its parent (the world)
+//!   lives, a free-running one or a thread that the world's control topic still has a
+//!   publisher (and every agent gives up after 60 s of silence in any case). iceoryx2
+//!   resources of dead processes are removed when a transport starts and again when a run
+//!   ends ([`shutdown`]).
+//! - **Pauses** (a process stopped and continued): the barrier does not count time the world
+//!   itself did not run; an agent late for its next batch says `Hello` again, and the world
+//!   sends the batch it waits for again and gives that agent its barrier timeout afresh, once
+//!   a tick ([`lockstep`]). A world paused past zenoh's link lease, or an agent paused shorter
+//!   than the barrier timeout, so changes nothing but the wall time.
 //! - **Free-running** (`--realtime SPEEDUP`, [`free_run`]): agents without `--lockstep`; the
 //!   world sends each tick's batches at its wall-clock time and records every estimate as it
 //!   arrives (and each agent's summaries, through one more subscription, for their latency); a
