@@ -75,7 +75,7 @@ type DrawResult<T = ()> = Result<T, DrawingAreaErrorKind<io::Error>>;
 type Root<'b> = DrawingArea<SVGBackend<'b>, Shift>;
 type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
-/// Writes an empirical CDF (x: 2-D error [m], y: fraction of estimates) with one line per
+/// Writes an empirical CDF (x: 2-D error, m; y: fraction of estimates) with one line per
 /// series, a legend and a title. Non-finite errors are skipped; a series left empty draws
 /// no line but keeps its legend entry.
 pub fn write_error_cdf_svg(path: &Path, title: &str, series: &[ErrorSeries<'_>]) -> Result<(), PlotError> {

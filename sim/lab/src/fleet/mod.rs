@@ -36,8 +36,9 @@
 //! - **Pauses** (a process stopped and continued): the barrier does not count time the world
 //!   itself did not run; an agent late for its next batch says `Hello` again, and the world
 //!   sends the batch it waits for again and gives that agent its barrier timeout afresh, once
-//!   a tick ([`lockstep`]). A world paused past zenoh's link lease, or an agent paused shorter
-//!   than the barrier timeout, so changes nothing but the wall time.
+//!   a tick ([`lockstep`]). A world paused past zenoh's link lease so changes nothing but the
+//!   wall time; an agent paused for less than the barrier timeout stays in the run (its peers
+//!   may step without its summaries meanwhile).
 //! - **Free-running** (`--realtime SPEEDUP`, [`free_run`]): agents without `--lockstep`; the
 //!   world sends each tick's batches at its wall-clock time and records every estimate as it
 //!   arrives (and each agent's summaries, through one more subscription, for their latency); a
