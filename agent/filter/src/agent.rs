@@ -425,38 +425,52 @@ mod tests {
         assert_eq!((out.rejected_samples, out.rss_updates), (1, 1));
     }
 
-    #[test]
-    fn a_summary_stamped_far_after_the_reading_is_not_fused() {
-        let mut a = agent(Variant::Rss, vec![], [0.0, 0.0, 40.0, 40.0]);
-        let model = a.cfg.path_loss;
+    /// `a` cooperating, its peers' tags heard through `model`.
+    fn cooperating(a: &mut Agent, model: PathLossModel) {
         a.cfg.cooperation = Some(Cooperation {
             path_loss: model,
             tags: vec![TagId(101)],
         });
         a.peer_rss = Some(RssLikelihood::new(model, a.cfg.filter.rss_outlier_prob));
+    }
+
+    /// User 2's summary number `seq`, stamped `stamp_ns`: one tight cluster at `mean_m`.
+    fn peer_summary(seq: u64, stamp_ns: u64, mean_m: [f32; 2]) -> BeliefSummary {
+        BeliefSummary {
+            user: UserId(2),
+            tags: vec![TagId(102)],
+            seq,
+            stamp_ns,
+            clusters: vec![SummaryCluster {
+                weight: 1.0,
+                mean_m,
+                cov_m2: [0.5, 0.0, 0.5],
+            }],
+        }
+    }
+
+    /// A batch holding one reading of user 2's tag, on both antennas.
+    fn peer_reading(stamp_ns: u64, rss_dbm: f64) -> SensorBatch {
+        SensorBatch {
+            stamp_ns,
+            rfid: vec![RfidReading {
+                stamp_ns,
+                tag: TagId(102),
+                rss_dbm: [Some(rss_dbm); 2],
+            }],
+            ..SensorBatch::default()
+        }
+    }
+
+    #[test]
+    fn a_summary_stamped_far_after_the_reading_is_not_fused() {
+        let mut a = agent(Variant::Rss, vec![], [0.0, 0.0, 40.0, 40.0]);
+        let model = a.cfg.path_loss;
+        cooperating(&mut a, model);
         let fused = |a: &mut Agent, k: u64, ahead_s: u64| {
             let stamp_ns = k * 500_000_000;
-            let summary = BeliefSummary {
-                user: UserId(2),
-                tags: vec![TagId(102)],
-                seq: k,
-                stamp_ns: stamp_ns + ahead_s * 1_000_000_000,
-                clusters: vec![SummaryCluster {
-                    weight: 1.0,
-                    mean_m: [10.0, 10.0],
-                    cov_m2: [0.5, 0.0, 0.5],
-                }],
-            };
-            let batch = SensorBatch {
-                stamp_ns,
-                rfid: vec![RfidReading {
-                    stamp_ns,
-                    tag: TagId(102),
-                    rss_dbm: [Some(-50.0), None],
-                }],
-                ..SensorBatch::default()
-            };
-            let o = a.step(&batch, &[summary]);
+            let summary = peer_summary(k, stamp_ns + ahead_s * 1_000_000_000, [10.0, 10.0]);
+            let o = a.step(&peer_reading(stamp_ns, -50.0), &[summary]);
             (o.peer_updates, o.unused_readings)
         };
         assert_eq!(fused(&mut a, 1, 60), (0, 1), "a summary from a minute ahead");
@@ -542,36 +556,14 @@ mod tests {
             exponent: 2.0,
             sigma_db: 3.0,
         };
-        a.cfg.cooperation = Some(Cooperation {
-            path_loss: model,
-            tags: vec![TagId(101)],
-        });
-        a.peer_rss = Some(RssLikelihood::new(model, a.cfg.filter.rss_outlier_prob));
+        cooperating(&mut a, model);
         let peer_at = [30.0, 30.0];
         let mut total = (0, 0);
         for k in 1..=40u64 {
             let stamp_ns = k * 500_000_000;
-            let summary = BeliefSummary {
-                user: UserId(2),
-                tags: vec![TagId(102)],
-                seq: k - 1,
-                stamp_ns: stamp_ns - 500_000_000,
-                clusters: vec![SummaryCluster {
-                    weight: 1.0,
-                    mean_m: [30.0, 30.0],
-                    cov_m2: [0.5, 0.0, 0.5],
-                }],
-            };
+            let summary = peer_summary(k - 1, stamp_ns - 500_000_000, [30.0, 30.0]);
             // The peer is heard as if 2 m away; the first ten ticks it has sent nothing yet.
-            let batch = SensorBatch {
-                stamp_ns,
-                rfid: vec![RfidReading {
-                    stamp_ns,
-                    tag: TagId(102),
-                    rss_dbm: [Some(model.expected_rss_dbm(2.0)); 2],
-                }],
-                ..SensorBatch::default()
-            };
+            let batch = peer_reading(stamp_ns, model.expected_rss_dbm(2.0));
             let peers = if k > 10 { vec![summary] } else { Vec::new() };
             let o = a.step(&batch, &peers);
             total = (total.0 + o.peer_updates, total.1 + o.unused_readings);
