@@ -477,6 +477,17 @@ mod tests {
         assert_eq!(fused(&mut a, 2, 1), (1, 0), "a summary a second ahead (clocks differ)");
     }
 
+    /// Dead reckoning that walks far past the floor's east edge: the estimate stays inside the
+    /// bounds (particles are clamped into them), however far the steps would take it.
+    #[test]
+    fn an_estimate_never_leaves_the_floor_bounds() {
+        let mut a = agent(Variant::Pdr, vec![], [0.0, 0.0, 20.0, 20.0]);
+        for k in 0..200 {
+            let e = a.step(&tick(k, true), &[]).estimate_m;
+            assert!((0.0..=20.0).contains(&e[0]) && (0.0..=20.0).contains(&e[1]), "tick {k}: {e:?}");
+        }
+    }
+
     #[test]
     fn steps_move_the_particles_east_by_weinberg_lengths() {
         let mut a = agent(Variant::Pdr, vec![], [0.0, 0.0, 400.0, 20.0]);
