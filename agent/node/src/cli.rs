@@ -19,8 +19,8 @@
 //!
 //! Exit status: 0 after the world's `Shutdown` or a field agent's signal; 3 when the world
 //! vanished (a lockstep process: its parent, the world, ended) or went silent (nothing from it
-//! for `--world-timeout-s`, 60 s: a paused world is waited for that long); 1 on an error (bad spec or site, transport failure, start-up
-//! timeout), with the reason on stderr.
+//! for `--world-timeout-s`, 60 s: a paused world is waited for that long); 1 on an error (bad
+//! spec or site, transport failure, start-up timeout), with the reason on stderr.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
