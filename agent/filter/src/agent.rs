@@ -484,7 +484,10 @@ mod tests {
         let mut a = agent(Variant::Pdr, vec![], [0.0, 0.0, 20.0, 20.0]);
         for k in 0..200 {
             let e = a.step(&tick(k, true), &[]).estimate_m;
-            assert!((0.0..=20.0).contains(&e[0]) && (0.0..=20.0).contains(&e[1]), "tick {k}: {e:?}");
+            assert!(
+                (0.0..=20.0).contains(&e[0]) && (0.0..=20.0).contains(&e[1]),
+                "tick {k}: {e:?}"
+            );
         }
     }
 

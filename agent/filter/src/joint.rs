@@ -409,7 +409,11 @@ impl JointFilter {
         }
         let ess = ParticleSet::ess(&weights);
         // Equal weights give 1 + a few ulps.
-        self.ess_fraction = if ess.is_finite() { (ess / set.len() as f64).min(1.0) } else { 0.0 };
+        self.ess_fraction = if ess.is_finite() {
+            (ess / set.len() as f64).min(1.0)
+        } else {
+            0.0
+        };
         let resampled = ess < f.resample_ess_fraction * set.len() as f64;
         if resampled {
             if self.users == 1 && f.kld_max_particles > 0 {
