@@ -7,7 +7,8 @@
 //! phone held flat. A tick is 0.5 s: 25 accelerometer and 25 magnetometer samples at 50 Hz (one
 //! vertical bounce, i.e. one step) and one RFID reading per anchor.
 //!
-//! Run with `cargo bench -p coloc-filter --bench filter_step`.
+//! Run with `cargo bench -p coloc-filter --bench filter_step`; criterion's `thrpt` is particle·reading
+//! evaluations per second (particles × 7 readings per tick), on one core.
 
 #![allow(clippy::disallowed_methods, reason = "a benchmark measures wall time")]
 
@@ -245,7 +246,9 @@ fn filter_step(c: &mut Criterion) {
             );
             let mut agent = agent;
             let mut next = WARM_TICKS;
-            group.throughput(Throughput::Elements(particles as u64));
+            // Throughput in particle·reading evaluations (issue 17's unit): each tick weighs every
+            // particle by each anchor's reading.
+            group.throughput(Throughput::Elements((particles * ANCHORS_M.len()) as u64));
             group.bench_function(BenchmarkId::new(label, particles), |b| {
                 b.iter_custom(|iters| {
                     let mut total = Duration::ZERO;
