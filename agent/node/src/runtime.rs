@@ -72,7 +72,7 @@ use std::time::Duration;
 use coloc_filter::{Agent, Inbox};
 use coloc_proto::{
     Control, Message, MessageKey, MessagePublisher, MessageSubscriber, NodeStats, Origin, ProtoError, Sensors, Stream,
-    agent_of_key,
+    add_counts, agent_of_key,
 };
 use coloc_transport::{MAX_DEPTH, Qos, Subscriber, Transport, wait_any};
 use coloc_types::{BeliefSummary, UserId};
@@ -886,22 +886,13 @@ impl<'a> Node<'a> {
         s.control_bytes = self.control.bytes_sent();
         s.summaries_lost = self.inbox.lost();
         let mut dropped = 0;
-        let mut by_reason: std::collections::BTreeMap<String, u64> = std::collections::BTreeMap::new();
-        let mut count = |reason: &str, n: u64| {
-            if n > 0 {
-                *by_reason.entry(reason.to_string()).or_default() += n;
-            }
-        };
+        let mut by_reason = std::collections::BTreeMap::new();
         for sub in self.subscriptions() {
-            for (reason, n) in sub.rejected_by_reason() {
-                count(reason, n);
-            }
+            add_counts(&mut by_reason, sub.rejected_by_reason());
             dropped += sub.inner().dropped();
         }
-        for (reason, &n) in &self.mismatched {
-            count(reason, n);
-        }
-        count("unknown-peer", self.inbox.unknown());
+        add_counts(&mut by_reason, self.mismatched.iter().map(|(r, &n)| (r, n)));
+        add_counts(&mut by_reason, [("unknown-peer", self.inbox.unknown())]);
         let s = &mut self.stats;
         s.transport_dropped = dropped;
         s.rejected_messages = by_reason.values().sum();

@@ -413,34 +413,33 @@ impl Exec {
             }
             remove_stale_spec_dirs();
         }
-        if self.transport == TransportChoice::Iceoryx2
-            && let Some(limit) = open_files_limit()
-        {
-            let needed = iceoryx2_files_needed(users.len());
-            check(
-                limit >= needed,
-                ExecError::TooFewFiles {
-                    users: users.len(),
-                    needed,
-                    limit,
-                },
-            )?;
-        }
-        if self.transport == TransportChoice::Iceoryx2
-            && let Some(free) = shared_memory_free_bytes()
-        {
-            let needed = iceoryx2_shared_memory_needed(users.len());
-            check(
-                free >= needed,
-                ExecError::TooLittleSharedMemory {
-                    users: users.len(),
-                    needed_mb: needed.div_ceil(1 << 20),
-                    free_mb: free >> 20,
-                },
-            )?;
+        if self.transport == TransportChoice::Iceoryx2 {
+            check_iceoryx2_resources(users.len())?;
         }
         Ok(())
     }
+}
+
+/// The file descriptors and shared memory `users` agents over iceoryx2 need, against what this
+/// process may open and what /dev/shm has free (each skipped when it cannot be read).
+fn check_iceoryx2_resources(users: usize) -> Result<(), ExecError> {
+    if let Some(limit) = open_files_limit() {
+        let needed = iceoryx2_files_needed(users);
+        check(limit >= needed, ExecError::TooFewFiles { users, needed, limit })?;
+    }
+    if let Some(free) = shared_memory_free_bytes() {
+        let needed = iceoryx2_shared_memory_needed(users);
+        let (needed_mb, free_mb) = (needed.div_ceil(1 << 20), free >> 20);
+        check(
+            free >= needed,
+            ExecError::TooLittleSharedMemory {
+                users,
+                needed_mb,
+                free_mb,
+            },
+        )?;
+    }
+    Ok(())
 }
 
 /// File descriptors one process of an iceoryx2 run of `agents` agents holds, with some room:

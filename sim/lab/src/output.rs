@@ -367,12 +367,12 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         e.peers_marked_lost += t.peers_marked_lost;
         e.transport_dropped += t.transport_dropped;
         e.rejected_messages += t.rejected_messages;
-        for (reason, n) in &t.world_rejected_by_reason {
-            *e.world_rejected_by_reason.entry(reason.clone()).or_default() += n;
-        }
-        for (reason, n) in &t.agents_rejected_by_reason {
-            *e.agents_rejected_by_reason.entry(reason.clone()).or_default() += n;
-        }
+        let sum = |into: &mut std::collections::BTreeMap<String, u64>,
+                   from: &std::collections::BTreeMap<String, u64>| {
+            coloc_proto::add_counts(into, from.iter().map(|(r, &n)| (r, n)));
+        };
+        sum(&mut e.world_rejected_by_reason, &t.world_rejected_by_reason);
+        sum(&mut e.agents_rejected_by_reason, &t.agents_rejected_by_reason);
         for b in t.bytes.iter().filter(|b| b.complete) {
             agents += 1;
             let k = &mut e.bytes_per_agent_per_s;

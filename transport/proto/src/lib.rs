@@ -31,7 +31,7 @@ pub use json::{JSON_SCHEMAS, JSON_VERSION, decode_any as decode, encode_json_int
 pub use key::{KEY_LEN, KeyError, MessageKey, TAG_LEN, hex, random_bytes};
 pub use messages::{
     Control, EstimateReport, FilterHealth, InputStatus, Message, NodeStats, PeerStatus, Sensors, Status, SummaryRef,
-    Truth, Versions,
+    Truth, Versions, add_counts,
 };
 pub use ports::{MessagePublisher, MessageSubscriber};
 pub use topics::{Origin, Stream, agent_of_key, check_agent_id, check_run, every_agent, topic};

@@ -82,6 +82,19 @@ pub struct NodeStats {
     pub rejected_by_reason: std::collections::BTreeMap<String, u64>,
 }
 
+/// Adds `counts` (reason, count) into `into`, leaving out zeros: how refusals counted in
+/// several places (subscriptions, agents, runs) are summed by reason.
+pub fn add_counts<R: AsRef<str>>(
+    into: &mut std::collections::BTreeMap<String, u64>,
+    counts: impl IntoIterator<Item = (R, u64)>,
+) {
+    for (reason, n) in counts {
+        if n > 0 {
+            *into.entry(reason.as_ref().to_string()).or_default() += n;
+        }
+    }
+}
+
 /// Control messages of a lockstep run.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
 pub enum Control {

@@ -12,12 +12,12 @@ use coloc_types::UserId;
 use crate::codec::{self, CodecError, Header};
 use crate::json::encode_json_into;
 use crate::key::{MessageKey, TAG_LEN};
+use crate::topics::{Origin, Stream, topic};
+use crate::{Message, ProtoError};
 
 /// How many of the latest envelopes a subscriber remembers to refuse their replays: at a
 /// message per tick of 0.5 s, the last 34 minutes of a topic.
 const REPLAY_WINDOW: usize = 4096;
-use crate::topics::{Origin, Stream, topic};
-use crate::{Message, ProtoError};
 
 /// Sends [`Message`]s on one topic with consecutive sequence numbers (from 0): binary
 /// envelopes, or JSON ([`MessagePublisher::json`]).

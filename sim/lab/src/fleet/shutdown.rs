@@ -3,7 +3,7 @@
 
 use std::time::Duration;
 
-use coloc_proto::{Control, Message, MessageSubscriber, NodeStats};
+use coloc_proto::{Control, Message, NodeStats, add_counts};
 use coloc_types::UserId;
 
 use super::FleetRun;
@@ -75,33 +75,20 @@ impl FleetRun<'_> {
                     + s.beliefs.as_ref().map_or(0, |b| b.inner().dropped())
             })
             .sum();
-        let world_rejected: u64 = slots
-            .iter()
-            .map(|s| {
-                s.control.rejected()
-                    + s.estimates.rejected()
-                    + s.beliefs.as_ref().map_or(0, MessageSubscriber::rejected)
-                    + s.unexpected
-            })
-            .sum();
-        let mut world_rejected_by_reason = std::collections::BTreeMap::<String, u64>::new();
+        let mut world_rejected_by_reason = std::collections::BTreeMap::new();
+        let mut agents_rejected_by_reason = std::collections::BTreeMap::new();
         for s in slots.iter() {
             let subs = [Some(&s.control), Some(&s.estimates), s.beliefs.as_ref()];
-            for (reason, n) in subs
-                .into_iter()
-                .flatten()
-                .flat_map(MessageSubscriber::rejected_by_reason)
-            {
-                *world_rejected_by_reason.entry(reason.to_string()).or_default() += n;
+            for sub in subs.into_iter().flatten() {
+                add_counts(&mut world_rejected_by_reason, sub.rejected_by_reason());
             }
-            if s.unexpected > 0 {
-                *world_rejected_by_reason.entry("unexpected".to_string()).or_default() += s.unexpected;
-            }
+            add_counts(&mut world_rejected_by_reason, [("unexpected", s.unexpected)]);
+            add_counts(
+                &mut agents_rejected_by_reason,
+                s.stats.rejected_by_reason.iter().map(|(r, &n)| (r, n)),
+            );
         }
-        let mut agents_rejected_by_reason = std::collections::BTreeMap::<String, u64>::new();
-        for (reason, n) in slots.iter().flat_map(|s| &s.stats.rejected_by_reason) {
-            *agents_rejected_by_reason.entry(reason.clone()).or_default() += n;
-        }
+        let world_rejected: u64 = world_rejected_by_reason.values().sum();
         for (who, by_reason) in [
             ("world", &world_rejected_by_reason),
             ("agents", &agents_rejected_by_reason),

@@ -120,9 +120,10 @@ fn add_stats(s: &mut NodeStats, more: &NodeStats) {
     s.transport_dropped += more.transport_dropped;
     s.summaries_lost += more.summaries_lost;
     s.peers_marked_lost += more.peers_marked_lost;
-    for (reason, n) in &more.rejected_by_reason {
-        *s.rejected_by_reason.entry(reason.clone()).or_default() += n;
-    }
+    coloc_proto::add_counts(
+        &mut s.rejected_by_reason,
+        more.rejected_by_reason.iter().map(|(r, &n)| (r, n)),
+    );
 }
 
 impl Slot {
