@@ -56,10 +56,10 @@ fn listening_ports() -> HashSet<u16> {
         .collect()
 }
 
-/// The run id of the first message seen under `coloc/<prefix>…`.
-fn learn_run(t: &ZenohTransport, prefix: &str, stop: &AtomicBool) -> Option<String> {
+/// The run id of the first message seen under `coloc/<prefix>…` before `deadline` or `stop`.
+fn learn_run(t: &ZenohTransport, prefix: &str, deadline: Instant, stop: &AtomicBool) -> Option<String> {
     let mut tap = t.subscriber(&Topic::pattern("coloc/*/*/*").ok()?, MAX_DEPTH).ok()?;
-    while !stop.load(Ordering::Relaxed) {
+    while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
         while let Ok(Some((key, _))) = tap.try_recv_keyed() {
             if let Some(run) = key.split('/').nth(1).filter(|r| r.starts_with(prefix)) {
                 return Some(run.to_string());
@@ -72,24 +72,29 @@ fn learn_run(t: &ZenohTransport, prefix: &str, stop: &AtomicBool) -> Option<Stri
 
 /// Joins the world that starts listening after `before` was taken, learns the id of run
 /// `prefix…` from its traffic, then attacks it until `stop`. Returns how many rounds it made.
+///
+/// It joins again, with every loopback listener new since `before`, until it hears the run: the
+/// first port it sees may be the world's free-port probe (bound and closed just before zenoh
+/// binds the same port) or another test's session in this process.
 fn attacker(before: HashSet<u16>, prefix: &str, stop: &AtomicBool) -> u64 {
     let deadline = Instant::now() + Duration::from_secs(60);
-    let ports = loop {
-        let new: Vec<u16> = listening_ports().difference(&before).copied().collect();
-        if !new.is_empty() || Instant::now() > deadline || stop.load(Ordering::Relaxed) {
-            break new;
+    while !stop.load(Ordering::Relaxed) && Instant::now() < deadline {
+        let ports: Vec<u16> = listening_ports().difference(&before).copied().collect();
+        if ports.is_empty() {
+            std::thread::sleep(Duration::from_millis(20));
+            continue;
         }
-        std::thread::sleep(Duration::from_millis(20));
-    };
-    let eps: Vec<String> = ports.iter().map(|p| loopback_endpoint(*p)).collect();
-    let eps: Vec<&str> = eps.iter().map(String::as_str).collect();
-    let Ok(t) = ZenohTransport::new(&ZenohOptions::endpoints(&[], &eps)) else {
-        return 0;
-    };
-    let Some(run) = learn_run(&t, prefix, stop) else {
-        return 0;
-    };
-    attack(&t, &run, stop)
+        let eps: Vec<String> = ports.iter().map(|p| loopback_endpoint(*p)).collect();
+        let eps: Vec<&str> = eps.iter().map(String::as_str).collect();
+        let Ok(t) = ZenohTransport::new(&ZenohOptions::endpoints(&[], &eps)) else {
+            continue;
+        };
+        let listen_until = Instant::now() + Duration::from_millis(500);
+        if let Some(run) = learn_run(&t, prefix, listen_until, stop) {
+            return attack(&t, &run, stop);
+        }
+    }
+    0
 }
 
 /// The `--run` and `--max-agents` of a running `coloc-agent` whose run starts with `prefix`, as
@@ -151,6 +156,15 @@ fn attack(t: &dyn Transport, run: &str, stop: &AtomicBool) -> u64 {
         vec![cluster(1.0, [f32::NAN, 1.0])],
         vec![cluster(1.0 / 40_000.0, [1.0, 1.0]); 40_000],
     ];
+    // What the attacker itself sent: its taps hear it too, and replaying its own replays would
+    // soon replay nothing the run sent (over iceoryx2, a tap reads its own publisher's full queue
+    // first).
+    let mut own = HashSet::new();
+    let digest = |bytes: &[u8]| {
+        let mut h = std::collections::hash_map::DefaultHasher::new();
+        std::hash::Hash::hash(bytes, &mut h);
+        std::hash::Hasher::finish(&h)
+    };
     let mut round = 0u64;
     while !stop.load(Ordering::Relaxed) {
         for s in &mut shutdowns {
@@ -183,13 +197,17 @@ fn attack(t: &dyn Transport, run: &str, stop: &AtomicBool) -> u64 {
         };
         let _ = belief.send(&Message::Belief(summary), 0);
         for (tap, out) in &mut replays {
-            // At most a few a round: the tap hears the replays too. Each sent again as it was, and
-            // with a byte changed.
-            for mut bytes in std::iter::from_fn(|| tap.try_recv().ok().flatten()).take(8) {
+            // At most a few of the run's messages a round, each sent again as it was, and with a
+            // byte changed.
+            let heard = std::iter::from_fn(|| tap.try_recv().ok().flatten());
+            let fresh: Vec<Vec<u8>> = heard.filter(|b| !own.contains(&digest(b))).take(8).collect();
+            for mut bytes in fresh {
+                own.insert(digest(&bytes));
                 let _ = out.send(&bytes);
                 if bytes.len() > HEADER_LEN {
                     let at = HEADER_LEN + (round as usize % (bytes.len() - HEADER_LEN));
                     bytes[at] ^= 0x10;
+                    own.insert(digest(&bytes));
                     let _ = out.send(&bytes);
                 }
             }
