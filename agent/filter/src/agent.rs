@@ -9,8 +9,11 @@ use crate::geometry::dist_m;
 use crate::joint::JointFilter;
 use crate::likelihood::{PeerSpread, RangeLikelihood, RssLikelihood};
 use crate::link_memory::LinkMemory;
+
+/// The reader index of the ranging links in [`LinkMemory`] (the RSS links are reader 0).
+const RANGING_READER: usize = 1;
 use crate::motion::MotionFrontEnd;
-use crate::output::AgentOutput;
+use crate::output::{AgentOutput, Recovery, RecoveryKind};
 #[cfg(test)]
 use crate::particles::ParticleSet;
 use crate::rng::stream;
@@ -23,7 +26,8 @@ pub struct Agent {
     cfg: AgentConfig,
     motion: MotionFrontEnd,
     filter: JointFilter,
-    /// [`DoubleCounting::PublishIndividual`]: the filter whose belief is published.
+    /// The anchor-only filter: with [`DoubleCounting::PublishIndividual`] the belief published,
+    /// with `fused_fallback_ln_bf` the belief the fused one falls back to.
     own: Option<JointFilter>,
     anchor_rss: RssLikelihood,
     peer_rss: Option<RssLikelihood>,
@@ -76,7 +80,8 @@ impl Agent {
             filter: JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), filter_rng()),
             // The main filter's stream: the published belief is then exactly what this user's
             // individual filter would hold.
-            own: (cfg.cooperation.is_some() && f.double_counting == DoubleCounting::PublishIndividual)
+            own: (cfg.cooperation.is_some()
+                && (f.double_counting == DoubleCounting::PublishIndividual || f.fused_fallback_ln_bf > 0.0))
                 .then(|| JointFilter::new(1, f.clone(), Arc::clone(&cfg.map), cfg.variant.uses_map(), filter_rng())),
             anchor_rss: RssLikelihood::new(cfg.path_loss, f.rss_outlier_prob).truncated(floor),
             range: cfg.ranging.map(|m| RangeLikelihood::new(m, f.rss_outlier_prob)),
@@ -191,8 +196,20 @@ impl Agent {
             self.diffuse(batch.stamp_ns.saturating_sub(last));
         }
         self.last_tick_ns = Some(batch.stamp_ns);
+        let ln_bf = self.cfg.filter.fused_fallback_ln_bf;
+        if let Some(own) = &self.own
+            && ln_bf > 0.0
+            && own.anchor_evidence_ln() - self.filter.anchor_evidence_ln() > ln_bf
+        {
+            self.filter.adopt(own);
+            out.recoveries.push(Recovery {
+                stamp_ns: batch.stamp_ns,
+                kind: RecoveryKind::AdoptIndividual,
+            });
+        }
         let (beliefs, resampled) = self.filter.estimate();
-        let published = self.own.as_mut().map(|own| own.estimate().0);
+        let own_beliefs = self.own.as_mut().map(|own| own.estimate().0);
+        let published = own_beliefs.filter(|_| self.cfg.filter.double_counting == DoubleCounting::PublishIndividual);
         if let Some(b) = beliefs.into_iter().next() {
             if let Some(best) = b.clusters.first() {
                 out.estimate_m = best.mean_m;
@@ -242,7 +259,11 @@ impl Agent {
             out.unused_readings += 1;
             return;
         };
-        self.weight_known(|p| l.ln(r.range_m, dist_m(p, anchor)), r.stamp_ns, out);
+        // The ranging links are the RSS links' tags heard by another "reader" in the memory.
+        let link = self
+            .links
+            .weight(RANGING_READER, r.tag, r.stamp_ns, self.cfg.filter.range_coherence_s);
+        self.weight_known(|p| link * l.ln(r.range_m, dist_m(p, anchor)), r.stamp_ns, out);
         out.range_updates += 1;
     }
 
@@ -307,7 +328,7 @@ mod tests {
     use crate::config::{Cooperation, FilterConfig, Variant};
     use crate::floor_map::FloorMap;
     use crate::likelihood::RangeModel;
-    use crate::output::RecoveryKind;
+
     use crate::path_loss::PathLossModel;
     use crate::pdr::GRAVITY_MPS2;
     use coloc_types::{AccelSample, MagSample, SummaryCluster, TagId, UserId};
@@ -683,6 +704,97 @@ mod tests {
         }
         let o = last.expect("stepped");
         assert!(dist_m(o.estimate_m, truth) < 1.0, "{:?}", o.estimate_m);
+    }
+
+    #[test]
+    fn ranges_of_one_ap_close_in_time_count_for_less_under_a_range_coherence() {
+        let mut cfg = agent(Variant::Rss, vec![], [0.0, 0.0, 30.0, 30.0]).cfg;
+        cfg.anchors = vec![(TagId(1), [0.0, 0.0]), (TagId(2), [30.0, 0.0]), (TagId(3), [0.0, 30.0])];
+        cfg.ranging = Some(RangeModel::gaussian(0.0, 1.0));
+        let mut coherent = cfg.clone();
+        coherent.filter.range_coherence_s = 30.0;
+        let (mut full, mut coherent) = (Agent::new(cfg).expect("valid"), Agent::new(coherent).expect("valid"));
+        let truth = [10.0, 12.0];
+        let (mut a, mut b) = (None, None);
+        for k in 1..=20u64 {
+            let stamp_ns = k * 500_000_000;
+            let input = SensorBatch {
+                stamp_ns,
+                ranges: [(1, [0.0, 0.0]), (2, [30.0, 0.0]), (3, [0.0, 30.0])]
+                    .iter()
+                    .map(|&(tag, at)| RangeReading {
+                        stamp_ns,
+                        tag: TagId(tag),
+                        range_m: dist_m(truth, at),
+                    })
+                    .collect(),
+                ..SensorBatch::default()
+            };
+            a = Some(full.step(&input, &[]));
+            b = Some(coherent.step(&input, &[]));
+        }
+        let (a, b) = (a.expect("stepped"), b.expect("stepped"));
+        // 0.5 s apart under a 30 s coherence, each repeat weighs (1 − ρ)/(1 + ρ) ≈ 0.008: the
+        // twenty scans count as little more than the first, so the belief stays wider.
+        assert!(
+            b.credible90_m > 2.0 * a.credible90_m,
+            "in full {} m, coherent {} m",
+            a.credible90_m,
+            b.credible90_m
+        );
+        assert!(dist_m(b.estimate_m, truth) < 3.0, "{:?}", b.estimate_m);
+    }
+
+    #[test]
+    fn a_fused_belief_the_anchors_contradict_falls_back_to_the_anchor_only_one() {
+        let model = PathLossModel {
+            p0_dbm: -50.0,
+            exponent: 2.0,
+            sigma_db: 3.0,
+        };
+        let mut cfg = agent(Variant::Rss, vec![], [0.0, 0.0, 40.0, 40.0]).cfg;
+        let anchors = [(TagId(1), [0.0, 0.0]), (TagId(2), [40.0, 0.0]), (TagId(3), [0.0, 40.0])];
+        cfg.anchors = anchors.to_vec();
+        cfg.cooperation = Some(Cooperation {
+            path_loss: model,
+            tags: vec![TagId(101)],
+        });
+        let mut with_fallback = cfg.clone();
+        with_fallback.filter.fused_fallback_ln_bf = 3.0;
+        let anchor_model = cfg.path_loss;
+        let (mut plain, mut fallback) = (
+            Agent::new(cfg).expect("valid"),
+            Agent::new(with_fallback).expect("valid"),
+        );
+        let truth = [8.0, 8.0];
+        let (mut adopted, mut last) = (0, None);
+        for k in 1..=60u64 {
+            let stamp_ns = k * 500_000_000;
+            // A peer that says it stands at (30, 30) and is heard as if a metre away.
+            let mut batch = peer_reading(stamp_ns, model.expected_rss_dbm(1.0));
+            batch.rfid.extend(anchors.iter().map(|&(tag, at)| RfidReading {
+                stamp_ns,
+                tag,
+                rss_dbm: [Some(anchor_model.expected_rss_dbm(dist_m(truth, at))), None],
+            }));
+            let peers = vec![peer_summary(k - 1, stamp_ns, [30.0, 30.0])];
+            let (a, b) = (plain.step(&batch, &peers), fallback.step(&batch, &peers));
+            assert!(a.recoveries.iter().all(|r| r.kind != RecoveryKind::AdoptIndividual));
+            adopted += b
+                .recoveries
+                .iter()
+                .filter(|r| r.kind == RecoveryKind::AdoptIndividual)
+                .count();
+            last = Some((a, b));
+        }
+        let (a, b) = last.expect("stepped");
+        assert!(adopted > 0, "the anchors outvoted the peer");
+        assert!(dist_m(b.estimate_m, truth) < 3.0, "{:?}", b.estimate_m);
+        assert!(
+            dist_m(a.estimate_m, truth) > 5.0,
+            "without it the peer wins: {:?}",
+            a.estimate_m
+        );
     }
 
     #[test]

@@ -121,6 +121,9 @@ pub struct FilterConfig {
     /// The coherence time the likelihood assumes of a link's shadowing: readings of one link this
     /// close in time count for less (see `link_memory.rs`); 0: every reading counts in full.
     pub rss_coherence_s: f64,
+    /// The same for a ranging link's error (one AP's multipath, which a slowly walking phone
+    /// keeps for a while): ranges of one AP this close in time count for less; 0: in full.
+    pub range_coherence_s: f64,
     /// Probability that a reading is an outlier (a wall or a body in the way): the floor of the
     /// robust likelihood, so one bad reading cannot wipe out the particle set.
     pub rss_outlier_prob: f64,
@@ -143,6 +146,14 @@ pub struct FilterConfig {
     pub lost_track_fast_rate: f64,
     /// Most of the particles one resampling may draw afresh.
     pub lost_track_max_fraction: f64,
+    /// A cooperative agent keeps its anchor-only filter beside the fused one, and when the
+    /// anchor readings of the last `fused_fallback_window_s` were predicted better by the
+    /// anchor-only belief by more than this log Bayes factor, the fused belief is replaced by it:
+    /// peers that pulled the fused belief into a wrong place are outvoted by the anchors
+    /// (0: off, no second filter).
+    pub fused_fallback_ln_bf: f64,
+    /// The time constant over which the anchor readings' evidence is compared (s).
+    pub fused_fallback_window_s: f64,
     /// How fast a peer's position uncertainty grows with its summary's age.
     pub peer_drift_sigma_m_per_sqrt_s: f64,
     /// Summaries older than this are ignored (the peer is considered gone).
@@ -203,6 +214,7 @@ impl Default for FilterConfig {
             rss_outlier_prob: 0.05,
             rss_censoring: false,
             rss_coherence_s: 0.0,
+            range_coherence_s: 0.0,
             compass_refit_interval_s: 10.0,
             compass_min_samples: 24,
             step_detector: StepDetectorConfig::default(),
@@ -211,6 +223,8 @@ impl Default for FilterConfig {
             lost_track_slow_rate: 0.001,
             lost_track_fast_rate: 0.1,
             lost_track_max_fraction: 0.25,
+            fused_fallback_ln_bf: 0.0,
+            fused_fallback_window_s: 20.0,
             peer_drift_sigma_m_per_sqrt_s: 1.0,
             peer_max_age_s: 5.0,
         }
@@ -358,7 +372,7 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
 /// KLD-sampling and the links' coherence time.
 fn validate_sampling(f: &FilterConfig) -> Result<(), ConfigError> {
     let positive = |v: f64| v.is_finite() && v > 0.0;
-    let checks: [(&'static str, f64, bool, &'static str); 4] = [
+    let checks: [(&'static str, f64, bool, &'static str); 5] = [
         ("kld_epsilon", f.kld_epsilon, positive(f.kld_epsilon), "> 0"),
         ("kld_bin_m", f.kld_bin_m, positive(f.kld_bin_m), "> 0"),
         (
@@ -373,6 +387,12 @@ fn validate_sampling(f: &FilterConfig) -> Result<(), ConfigError> {
             f.rss_coherence_s.is_finite() && f.rss_coherence_s >= 0.0,
             "≥ 0",
         ),
+        (
+            "range_coherence_s",
+            f.range_coherence_s,
+            f.range_coherence_s.is_finite() && f.range_coherence_s >= 0.0,
+            "≥ 0",
+        ),
     ];
     first_bad(&checks)
 }
@@ -380,7 +400,19 @@ fn validate_sampling(f: &FilterConfig) -> Result<(), ConfigError> {
 /// The lost-track detection's rates and cap, and the step-length error state.
 fn validate_lost_track(f: &FilterConfig) -> Result<(), ConfigError> {
     let (slow, fast) = (f.lost_track_slow_rate, f.lost_track_fast_rate);
-    let checks: [(&'static str, f64, bool, &'static str); 5] = [
+    let checks: [(&'static str, f64, bool, &'static str); 7] = [
+        (
+            "fused_fallback_ln_bf",
+            f.fused_fallback_ln_bf,
+            f.fused_fallback_ln_bf.is_finite() && f.fused_fallback_ln_bf >= 0.0,
+            "≥ 0",
+        ),
+        (
+            "fused_fallback_window_s",
+            f.fused_fallback_window_s,
+            f.fused_fallback_window_s.is_finite() && f.fused_fallback_window_s > 0.0,
+            "positive",
+        ),
         (
             "step_scale_sigma",
             f.step_scale_sigma,

@@ -72,6 +72,25 @@ impl TrackHealth {
     }
 }
 
+/// The log predictive likelihood of the anchor readings, forgotten with a time constant: how well
+/// a belief has been explaining them lately, to compare two beliefs fed the same readings.
+#[derive(Debug, Clone, Copy, Default)]
+struct AnchorEvidence {
+    ln: f64,
+    stamp_ns: Option<u64>,
+}
+
+impl AnchorEvidence {
+    fn observe(&mut self, likelihood: f64, stamp_ns: u64, window_s: f64) {
+        if !(likelihood.is_finite() && likelihood > 0.0) {
+            return;
+        }
+        let dt_s = self.stamp_ns.map_or(0.0, |t| stamp_ns.saturating_sub(t) as f64 * 1e-9);
+        self.ln = self.ln * (-dt_s / window_s).exp() + likelihood.ln();
+        self.stamp_ns = Some(stamp_ns);
+    }
+}
+
 #[derive(Debug)]
 pub struct JointFilter {
     users: usize,
@@ -83,6 +102,7 @@ pub struct JointFilter {
     last_estimate_m: Vec<Option<P2>>,
     last_local_reseed_ns: Vec<Option<u64>>,
     health: TrackHealth,
+    anchor_evidence: AnchorEvidence,
     /// The anchor readings' evidence that fresh particles are drawn from (one user, lost-track
     /// detection on).
     evidence: Option<EvidenceGrid>,
@@ -103,6 +123,7 @@ impl JointFilter {
             last_estimate_m: vec![None; users],
             last_local_reseed_ns: vec![None; users],
             health: TrackHealth::default(),
+            anchor_evidence: AnchorEvidence::default(),
             evidence,
             ess_fraction: 1.0,
         }
@@ -116,6 +137,22 @@ impl JointFilter {
 
     pub fn particles(&self) -> Option<&ParticleSet> {
         self.set.as_ref()
+    }
+
+    /// The anchor readings' recent log predictive likelihood (kept with `fused_fallback_ln_bf`
+    /// on; one user).
+    pub fn anchor_evidence_ln(&self) -> f64 {
+        self.anchor_evidence.ln
+    }
+
+    /// Takes `other`'s belief (particles, track health, evidence) in place of this one's; keeps
+    /// its own random stream.
+    pub fn adopt(&mut self, other: &JointFilter) {
+        self.set.clone_from(&other.set);
+        self.health = other.health;
+        self.anchor_evidence = other.anchor_evidence;
+        self.evidence.clone_from(&other.evidence);
+        self.last_estimate_m.clone_from(&other.last_estimate_m);
     }
 
     /// Draws the prior on first use: uniform over the walkable area. With sparse anchors the first
@@ -290,7 +327,8 @@ impl JointFilter {
         let (slow, fast) = (self.filter.lost_track_slow_rate, self.filter.lost_track_fast_rate);
         let Some(set) = self.set.as_mut() else { return };
         let users = set.users;
-        if slow > 0.0 && users == 1 {
+        let compare = self.filter.fused_fallback_ln_bf > 0.0;
+        if (slow > 0.0 || compare) && users == 1 {
             // The belief's predictive likelihood of the reading: Σ w·L over normalized weights.
             let (mut sw, mut swl) = (0.0, 0.0);
             for (p, w) in set.log_w.iter_mut().enumerate() {
@@ -300,8 +338,12 @@ impl JointFilter {
                 sw += before;
                 swl += before * l.exp();
             }
-            if sw > 0.0 {
+            if sw > 0.0 && slow > 0.0 {
                 self.health.observe(swl / sw, slow, fast);
+            }
+            if sw > 0.0 && compare {
+                self.anchor_evidence
+                    .observe(swl / sw, stamp_ns, self.filter.fused_fallback_window_s);
             }
             if let Some(e) = self.evidence.as_mut() {
                 e.add(&ln_likelihood, stamp_ns);

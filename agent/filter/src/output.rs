@@ -13,6 +13,9 @@ pub enum RecoveryKind {
     /// A local re-seed had failed shortly before (or there was no estimate yet): re-seeded over
     /// the whole walkable area.
     ReseedGlobal,
+    /// The fused belief was replaced by the anchor-only one, which the anchor readings preferred
+    /// (`fused_fallback_ln_bf`).
+    AdoptIndividual,
 }
 
 /// One recovery.

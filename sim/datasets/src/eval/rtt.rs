@@ -38,6 +38,12 @@ pub const VELOCITY_RANDOM_WALKS: [f64; 2] = [0.05, 0.2];
 /// metre a second past the same furniture is not.
 pub const RSS_COHERENCE_CANDIDATES: [f64; 2] = [5.0, 30.0];
 
+/// Candidates for the coherence time of the AP links' RTT error (s), chosen on the calibration
+/// circle last, for the filters that take ranges: a reflected first arrival lasts while the
+/// phone is within a metre or so of where it was, one to a few seconds of walking, longer
+/// where it lingers; 0 (every range in full) stays a candidate.
+pub const RANGE_COHERENCE_CANDIDATES: [f64; 3] = [2.0, 5.0, 15.0];
+
 /// What the `rss` filter chooses on the calibration circle for scan-rate data: its motion (a
 /// random walk, and a velocity state or none) and how much consecutive RSS of one AP counts.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -48,6 +54,8 @@ pub struct RttTuning {
     pub velocity_time_s: f64,
     /// 0: every reading counts in full.
     pub rss_coherence_s: f64,
+    /// The same for the RTT ranges.
+    pub range_coherence_s: f64,
 }
 
 impl RttTuning {
@@ -58,6 +66,7 @@ impl RttTuning {
             velocity_sigma_mps: 0.0,
             velocity_time_s: FilterConfig::default().velocity_time_s,
             rss_coherence_s: 0.0,
+            range_coherence_s: 0.0,
         }
     }
 
@@ -168,6 +177,7 @@ pub(super) fn rtt_filter_config(motion: RttTuning) -> FilterConfig {
         velocity_sigma_mps: motion.velocity_sigma_mps,
         velocity_time_s: motion.velocity_time_s,
         rss_coherence_s: motion.rss_coherence_s,
+        range_coherence_s: motion.range_coherence_s,
         ..FilterConfig::default()
     }
 }
@@ -235,25 +245,33 @@ fn phone_setup(
         let pts = rtt_rss_filter(calib_log, aps, cal.rss.model, ranging, map, m, seed)?;
         Ok(p50_p90(&pts.iter().map(|p| dist_m(p.1, p.2)).collect::<Vec<_>>()).0)
     };
-    // Coordinate-wise: the motion with every reading in full, then the coherence with that
-    // motion (the joint grid would take 3× as long).
+    // Coordinate-wise: the motion with every reading in full, then the RSS coherence with that
+    // motion, then (with ranges) the range coherence (the joint grid would take 3–12× as long).
     let best_motion = |ranging: Option<RangeModel>| -> Result<(f64, RttTuning), EvalError> {
+        let keep_best = |best: &mut (f64, RttTuning), candidates: &mut dyn Iterator<Item = RttTuning>| {
+            for m in candidates {
+                let p50 = p50_of(m, ranging)?;
+                if p50 < best.0 {
+                    *best = (p50, m);
+                }
+            }
+            Ok::<_, EvalError>(())
+        };
         let mut best = (f64::INFINITY, RttTuning::random_walk(RANDOM_WALK_CANDIDATES[0]));
-        for m in RttTuning::motion_candidates() {
-            let p50 = p50_of(m, ranging)?;
-            if p50 < best.0 {
-                best = (p50, m);
-            }
-        }
-        for c in RSS_COHERENCE_CANDIDATES {
-            let m = RttTuning {
-                rss_coherence_s: c,
-                ..best.1
-            };
-            let p50 = p50_of(m, ranging)?;
-            if p50 < best.0 {
-                best = (p50, m);
-            }
+        keep_best(&mut best, &mut RttTuning::motion_candidates().into_iter())?;
+        let base = best.1;
+        let mut rss = RSS_COHERENCE_CANDIDATES.iter().map(|&c| RttTuning {
+            rss_coherence_s: c,
+            ..base
+        });
+        keep_best(&mut best, &mut rss)?;
+        if ranging.is_some() {
+            let base = best.1;
+            let mut range = RANGE_COHERENCE_CANDIDATES.iter().map(|&c| RttTuning {
+                range_coherence_s: c,
+                ..base
+            });
+            keep_best(&mut best, &mut range)?;
         }
         Ok(best)
     };
