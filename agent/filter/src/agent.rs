@@ -9,9 +9,6 @@ use crate::geometry::dist_m;
 use crate::joint::JointFilter;
 use crate::likelihood::{PeerSpread, RangeLikelihood, RssLikelihood};
 use crate::link_memory::LinkMemory;
-
-/// The reader index of the ranging links in [`LinkMemory`] (the RSS links are reader 0).
-const RANGING_READER: usize = 1;
 use crate::motion::MotionFrontEnd;
 use crate::output::{AgentOutput, Recovery, RecoveryKind};
 #[cfg(test)]
@@ -19,6 +16,9 @@ use crate::particles::ParticleSet;
 use crate::rng::stream;
 use coloc_types::{BeliefSummary, P2, RangeReading, RfidReading, SensorBatch};
 use std::sync::Arc;
+
+/// The ranging links' reader index in [`LinkMemory`]: an AP's ranges and its RSS are two links.
+const RANGING_READER: usize = 1;
 
 /// One user's filter. See the crate docs for what a step does.
 #[derive(Debug)]
@@ -259,7 +259,6 @@ impl Agent {
             out.unused_readings += 1;
             return;
         };
-        // The ranging links are the RSS links' tags heard by another "reader" in the memory.
         let link = self
             .links
             .weight(RANGING_READER, r.tag, r.stamp_ns, self.cfg.filter.range_coherence_s);
@@ -328,7 +327,6 @@ mod tests {
     use crate::config::{Cooperation, FilterConfig, Variant};
     use crate::floor_map::FloorMap;
     use crate::likelihood::RangeModel;
-
     use crate::path_loss::PathLossModel;
     use crate::pdr::GRAVITY_MPS2;
     use coloc_types::{AccelSample, MagSample, SummaryCluster, TagId, UserId};

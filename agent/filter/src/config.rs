@@ -397,7 +397,8 @@ fn validate_sampling(f: &FilterConfig) -> Result<(), ConfigError> {
     first_bad(&checks)
 }
 
-/// The lost-track detection's rates and cap, and the step-length error state.
+/// The lost-track detection's rates and cap, the fused belief's fallback, and the step-length
+/// error state.
 fn validate_lost_track(f: &FilterConfig) -> Result<(), ConfigError> {
     let (slow, fast) = (f.lost_track_slow_rate, f.lost_track_fast_rate);
     let checks: [(&'static str, f64, bool, &'static str); 7] = [
