@@ -302,17 +302,23 @@ fn errors_csv(dir: &Path) -> String {
     std::fs::read_to_string(dir.join("errors.csv")).expect("errors.csv")
 }
 
-/// The small scenario (150 s of it) in this process with nobody attacking (written under `base`), and
-/// the folder the attacked run writes to.
-fn clean_run(base: &Path) -> (Scenario, PathBuf, PathBuf) {
+/// The small scenario (`duration_s` of it) in this process with nobody attacking (written under
+/// `base`), and the folder the attacked run writes to.
+fn clean_run(base: &Path, duration_s: f64) -> (Scenario, PathBuf, PathBuf) {
     let mut sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
-    // 150 s instead of 60 (about 6 s of wall time): an outsider slowed by a loaded machine
-    // still finds the run while it lasts.
-    sc.run.duration_s = 150.0;
+    sc.run.duration_s = duration_s;
     let (clean_dir, attacked_dir) = (base.join("in-process"), base.join("attacked"));
     run_with(&sc, &options(clean_dir.clone()), &Exec::default(), &|| {}).expect("the clean run");
     (sc, clean_dir, attacked_dir)
 }
+
+/// 150 s instead of the scenario's 60: an outsider slowed by a loaded machine still finds the
+/// run while it lasts (about 2.7 s of wall time under attack).
+const ATTACKED_S: f64 = 150.0;
+/// Over zenoh the outsider must find the world's port and join before it hears anything, and a
+/// run not yet attacked goes fast (150 s took 0.56 s of wall time in a run whose outsider, starved
+/// of CPU by a build beside it, never joined): 600 s.
+const ATTACKED_OVER_ZENOH_S: f64 = 600.0;
 
 /// The attacked run's transport outcome, once it is checked to have lost no agent.
 fn transport_of(report: Result<coloc_lab::RunReport, coloc_lab::LabError>) -> coloc_lab::TransportOutcome {
@@ -337,7 +343,7 @@ fn assert_nothing_changed(t: &coloc_lab::TransportOutcome, clean_dir: &Path, att
 #[test]
 fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
     let base = std::env::temp_dir().join(format!("coloc-attacks-{}", std::process::id()));
-    let (sc, clean_dir, attacked_dir) = clean_run(&base);
+    let (sc, clean_dir, attacked_dir) = clean_run(&base, ATTACKED_OVER_ZENOH_S);
     let prefix = format!("atk{}", std::process::id());
     let before = listening_ports();
     let p = prefix.clone();
@@ -359,7 +365,7 @@ fn an_outsider_on_the_zenoh_network_without_the_runs_key_changes_nothing() {
 #[test]
 fn an_outsider_on_the_iceoryx2_bus_without_the_runs_key_changes_nothing() {
     let base = std::env::temp_dir().join(format!("coloc-attacks-iox-{}", std::process::id()));
-    let (sc, clean_dir, attacked_dir) = clean_run(&base);
+    let (sc, clean_dir, attacked_dir) = clean_run(&base, ATTACKED_S);
     let prefix = format!("atki{}", std::process::id());
     let p = prefix.clone();
     let (rounds, t) = attacked_run(&sc, &attacked_dir, TransportChoice::Iceoryx2, &prefix, move |stop| {
@@ -387,7 +393,7 @@ fn an_outsider_on_the_iceoryx2_bus_without_the_runs_key_changes_nothing() {
 #[test]
 fn an_outsider_on_the_mem_bus_without_the_runs_key_changes_nothing() {
     let base = std::env::temp_dir().join(format!("coloc-attacks-mem-{}", std::process::id()));
-    let (sc, clean_dir, attacked_dir) = clean_run(&base);
+    let (sc, clean_dir, attacked_dir) = clean_run(&base, ATTACKED_S);
     let exec = Exec {
         agent_thread: agent2_with_an_attacker_beside,
         ..Exec::with_transport(TransportChoice::Mem)
