@@ -23,6 +23,71 @@ pub struct Scenario {
     pub filter: FilterConfig,
     pub anchors: Vec<AnchorSection>,
     pub users: Vec<UserSection>,
+    /// Users generated in groups on drawn routes, added after the listed ones.
+    #[serde(default)]
+    pub crowd: Option<CrowdSection>,
+}
+
+/// `[crowd]`: `users` more users, in groups of `group_size` that walk one closed route of `legs`
+/// legs (each at least `min_leg_m`, in line of sight: no wall crossed), `start_gap_s` apart, so a
+/// group walks together. Routes are drawn over the floor's bounds from `seed` alone, so one file
+/// holds one crowd whatever the run's seed. Each generated user is a copy of the first
+/// `[[users]]` entry (gait, phone, speed) with its own id, tag (after every listed id and tag),
+/// route and start.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CrowdSection {
+    pub users: usize,
+    pub group_size: usize,
+    #[serde(default = "default_crowd_legs")]
+    pub legs: usize,
+    #[serde(default = "default_min_leg_m")]
+    pub min_leg_m: f64,
+    #[serde(default = "default_start_gap_s")]
+    pub start_gap_s: f64,
+    pub seed: u64,
+}
+
+fn default_crowd_legs() -> usize {
+    8
+}
+
+fn default_min_leg_m() -> f64 {
+    5.0
+}
+
+/// About two paces apart at a walking speed of 1.2 m/s.
+fn default_start_gap_s() -> f64 {
+    1.5
+}
+
+/// Attempts at a whole route, and at each of its waypoints, before a crowd is refused.
+const ROUTE_TRIES: usize = 200;
+
+/// A closed route of `legs` waypoints over `map`'s bounds: each leg at least `min_leg_m` long and
+/// crossing no wall, the closing leg too. `None` when `ROUTE_TRIES` attempts all failed.
+fn draw_route(map: &FloorMap, legs: usize, min_leg_m: f64, rng: &mut impl rand::Rng) -> Option<Vec<P2>> {
+    let [x0, y0, x1, y1] = map.bounds_m();
+    let mut point = || [rng.random_range(x0..x1), rng.random_range(y0..y1)];
+    let long_and_clear = |a: P2, b: P2| coloc_filter::dist_m(a, b) >= min_leg_m && map.line_of_sight(a, b);
+    for _ in 0..ROUTE_TRIES {
+        let mut route = vec![point()];
+        while route.len() < legs {
+            let last = route[route.len() - 1];
+            let closing = route.len() + 1 == legs;
+            let next = (0..ROUTE_TRIES)
+                .map(|_| point())
+                .find(|&q| long_and_clear(last, q) && (!closing || long_and_clear(q, route[0])));
+            match next {
+                Some(q) => route.push(q),
+                None => break,
+            }
+        }
+        if route.len() == legs {
+            return Some(route);
+        }
+    }
+    None
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -343,8 +408,73 @@ impl Scenario {
                 message: e.message().trim().replace('\n', " "),
             }
         })?;
-        scenario.check(&Checker { file, text })?;
+        let mut scenario = scenario;
+        let checker = Checker { file, text };
+        scenario.expand_crowd(&checker)?;
+        scenario.check(&checker)?;
         Ok(scenario)
+    }
+
+    /// Adds the `[crowd]`'s users (see [`CrowdSection`]). A floor that does not load is left to
+    /// [`Scenario::check`] to report.
+    fn expand_crowd(&mut self, c: &Checker<'_>) -> Result<(), ScenarioError> {
+        let Some(crowd) = self.crowd.clone() else {
+            return Ok(());
+        };
+        let key = |k| [Seg::Key("crowd"), Seg::Key(k)];
+        let room = MAX_USERS.saturating_sub(self.users.len());
+        if crowd.users == 0 || crowd.users > room {
+            return Err(c.err(
+                &key("users"),
+                format!(
+                    "expected between 1 and {room} (at most {MAX_USERS} users in all), got {}",
+                    crowd.users
+                ),
+            ));
+        }
+        if crowd.group_size == 0 {
+            return Err(c.err(&key("group_size"), "expected at least 1"));
+        }
+        if crowd.legs < 2 {
+            return Err(c.err(&key("legs"), format!("expected at least 2, got {}", crowd.legs)));
+        }
+        c.positive(&key("min_leg_m"), crowd.min_leg_m)?;
+        c.non_negative(&key("start_gap_s"), crowd.start_gap_s)?;
+        let (Some(template), Ok(map)) = (self.users.first().cloned(), self.floor.floor_map()) else {
+            return Ok(());
+        };
+        let first_id = self.users.iter().map(|u| u.id).max().unwrap_or(0) + 1;
+        let listed_tags = self
+            .users
+            .iter()
+            .map(|u| u.tag)
+            .chain(self.anchors.iter().map(|a| a.tag));
+        let first_tag = listed_tags.max().unwrap_or(0) + 1;
+        for g in 0..crowd.users.div_ceil(crowd.group_size) {
+            let mut rng = coloc_filter::stream(crowd.seed, "crowd-route", g as u64);
+            let route = draw_route(&map, crowd.legs, crowd.min_leg_m, &mut rng).ok_or_else(|| {
+                c.err(
+                    &[Seg::Key("crowd")],
+                    format!(
+                        "could not draw group {g}'s route of {} legs, each at least {} m and crossing no wall, in {ROUTE_TRIES} tries (fewer or shorter legs?)",
+                        crowd.legs, crowd.min_leg_m
+                    ),
+                )
+            })?;
+            let members = crowd.group_size.min(crowd.users - g * crowd.group_size);
+            for j in 0..members {
+                let i = (g * crowd.group_size + j) as u32;
+                self.users.push(UserSection {
+                    id: first_id + i,
+                    tag: first_tag + i,
+                    route_m: route.clone(),
+                    loop_route: true,
+                    start_s: template.start_s + j as f64 * crowd.start_gap_s,
+                    ..template.clone()
+                });
+            }
+        }
+        Ok(())
     }
 
     /// All walls: the segments plus the polylines' legs.
@@ -771,5 +901,82 @@ soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
         let e = parse_err(&MINIMAL.replace("[[2.0, 9.0], [18.0, 9.0]]", "[[2.0, 5.0], [18.0, 5.0]]"));
         assert_eq!(e.line, Some(42), "{e}");
         assert!(e.message.contains("goes through wall 0"), "{e}");
+    }
+
+    fn with_crowd(crowd: &str) -> String {
+        format!("{MINIMAL}[crowd]\n{crowd}\n")
+    }
+
+    #[test]
+    fn a_crowd_adds_groups_that_walk_one_clear_closed_route_each() {
+        let s = Scenario::parse(
+            "x.toml",
+            &with_crowd("users = 7\ngroup_size = 3\nlegs = 4\nmin_leg_m = 3.0\nseed = 1"),
+        )
+        .expect("valid");
+        assert_eq!(s.users.len(), 8);
+        let generated = &s.users[1..];
+        let ids: Vec<u32> = generated.iter().map(|u| u.id).collect();
+        assert_eq!(ids, (2..=8).collect::<Vec<u32>>());
+        assert!(generated.iter().all(|u| u.tag > 101), "tags after the listed ones");
+        let map = s.floor_map().expect("map");
+        for (g, group) in generated.chunks(3).enumerate() {
+            assert!(
+                group.iter().all(|u| u.route_m == group[0].route_m),
+                "group {g} walks one route"
+            );
+            let starts: Vec<f64> = group.iter().map(|u| u.start_s).collect();
+            assert_eq!(starts, [0.0, 1.5, 3.0][..group.len()]);
+            let r = &group[0].route_m;
+            assert_eq!(r.len(), 4);
+            for k in 0..r.len() {
+                let (a, b) = (r[k], r[(k + 1) % r.len()]);
+                assert!(map.line_of_sight(a, b), "group {g} leg {k} crosses a wall");
+                assert!(coloc_filter::dist_m(a, b) >= 3.0, "group {g} leg {k} is short");
+            }
+        }
+        assert_ne!(
+            generated[0].route_m, generated[3].route_m,
+            "groups walk their own routes"
+        );
+        assert_eq!(generated[6].route_m.len(), 4, "the last group holds the remainder");
+    }
+
+    #[test]
+    fn a_crowd_is_drawn_from_its_seed_alone() {
+        let routes = |seed: u64| -> Vec<Vec<P2>> {
+            let text = with_crowd(&format!("users = 4\ngroup_size = 2\nseed = {seed}"));
+            let s = Scenario::parse("x.toml", &text).expect("valid");
+            s.users.iter().map(|u| u.route_m.clone()).collect()
+        };
+        assert_eq!(routes(3), routes(3));
+        assert_ne!(routes(3), routes(4));
+    }
+
+    #[test]
+    fn a_crowd_that_cannot_be_made_is_refused_naming_the_key() {
+        for (crowd, key, says) in [
+            (
+                "users = 0\ngroup_size = 2\nseed = 1",
+                "crowd.users",
+                "expected between 1 and 4095",
+            ),
+            ("users = 4\ngroup_size = 0\nseed = 1", "crowd.group_size", "at least 1"),
+            (
+                "users = 4\ngroup_size = 2\nlegs = 1\nseed = 1",
+                "crowd.legs",
+                "at least 2",
+            ),
+            (
+                "users = 4\ngroup_size = 2\nmin_leg_m = 100.0\nseed = 1",
+                "crowd",
+                "could not draw group 0's route",
+            ),
+        ] {
+            let e = parse_err(&with_crowd(crowd));
+            assert_eq!(e.key.as_deref(), Some(key), "{e}");
+            assert!(e.message.contains(says), "{e}");
+            assert!(e.line.is_some(), "{e}");
+        }
     }
 }
