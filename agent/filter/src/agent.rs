@@ -17,9 +17,6 @@ use crate::rng::stream;
 use coloc_types::{BeliefSummary, P2, RangeReading, RfidReading, SensorBatch};
 use std::sync::Arc;
 
-/// The ranging links' reader index in [`LinkMemory`]: an AP's ranges and its RSS are two links.
-const RANGING_READER: usize = 1;
-
 /// One user's filter. See the crate docs for what a step does.
 #[derive(Debug)]
 pub struct Agent {
@@ -40,6 +37,8 @@ pub struct Agent {
     heard: std::collections::BTreeMap<coloc_types::UserId, u64>,
     /// When each tag was last heard, for the readings' shadowing correlation.
     links: LinkMemory,
+    /// When each anchor was last ranged, for the ranges' error correlation.
+    range_links: LinkMemory,
     /// The compass heading of the last step (dead-reckoning variants).
     heading_rad: Option<f64>,
 }
@@ -95,6 +94,7 @@ impl Agent {
             seq: 0,
             heard: std::collections::BTreeMap::new(),
             links: LinkMemory::default(),
+            range_links: LinkMemory::default(),
             heading_rad: None,
         })
     }
@@ -260,8 +260,8 @@ impl Agent {
             return;
         };
         let link = self
-            .links
-            .weight(RANGING_READER, r.tag, r.stamp_ns, self.cfg.filter.range_coherence_s);
+            .range_links
+            .weight(0, r.tag, r.stamp_ns, self.cfg.filter.range_coherence_s);
         self.weight_known(|p| link * l.ln(r.range_m, dist_m(p, anchor)), r.stamp_ns, out);
         out.range_updates += 1;
     }

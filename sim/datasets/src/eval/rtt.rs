@@ -45,7 +45,8 @@ pub const RSS_COHERENCE_CANDIDATES: [f64; 2] = [5.0, 30.0];
 pub const RANGE_COHERENCE_CANDIDATES: [f64; 3] = [2.0, 5.0, 15.0];
 
 /// What the `rss` filter chooses on the calibration circle for scan-rate data: its motion (a
-/// random walk, and a velocity state or none) and how much consecutive RSS of one AP counts.
+/// random walk, and a velocity state or none) and how much consecutive RSS, and ranges, of one
+/// AP count.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct RttTuning {
     pub random_walk_sigma_m_per_sqrt_s: f64,
