@@ -6,7 +6,7 @@ use crate::belief::summarize;
 use crate::config::{AgentConfig, ConfigError, DoubleCounting, validate_filter, validate_models};
 use crate::events::{Event, merge, usable_rss_dbm};
 use crate::geometry::dist_m;
-use crate::joint::JointFilter;
+use crate::joint::{JointFilter, pointwise};
 use crate::likelihood::{PeerSpread, RangeLikelihood, RssLikelihood};
 use crate::link_memory::LinkMemory;
 use crate::motion::MotionFrontEnd;
@@ -241,11 +241,11 @@ impl Agent {
     }
 
     /// A reading of something at a known place (anchor RSS, a range): both filters take it.
-    fn weight_known(&mut self, ln_likelihood: impl Fn(P2) -> f64, stamp_ns: u64, out: &mut AgentOutput) {
-        self.filter
-            .weight_known(0, &ln_likelihood, stamp_ns, &mut out.recoveries);
+    /// `ln_each(positions, out)` writes the reading's log-likelihood at each position.
+    fn weight_known(&mut self, ln_each: impl Fn(&[P2], &mut [f64]), stamp_ns: u64, out: &mut AgentOutput) {
+        self.filter.weight_known(0, &ln_each, stamp_ns, &mut out.recoveries);
         if let Some(own) = self.own.as_mut() {
-            own.weight_known(0, &ln_likelihood, stamp_ns, &mut out.recoveries);
+            own.weight_known(0, &ln_each, stamp_ns, &mut out.recoveries);
         }
     }
 
@@ -262,7 +262,11 @@ impl Agent {
         let link = self
             .range_links
             .weight(0, r.tag, r.stamp_ns, self.cfg.filter.range_coherence_s);
-        self.weight_known(|p| link * l.ln(r.range_m, dist_m(p, anchor)), r.stamp_ns, out);
+        self.weight_known(
+            pointwise(|p| link * l.ln(r.range_m, dist_m(p, anchor))),
+            r.stamp_ns,
+            out,
+        );
         out.range_updates += 1;
     }
 
@@ -273,7 +277,8 @@ impl Agent {
         let link = self.links.weight(0, r.tag, r.stamp_ns, self.cfg.filter.rss_coherence_s);
         if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
             let l = self.anchor_rss;
-            self.weight_known(|p| link * l.ln_known(rss, dist_m(p, anchor)), r.stamp_ns, out);
+            let ln_each = |ps: &[P2], out: &mut [f64]| l.ln_known_each(rss, anchor, link, ps, out);
+            self.weight_known(ln_each, r.stamp_ns, out);
             out.rss_updates += 1;
             return;
         }

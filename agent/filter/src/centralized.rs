@@ -156,11 +156,12 @@ impl Engine {
         r.len()
     }
 
-    /// A reading of something at a known place (lost-track detection sees it).
-    fn weight(&mut self, u: usize, ln_likelihood: impl Fn(P2) -> f64, stamp_ns: u64) -> usize {
+    /// A reading of something at a known place (lost-track detection sees it);
+    /// `ln_each(positions, out)` writes its log-likelihood at each position.
+    fn weight(&mut self, u: usize, ln_each: impl Fn(&[P2], &mut [f64]), stamp_ns: u64) -> usize {
         let mut r = Vec::new();
         let (f, k) = self.holding(u);
-        f.weight_known(k, ln_likelihood, stamp_ns, &mut r);
+        f.weight_known(k, ln_each, stamp_ns, &mut r);
         r.len()
     }
 
@@ -297,9 +298,8 @@ impl CentralFilter {
                     let link = self.links.weight(u, r.tag, r.stamp_ns, self.cfg.filter.rss_coherence_s);
                     if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
                         let l = self.anchor_rss;
-                        self.reseeds +=
-                            self.filter
-                                .weight(u, |p| link * l.ln_known(rss, dist_m(p, anchor)), r.stamp_ns);
+                        let ln_each = |ps: &[P2], out: &mut [f64]| l.ln_known_each(rss, anchor, link, ps, out);
+                        self.reseeds += self.filter.weight(u, ln_each, r.stamp_ns);
                         out.rss_updates += 1;
                     } else if let Some(v) = self.cfg.user_tags.iter().position(|t| *t == r.tag)
                         && v != u
@@ -332,6 +332,7 @@ impl CentralFilter {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::joint::pointwise;
     use crate::rng::stream;
 
     fn two_users(resampling: CentralResampling) -> Engine {
@@ -375,8 +376,8 @@ mod tests {
     fn a_reading_between_users_places_the_reader_against_the_wearers_belief() {
         let mut e = two_users(CentralResampling::PerUser);
         let at_wearer = gaussian(0.0, 0.3);
-        let mut reseeds = e.weight(1, |p| at_wearer(dist_m(p, [15.0, 4.0])), 0);
-        reseeds += e.weight(0, |p| gaussian(5.0, 0.3)(p[0]), 0);
+        let mut reseeds = e.weight(1, pointwise(|p| at_wearer(dist_m(p, [15.0, 4.0]))), 0);
+        reseeds += e.weight(0, pointwise(|p| gaussian(5.0, 0.3)(p[0])), 0);
         let before = e.estimate();
         assert!(
             (before[0].mean_m[1] - 10.0).abs() < 1.5,
@@ -405,7 +406,7 @@ mod tests {
         for (resampling, spared) in [(CentralResampling::PerUser, true), (CentralResampling::Joint, false)] {
             let mut e = two_users(resampling);
             let before = e.estimate();
-            e.weight(0, |p| if p[0] < 10.0 { 0.0 } else { f64::NEG_INFINITY }, 0);
+            e.weight(0, pointwise(|p| if p[0] < 10.0 { 0.0 } else { f64::NEG_INFINITY }), 0);
             let after = e.estimate();
             assert!(after[0].mean_m[0] < 10.0, "{resampling:?}: user 0 kept its left half");
             assert_eq!(

@@ -38,6 +38,11 @@ pub enum ClusterSeed {
 /// Clusters of `positions` with normalized `weights`, heaviest first, at most `max_clusters`,
 /// each starting where `seed_at` says. Particles left outside every cluster are simply not
 /// summarized (their total weight is `1 − Σ cluster.weight`).
+///
+/// The particles are bucketed once on a grid of cells of the radius, so that each cluster looks
+/// only at the cells around it instead of rescanning every particle several times per cluster.
+/// Sums run in the grid's order (cell by cell), not in particle order: the result equals the
+/// plain scan's up to rounding.
 pub(crate) fn cluster_from(
     positions: &[P2],
     weights: &[f64],
@@ -46,45 +51,30 @@ pub(crate) fn cluster_from(
     map: Option<&FloorMap>,
     seed_at: ClusterSeed,
 ) -> Vec<Cluster> {
-    // Dead particles never join a cluster.
-    let mut taken: Vec<bool> = weights.iter().map(|w| w.is_nan() || *w <= 0.0).collect();
+    let Some(mut grid) = Grid::new(positions, weights, radius_m) else {
+        return Vec::new();
+    };
     let r2 = radius_m * radius_m;
     let mut clusters = Vec::new();
-    while clusters.len() < max_clusters {
-        // A scan per cluster (at most `max_clusters` of them) is cheaper than sorting every
-        // particle; ties go to the lowest index, so the result is deterministic.
-        let mut seed = None;
-        for (i, &w) in weights.iter().enumerate() {
-            if !taken[i] && seed.is_none_or(|s: usize| w > weights[s]) {
-                seed = Some(i);
-            }
-        }
-        let Some(seed) = seed else { break };
+    while clusters.len() < max_clusters && grid.remaining > 0 {
+        grid.compact();
         // The densest place, or the heaviest particle; the nearest remaining particle to that
         // place always joins (even one sitting exactly on a wall), so every pass takes one.
         let (c, anchor) = match seed_at {
-            ClusterSeed::HeaviestParticle => (positions[seed], seed),
+            ClusterSeed::HeaviestParticle => {
+                let seed = grid.heaviest();
+                (grid.pos(seed), seed)
+            }
             ClusterSeed::Densest => {
-                let c = densest_mode(positions, weights, &taken, radius_m);
-                let d2 = |i: usize| (positions[i][0] - c[0]).powi(2) + (positions[i][1] - c[1]).powi(2);
-                let nearest = (0..positions.len())
-                    .filter(|&i| !taken[i])
-                    .min_by(|&a, &b| d2(a).total_cmp(&d2(b)))
-                    .unwrap_or(seed);
-                (c, nearest)
+                let c = grid.densest_mode();
+                (c, grid.nearest(c))
             }
         };
         let (mut w, mut sx, mut sy, mut sxx, mut sxy, mut syy, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0u32);
-        for (i, &p) in positions.iter().enumerate() {
-            if taken[i] {
-                continue;
-            }
-            let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
-            if i != anchor && (dx * dx + dy * dy > r2 || map.is_some_and(|m| !m.line_of_sight(c, p))) {
-                continue;
-            }
-            taken[i] = true;
-            let wi = weights[i];
+        let mut take = |grid: &mut Grid, j: usize| {
+            grid.take(j);
+            let (dx, dy) = (grid.x[j] - c[0], grid.y[j] - c[1]);
+            let wi = grid.w[j];
             // Moments relative to the seed keep the covariance accurate far from the origin.
             w += wi;
             sx += wi * dx;
@@ -93,6 +83,21 @@ pub(crate) fn cluster_from(
             sxy += wi * dx * dy;
             syy += wi * dy * dy;
             n += 1;
+        };
+        take(&mut grid, anchor);
+        let ranges: Vec<_> = grid.ranges(c, radius_m).collect();
+        for range in ranges {
+            for j in range {
+                if grid.taken[j] {
+                    continue;
+                }
+                let p = grid.pos(j);
+                let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
+                if dx * dx + dy * dy > r2 || map.is_some_and(|m| !m.line_of_sight(c, p)) {
+                    continue;
+                }
+                take(&mut grid, j);
+            }
         }
         let (mx, my) = (sx / w, sy / w);
         clusters.push(Cluster {
@@ -109,52 +114,227 @@ pub(crate) fn cluster_from(
     clusters
 }
 
-/// The densest place among the particles not `taken`: the grid cell (side `radius_m`) whose 3×3
-/// block holds the most weight, then three mean-shift steps from that block's weighted mean.
-fn densest_mode(positions: &[P2], weights: &[f64], taken: &[bool], radius_m: f64) -> P2 {
-    use std::collections::HashMap;
-    let cell = |p: P2| ((p[0] / radius_m).floor() as i64, (p[1] / radius_m).floor() as i64);
-    let mut cells: HashMap<(i64, i64), f64> = HashMap::new();
-    for (i, &p) in positions.iter().enumerate() {
-        if !taken[i] {
-            *cells.entry(cell(p)).or_default() += weights[i];
+/// The live particles bucketed on a lattice of square cells of the cluster radius (cell
+/// `(⌊x / r⌋, ⌊y / r⌋)`), stored cell by cell (row-major over the particles' bounding box, in
+/// particle order within a cell). Taken particles are moved out of their cell's live range
+/// before each cluster, so later clusters do not wade through earlier ones.
+struct Grid {
+    cell_m: f64,
+    ix0: i64,
+    iy0: i64,
+    nx: usize,
+    ny: usize,
+    /// The untaken members of cell `k` are `start[k]..end[k]` (after [`Grid::compact`]).
+    start: Vec<usize>,
+    end: Vec<usize>,
+    /// The members' particle index, cell, position and weight.
+    index: Vec<usize>,
+    cell_of: Vec<usize>,
+    x: Vec<f64>,
+    y: Vec<f64>,
+    w: Vec<f64>,
+    taken: Vec<bool>,
+    /// Per cell: the weight of its untaken members, and whether a particle was taken since.
+    sum: Vec<f64>,
+    dirty: Vec<bool>,
+    remaining: usize,
+}
+
+/// Grid queries widen their box by this fraction of the cell, so that rounding at a cell's edge
+/// never leaves out a particle that the exact test that follows would keep.
+const QUERY_SLACK: f64 = 1e-9;
+
+impl Grid {
+    /// `None` when no particle has a positive weight.
+    fn new(positions: &[P2], weights: &[f64], cell_m: f64) -> Option<Self> {
+        // Dead particles never join a cluster.
+        let alive: Vec<usize> = (0..positions.len())
+            .filter(|&i| weights[i] > 0.0 && positions[i].iter().all(|v| v.is_finite()))
+            .collect();
+        let cell = |v: f64| (v / cell_m).floor() as i64;
+        let cells: Vec<(i64, i64)> = alive
+            .iter()
+            .map(|&i| (cell(positions[i][0]), cell(positions[i][1])))
+            .collect();
+        let (ix0, ix1) = (cells.iter().map(|c| c.0).min()?, cells.iter().map(|c| c.0).max()?);
+        let (iy0, iy1) = (cells.iter().map(|c| c.1).min()?, cells.iter().map(|c| c.1).max()?);
+        let (nx, ny) = ((ix1 - ix0 + 1) as usize, (iy1 - iy0 + 1) as usize);
+        let ids: Vec<usize> = cells
+            .iter()
+            .map(|&(x, y)| (y - iy0) as usize * nx + (x - ix0) as usize)
+            .collect();
+        // A counting sort by cell keeps particle order within each cell.
+        let mut start = vec![0usize; nx * ny + 1];
+        for &k in &ids {
+            start[k + 1] += 1;
+        }
+        for k in 0..nx * ny {
+            start[k + 1] += start[k];
+        }
+        let mut end = start[..nx * ny].to_vec();
+        let mut index = vec![0; alive.len()];
+        let mut cell_of = vec![0; alive.len()];
+        for (&i, &k) in alive.iter().zip(&ids) {
+            index[end[k]] = i;
+            cell_of[end[k]] = k;
+            end[k] += 1;
+        }
+        Some(Grid {
+            cell_m,
+            ix0,
+            iy0,
+            nx,
+            ny,
+            x: index.iter().map(|&i| positions[i][0]).collect(),
+            y: index.iter().map(|&i| positions[i][1]).collect(),
+            w: index.iter().map(|&i| weights[i]).collect(),
+            taken: vec![false; alive.len()],
+            sum: vec![0.0; nx * ny],
+            dirty: vec![true; nx * ny],
+            remaining: alive.len(),
+            start,
+            end,
+            index,
+            cell_of,
+        })
+    }
+
+    fn pos(&self, j: usize) -> P2 {
+        [self.x[j], self.y[j]]
+    }
+
+    fn take(&mut self, j: usize) {
+        debug_assert!(!self.taken[j]);
+        self.taken[j] = true;
+        self.remaining -= 1;
+        self.dirty[self.cell_of[j]] = true;
+    }
+
+    /// Moves the taken members out of the live range of every cell that lost one (keeping the
+    /// others in particle order) and sums what is left of its weight.
+    fn compact(&mut self) {
+        for k in 0..self.sum.len() {
+            if !self.dirty[k] {
+                continue;
+            }
+            let mut keep = self.start[k];
+            let mut sum = 0.0;
+            for j in self.start[k]..self.end[k] {
+                if self.taken[j] {
+                    continue;
+                }
+                (self.index[keep], self.x[keep], self.y[keep], self.w[keep]) =
+                    (self.index[j], self.x[j], self.y[j], self.w[j]);
+                self.taken[keep] = false;
+                sum += self.w[j];
+                keep += 1;
+            }
+            self.end[k] = keep;
+            self.sum[k] = sum;
+            self.dirty[k] = false;
         }
     }
-    let block = |(cx, cy): (i64, i64)| -> f64 {
-        (-1..=1)
-            .flat_map(|dx| (-1..=1).map(move |dy| (cx + dx, cy + dy)))
-            .map(|k| cells.get(&k).copied().unwrap_or(0.0))
-            .sum()
-    };
-    // Ties go to the smallest cell index, so the result does not depend on hashing order.
-    let best = cells
-        .keys()
-        .copied()
-        .max_by(|a, b| block(*a).total_cmp(&block(*b)).then(b.cmp(a)))
-        .unwrap_or((0, 0));
-    let near = |c: P2, r: f64| {
-        let (mut w, mut sx, mut sy) = (0.0, 0.0, 0.0);
-        for (i, &p) in positions.iter().enumerate() {
-            if !taken[i] && (p[0] - c[0]).abs() <= r && (p[1] - c[1]).abs() <= r {
-                let d2 = (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2);
-                if d2 <= r * r {
-                    w += weights[i];
-                    sx += weights[i] * p[0];
-                    sy += weights[i] * p[1];
+
+    /// The live member ranges of the cells that overlap the square `c ± half_m`.
+    fn ranges(&self, c: P2, half_m: f64) -> impl Iterator<Item = std::ops::Range<usize>> + use<'_> {
+        let half = half_m + QUERY_SLACK * self.cell_m;
+        let span = |v: f64, lo: i64, n: usize| {
+            let a = ((v - half) / self.cell_m).floor() as i64 - lo;
+            let b = ((v + half) / self.cell_m).floor() as i64 - lo;
+            a.max(0)..(b + 1).min(n as i64)
+        };
+        let (xs, ys) = (span(c[0], self.ix0, self.nx), span(c[1], self.iy0, self.ny));
+        ys.flat_map(move |iy| xs.clone().map(move |ix| iy as usize * self.nx + ix as usize))
+            .map(|k| self.start[k]..self.end[k])
+    }
+
+    /// Every cell's live member range.
+    fn all(&self) -> impl Iterator<Item = usize> + use<'_> {
+        (0..self.end.len()).flat_map(|k| self.start[k]..self.end[k])
+    }
+
+    /// The heaviest untaken particle (the lowest particle index among equals).
+    fn heaviest(&self) -> usize {
+        self.all()
+            .filter(|&j| !self.taken[j])
+            .max_by(|&a, &b| self.w[a].total_cmp(&self.w[b]).then(self.index[b].cmp(&self.index[a])))
+            .expect("called with particles remaining")
+    }
+
+    /// The untaken particle nearest to `c` (the lowest particle index among equals).
+    fn nearest(&self, c: P2) -> usize {
+        let consider = |best: &mut Option<(f64, usize)>, j: usize| {
+            let d2 = (self.x[j] - c[0]).powi(2) + (self.y[j] - c[1]).powi(2);
+            let closer = best.is_none_or(|(b2, b)| d2 < b2 || (d2 == b2 && self.index[j] < self.index[b]));
+            if !self.taken[j] && closer {
+                *best = Some((d2, j));
+            }
+        };
+        let mut best = None;
+        for j in self.ranges(c, self.cell_m).flatten() {
+            consider(&mut best, j);
+        }
+        // Any particle outside the cells within one cell of `c` is more than a cell away.
+        if let Some((d2, j)) = best
+            && d2 <= self.cell_m * self.cell_m
+        {
+            return j;
+        }
+        for j in self.all() {
+            consider(&mut best, j);
+        }
+        best.expect("called with particles remaining").1
+    }
+
+    /// The densest place among the untaken particles (call [`Grid::compact`] first): the cell
+    /// whose 3×3 block holds the most weight (the smallest cell among equals), then three
+    /// mean-shift steps from that block's weighted mean.
+    fn densest_mode(&self) -> P2 {
+        let (nx, ny) = (self.nx as i64, self.ny as i64);
+        let block = |cx: i64, cy: i64| -> f64 {
+            let mut s = 0.0;
+            for x in cx - 1..=cx + 1 {
+                for y in cy - 1..=cy + 1 {
+                    if (0..nx).contains(&x) && (0..ny).contains(&y) {
+                        s += self.sum[(y * nx + x) as usize];
+                    }
                 }
             }
+            s
+        };
+        let best = (0..self.sum.len())
+            .filter(|&k| self.end[k] > self.start[k])
+            .map(|k| ((k as i64 % nx, k as i64 / nx), block(k as i64 % nx, k as i64 / nx)))
+            .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
+            .map_or((0, 0), |(cell, _)| cell);
+        let near = |c: P2, r: f64| {
+            let (mut w, mut sx, mut sy) = (0.0, 0.0, 0.0);
+            for range in self.ranges(c, r) {
+                for j in range {
+                    let (dx, dy) = (self.x[j] - c[0], self.y[j] - c[1]);
+                    if dx.abs() <= r && dy.abs() <= r && dx * dx + dy * dy <= r * r {
+                        w += self.w[j];
+                        sx += self.w[j] * self.x[j];
+                        sy += self.w[j] * self.y[j];
+                    }
+                }
+            }
+            (w > 0.0).then(|| [sx / w, sy / w])
+        };
+        let r = self.cell_m;
+        let centre = [
+            ((best.0 + self.ix0) as f64 + 0.5) * r,
+            ((best.1 + self.iy0) as f64 + 0.5) * r,
+        ];
+        let mut c = near(centre, 1.5 * r).unwrap_or(centre);
+        for _ in 0..3 {
+            match near(c, r) {
+                Some(next) => c = next,
+                None => break,
+            }
         }
-        (w > 0.0).then(|| [sx / w, sy / w])
-    };
-    let centre = [(best.0 as f64 + 0.5) * radius_m, (best.1 as f64 + 0.5) * radius_m];
-    let mut c = near(centre, 1.5 * radius_m).unwrap_or(centre);
-    for _ in 0..3 {
-        match near(c, radius_m) {
-            Some(next) => c = next,
-            None => break,
-        }
+        c
     }
-    c
 }
 
 #[cfg(test)]
@@ -247,5 +427,196 @@ mod tests {
         let all = cluster_from(&positions, &weights, 3.0, 8, None, ClusterSeed::Densest);
         assert_eq!(all.iter().map(|c| c.particles).sum::<u32>(), 91);
         assert_eq!(all[0].particles, 60);
+    }
+
+    /// The plain scans the grid replaced (every particle, in particle order, several times per
+    /// cluster): the oracle the grid is checked against.
+    mod plain_scan {
+        use super::super::{Cluster, ClusterSeed, FloorMap};
+        use coloc_types::P2;
+
+        pub(super) fn cluster_from(
+            positions: &[P2],
+            weights: &[f64],
+            radius_m: f64,
+            max_clusters: usize,
+            map: Option<&FloorMap>,
+            seed_at: ClusterSeed,
+        ) -> Vec<Cluster> {
+            // Dead particles never join a cluster.
+            let mut taken: Vec<bool> = weights.iter().map(|w| w.is_nan() || *w <= 0.0).collect();
+            let r2 = radius_m * radius_m;
+            let mut clusters = Vec::new();
+            while clusters.len() < max_clusters {
+                // A scan per cluster (at most `max_clusters` of them) is cheaper than sorting every
+                // particle; ties go to the lowest index, so the result is deterministic.
+                let mut seed = None;
+                for (i, &w) in weights.iter().enumerate() {
+                    if !taken[i] && seed.is_none_or(|s: usize| w > weights[s]) {
+                        seed = Some(i);
+                    }
+                }
+                let Some(seed) = seed else { break };
+                // The densest place, or the heaviest particle; the nearest remaining particle to that
+                // place always joins (even one sitting exactly on a wall), so every pass takes one.
+                let (c, anchor) = match seed_at {
+                    ClusterSeed::HeaviestParticle => (positions[seed], seed),
+                    ClusterSeed::Densest => {
+                        let c = densest_mode(positions, weights, &taken, radius_m);
+                        let d2 = |i: usize| (positions[i][0] - c[0]).powi(2) + (positions[i][1] - c[1]).powi(2);
+                        let nearest = (0..positions.len())
+                            .filter(|&i| !taken[i])
+                            .min_by(|&a, &b| d2(a).total_cmp(&d2(b)))
+                            .unwrap_or(seed);
+                        (c, nearest)
+                    }
+                };
+                let (mut w, mut sx, mut sy, mut sxx, mut sxy, mut syy, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0u32);
+                for (i, &p) in positions.iter().enumerate() {
+                    if taken[i] {
+                        continue;
+                    }
+                    let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
+                    if i != anchor && (dx * dx + dy * dy > r2 || map.is_some_and(|m| !m.line_of_sight(c, p))) {
+                        continue;
+                    }
+                    taken[i] = true;
+                    let wi = weights[i];
+                    // Moments relative to the seed keep the covariance accurate far from the origin.
+                    w += wi;
+                    sx += wi * dx;
+                    sy += wi * dy;
+                    sxx += wi * dx * dx;
+                    sxy += wi * dx * dy;
+                    syy += wi * dy * dy;
+                    n += 1;
+                }
+                let (mx, my) = (sx / w, sy / w);
+                clusters.push(Cluster {
+                    weight: w,
+                    mean_m: [c[0] + mx, c[1] + my],
+                    cov_m2: [
+                        [sxx / w - mx * mx, sxy / w - mx * my],
+                        [sxy / w - mx * my, syy / w - my * my],
+                    ],
+                    particles: n,
+                });
+            }
+            clusters.sort_by(|a, b| b.weight.total_cmp(&a.weight));
+            clusters
+        }
+
+        /// The densest place among the particles not `taken`: the grid cell (side `radius_m`) whose 3×3
+        /// block holds the most weight, then three mean-shift steps from that block's weighted mean.
+        fn densest_mode(positions: &[P2], weights: &[f64], taken: &[bool], radius_m: f64) -> P2 {
+            use std::collections::HashMap;
+            let cell = |p: P2| ((p[0] / radius_m).floor() as i64, (p[1] / radius_m).floor() as i64);
+            let mut cells: HashMap<(i64, i64), f64> = HashMap::new();
+            for (i, &p) in positions.iter().enumerate() {
+                if !taken[i] {
+                    *cells.entry(cell(p)).or_default() += weights[i];
+                }
+            }
+            let block = |(cx, cy): (i64, i64)| -> f64 {
+                (-1..=1)
+                    .flat_map(|dx| (-1..=1).map(move |dy| (cx + dx, cy + dy)))
+                    .map(|k| cells.get(&k).copied().unwrap_or(0.0))
+                    .sum()
+            };
+            // Ties go to the smallest cell index, so the result does not depend on hashing order.
+            let best = cells
+                .keys()
+                .copied()
+                .max_by(|a, b| block(*a).total_cmp(&block(*b)).then(b.cmp(a)))
+                .unwrap_or((0, 0));
+            let near = |c: P2, r: f64| {
+                let (mut w, mut sx, mut sy) = (0.0, 0.0, 0.0);
+                for (i, &p) in positions.iter().enumerate() {
+                    if !taken[i] && (p[0] - c[0]).abs() <= r && (p[1] - c[1]).abs() <= r {
+                        let d2 = (p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2);
+                        if d2 <= r * r {
+                            w += weights[i];
+                            sx += weights[i] * p[0];
+                            sy += weights[i] * p[1];
+                        }
+                    }
+                }
+                (w > 0.0).then(|| [sx / w, sy / w])
+            };
+            let centre = [(best.0 as f64 + 0.5) * radius_m, (best.1 as f64 + 0.5) * radius_m];
+            let mut c = near(centre, 1.5 * radius_m).unwrap_or(centre);
+            for _ in 0..3 {
+                match near(c, radius_m) {
+                    Some(next) => c = next,
+                    None => break,
+                }
+            }
+            c
+        }
+    }
+
+    /// The grid gives the plain scans' clusters, up to the rounding of sums taken in another
+    /// order, on beliefs of every shape: one tight mode, several, a broad one, equal weights
+    /// (after a resampling) and uneven ones, some dead particles, with and without walls.
+    #[test]
+    fn the_grid_gives_the_plain_scans_clusters() {
+        use rand::Rng;
+        use rand_distr::{Distribution, StandardNormal};
+        let map = FloorMap::new(
+            vec![[[20.0, 0.0], [20.0, 25.0]], [[0.0, 15.0], [14.0, 15.0]]],
+            [0.0, 0.0, 40.0, 30.0],
+            2.0,
+        )
+        .expect("map");
+        let mut rng = crate::rng::stream(3, "test", 0);
+        let mut compared = 0;
+        for case in 0..60 {
+            let n = [50, 500, 3000][case % 3];
+            let modes: Vec<(P2, f64)> = (0..1 + case % 4)
+                .map(|_| {
+                    (
+                        [rng.random::<f64>() * 40.0, rng.random::<f64>() * 30.0],
+                        [0.3, 2.0, 8.0][case % 3],
+                    )
+                })
+                .collect();
+            let positions: Vec<P2> = (0..n)
+                .map(|i| {
+                    let (m, s) = modes[i % modes.len()];
+                    let (dx, dy): (f64, f64) = (StandardNormal.sample(&mut rng), StandardNormal.sample(&mut rng));
+                    [(m[0] + s * dx).clamp(0.0, 40.0), (m[1] + s * dy).clamp(0.0, 30.0)]
+                })
+                .collect();
+            let mut weights: Vec<f64> = (0..n)
+                .map(|i| match case % 5 {
+                    0 => 1.0,
+                    1 if i % 7 == 0 => 0.0,
+                    _ => rng.random::<f64>(),
+                })
+                .collect();
+            let total: f64 = weights.iter().sum();
+            weights.iter_mut().for_each(|w| *w /= total);
+            for seed in [ClusterSeed::Densest, ClusterSeed::HeaviestParticle] {
+                for walls in [None, Some(&map)] {
+                    let got = cluster_from(&positions, &weights, 3.0, 8, walls, seed);
+                    let want = plain_scan::cluster_from(&positions, &weights, 3.0, 8, walls, seed);
+                    assert_eq!(got.len(), want.len(), "case {case} {seed:?}");
+                    for (g, w) in got.iter().zip(&want) {
+                        assert_eq!(g.particles, w.particles, "case {case} {seed:?}: {g:?} vs {w:?}");
+                        let close = |a: f64, b: f64| (a - b).abs() <= 1e-9 * (1.0 + b.abs());
+                        assert!(close(g.weight, w.weight), "case {case}: {g:?} vs {w:?}");
+                        assert!(
+                            close(g.mean_m[0], w.mean_m[0]) && close(g.mean_m[1], w.mean_m[1]),
+                            "case {case}: {g:?} vs {w:?}"
+                        );
+                        for (a, b) in g.cov_m2.iter().flatten().zip(w.cov_m2.iter().flatten()) {
+                            assert!(close(*a, *b), "case {case}: {g:?} vs {w:?}");
+                        }
+                        compared += 1;
+                    }
+                }
+            }
+        }
+        assert!(compared > 500, "{compared}");
     }
 }

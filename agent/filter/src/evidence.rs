@@ -21,6 +21,9 @@ pub(crate) struct EvidenceGrid {
     cell_m: f64,
     nx: usize,
     ln: Vec<f64>,
+    /// Each cell's centre, and the latest reading's log-likelihood there.
+    centres_m: Vec<P2>,
+    reading: Vec<f64>,
     readings: usize,
     last_ns: Option<u64>,
 }
@@ -34,14 +37,18 @@ impl EvidenceGrid {
         let cell_m = (w * h / MAX_CELLS as f64).sqrt().max(MIN_CELL_M);
         let nx = ((w / cell_m).ceil() as usize).max(1);
         let ny = ((h / cell_m).ceil() as usize).max(1);
-        EvidenceGrid {
+        let mut grid = EvidenceGrid {
             origin_m: [bounds_m[0], bounds_m[1]],
             cell_m,
             nx,
             ln: vec![0.0; nx * ny],
+            centres_m: Vec::new(),
+            reading: vec![0.0; nx * ny],
             readings: 0,
             last_ns: None,
-        }
+        };
+        grid.centres_m = (0..nx * ny).map(|cell| grid.centre_m(cell)).collect();
+        grid
     }
 
     fn centre_m(&self, cell: usize) -> P2 {
@@ -52,15 +59,16 @@ impl EvidenceGrid {
         ]
     }
 
-    /// Adds a reading's log-likelihood at `stamp_ns`, after fading what came before.
-    pub(crate) fn add(&mut self, ln_likelihood: impl Fn(P2) -> f64, stamp_ns: u64) {
+    /// Adds a reading's log-likelihood at `stamp_ns`, after fading what came before;
+    /// `ln_each(positions, out)` writes it at each position.
+    pub(crate) fn add(&mut self, ln_each: impl Fn(&[P2], &mut [f64]), stamp_ns: u64) {
         let keep = self
             .last_ns
             .map_or(1.0, |t| (-(stamp_ns.saturating_sub(t) as f64 * 1e-9) / MEMORY_S).exp());
         self.last_ns = Some(stamp_ns);
-        for cell in 0..self.ln.len() {
-            let l = ln_likelihood(self.centre_m(cell));
-            self.ln[cell] = keep * self.ln[cell] + if l.is_finite() { l } else { -1e3 };
+        ln_each(&self.centres_m, &mut self.reading);
+        for (cell, l) in self.ln.iter_mut().zip(&self.reading) {
+            *cell = keep * *cell + if l.is_finite() { *l } else { -1e3 };
         }
         self.readings += 1;
     }
@@ -102,7 +110,13 @@ mod tests {
         let mut g = EvidenceGrid::new([0.0, 0.0, 40.0, 20.0]);
         let mut rng = stream(1, "test", 0);
         assert!(g.draw(10, &mut rng).is_empty(), "nothing to go by yet");
-        let near = |c: P2| move |p: P2| -((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2)) / 8.0;
+        let near = |c: P2| {
+            move |ps: &[P2], out: &mut [f64]| {
+                for (o, p) in out.iter_mut().zip(ps) {
+                    *o = -((p[0] - c[0]).powi(2) + (p[1] - c[1]).powi(2)) / 8.0;
+                }
+            }
+        };
         g.add(near([30.0, 5.0]), 0);
         let drawn = g.draw(500, &mut rng);
         let close = drawn.iter().filter(|p| (p[0] - 30.0).hypot(p[1] - 5.0) < 6.0).count();

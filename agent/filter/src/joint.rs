@@ -8,6 +8,7 @@
 use crate::clustering::{Cluster, cluster_from};
 use crate::config::FilterConfig;
 use crate::evidence::EvidenceGrid;
+use crate::fast_math;
 use crate::floor_map::FloorMap;
 use crate::geometry::dist_m;
 use crate::motion::StepEvent;
@@ -108,6 +109,28 @@ pub struct JointFilter {
     evidence: Option<EvidenceGrid>,
     /// Effective sample size over the particle count at the last estimate.
     ess_fraction: f64,
+    scratch: Scratch,
+}
+
+/// Buffers reused from reading to reading, so that weighting allocates nothing.
+#[derive(Debug, Clone, Default)]
+struct Scratch {
+    /// A reading's log-likelihood per particle.
+    ln: Vec<f64>,
+    /// One user's positions out of whole tuples.
+    pos: Vec<P2>,
+    /// Each particle's linear weight before and after the reading.
+    before: Vec<f64>,
+    after: Vec<f64>,
+}
+
+/// A likelihood of one position as one of every position, for [`JointFilter::weight_known`].
+pub(crate) fn pointwise(ln_likelihood: impl Fn(P2) -> f64) -> impl Fn(&[P2], &mut [f64]) {
+    move |positions, out| {
+        for (o, p) in out.iter_mut().zip(positions) {
+            *o = ln_likelihood(*p);
+        }
+    }
 }
 
 impl JointFilter {
@@ -126,6 +149,7 @@ impl JointFilter {
             anchor_evidence: AnchorEvidence::default(),
             evidence,
             ess_fraction: 1.0,
+            scratch: Scratch::default(),
         }
     }
 
@@ -317,27 +341,43 @@ impl JointFilter {
 
     /// As [`JointFilter::weight`], for a reading of something at a known place (an anchor, a
     /// range): also feeds lost-track detection with how likely the belief found the reading.
+    /// `ln_each(positions, out)` writes the log-likelihood at each position: one call for every
+    /// particle, so that the likelihood's loop vectorizes.
     pub fn weight_known(
         &mut self,
         u: usize,
-        ln_likelihood: impl Fn(P2) -> f64,
+        ln_each: impl Fn(&[P2], &mut [f64]),
         stamp_ns: u64,
         recoveries: &mut Vec<Recovery>,
     ) {
         let (slow, fast) = (self.filter.lost_track_slow_rate, self.filter.lost_track_fast_rate);
         let Some(set) = self.set.as_mut() else { return };
-        let users = set.users;
+        let n = set.len();
+        let scratch = &mut self.scratch;
+        scratch.ln.resize(n, 0.0);
+        if set.users == 1 {
+            ln_each(&set.pos_m, &mut scratch.ln);
+        } else {
+            scratch.pos.clear();
+            scratch.pos.extend(set.pos_m.iter().skip(u).step_by(set.users));
+            ln_each(&scratch.pos, &mut scratch.ln);
+        }
         let compare = self.filter.fused_fallback_ln_bf > 0.0;
-        if (slow > 0.0 || compare) && users == 1 {
+        if (slow > 0.0 || compare) && set.users == 1 {
             // The belief's predictive likelihood of the reading: Σ w·L over normalized weights.
-            let (mut sw, mut swl) = (0.0, 0.0);
-            for (p, w) in set.log_w.iter_mut().enumerate() {
-                let l = ln_likelihood(set.pos_m[p * users + u]);
-                let before = w.exp();
-                *w += l;
-                sw += before;
-                swl += before * l.exp();
+            scratch.before.resize(n, 0.0);
+            scratch.after.resize(n, 0.0);
+            for (((w, l), before), after) in set
+                .log_w
+                .iter()
+                .zip(&scratch.ln)
+                .zip(&mut scratch.before)
+                .zip(&mut scratch.after)
+            {
+                *before = fast_math::exp(*w);
+                *after = fast_math::exp(*w + l);
             }
+            let (sw, swl) = (fast_math::sum(&scratch.before), fast_math::sum(&scratch.after));
             if sw > 0.0 && slow > 0.0 {
                 self.health.observe(swl / sw, slow, fast);
             }
@@ -346,12 +386,13 @@ impl JointFilter {
                     .observe(swl / sw, stamp_ns, self.filter.fused_fallback_window_s);
             }
             if let Some(e) = self.evidence.as_mut() {
-                e.add(&ln_likelihood, stamp_ns);
+                e.add(&ln_each, stamp_ns);
             }
-            self.ensure_alive(stamp_ns, recoveries);
-            return;
         }
-        self.weight(u, ln_likelihood, stamp_ns, recoveries);
+        for (w, l) in set.log_w.iter_mut().zip(&scratch.ln) {
+            *w += l;
+        }
+        self.ensure_alive(stamp_ns, recoveries);
     }
 
     /// Adds `ln_likelihood(particle index, position of user u)`: for a likelihood that also
@@ -522,28 +563,93 @@ fn moments(positions: &[P2], weights: &[f64]) -> (P2, [[f64; 2]; 2]) {
 }
 
 /// The smallest radius around `centre_m` holding `mass` of the (normalized) weight.
+///
+/// Not by sorting every particle by distance: their weights are binned by squared distance, and
+/// only the bin where the cumulative weight crosses `mass` is sorted. The same radius as a full
+/// sort, up to the rounding of sums taken in another order.
 fn credible_radius_m(positions: &[P2], weights: &[f64], centre_m: P2, mass: f64) -> f64 {
-    let mut by_dist: Vec<(f64, f64)> = positions
-        .iter()
-        .zip(weights)
-        .filter(|(_, w)| **w > 0.0)
-        .map(|(p, w)| (dist_m(*p, centre_m), *w))
-        .collect();
-    by_dist.sort_by(|a, b| a.0.total_cmp(&b.0));
-    let mut acc = 0.0;
-    for (d, w) in &by_dist {
-        acc += w;
-        // A hair of slack so that ten weights of 0.1 do reach 0.9 despite rounding.
-        if acc >= mass - 1e-12 {
-            return *d;
-        }
+    const BINS: usize = 1024;
+    let d2 = |p: &P2| (p[0] - centre_m[0]).powi(2) + (p[1] - centre_m[1]).powi(2);
+    let live = || {
+        positions
+            .iter()
+            .zip(weights)
+            .filter(|(p, w)| **w > 0.0 && d2(p).is_finite())
+            .map(|(p, w)| (d2(p), *w))
+    };
+    let Some(max_d2) = live().map(|(d2, _)| d2).reduce(f64::max) else {
+        return f64::INFINITY;
+    };
+    // A hair of slack so that ten weights of 0.1 do reach 0.9 despite rounding.
+    let target = mass - 1e-12;
+    let per_bin = if max_d2 > 0.0 { BINS as f64 / max_d2 } else { 0.0 };
+    let bin = |d2: f64| ((d2 * per_bin) as usize).min(BINS - 1);
+    let mut mass_in = [0.0; BINS];
+    for (d2, w) in live() {
+        mass_in[bin(d2)] += w;
     }
-    by_dist.last().map_or(f64::INFINITY, |l| l.0)
+    let mut acc = 0.0;
+    for (b, m) in mass_in.iter().enumerate() {
+        if acc + m < target {
+            acc += m;
+            continue;
+        }
+        let mut members: Vec<(f64, f64)> = live().filter(|(d2, _)| bin(*d2) == b).collect();
+        members.sort_by(|a, b| a.0.total_cmp(&b.0));
+        for (d2, w) in members {
+            acc += w;
+            if acc >= target {
+                return d2.sqrt();
+            }
+        }
+        break;
+    }
+    max_d2.sqrt()
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn credible_radius_is_that_of_a_full_sort() {
+        use rand::Rng;
+        let mut rng = crate::rng::stream(5, "test", 0);
+        for case in 0..40 {
+            let n = [1, 7, 300, 5000][case % 4];
+            let spread = [0.1, 3.0, 40.0][case % 3];
+            let positions: Vec<P2> = (0..n)
+                .map(|_| [spread * rng.random::<f64>(), spread * rng.random::<f64>()])
+                .collect();
+            let mut weights: Vec<f64> = (0..n).map(|i| if i % 5 == 1 { 0.0 } else { rng.random() }).collect();
+            let total: f64 = weights.iter().sum();
+            weights.iter_mut().for_each(|w| *w /= total.max(1e-300));
+            let centre = [0.4 * spread, 0.6 * spread];
+            for mass in [0.5, 0.9, 1.0] {
+                let mut by_dist: Vec<(f64, f64)> = positions
+                    .iter()
+                    .zip(&weights)
+                    .filter(|(_, w)| **w > 0.0)
+                    .map(|(p, w)| (dist_m(*p, centre), *w))
+                    .collect();
+                by_dist.sort_by(|a, b| a.0.total_cmp(&b.0));
+                let mut acc = 0.0;
+                let want = by_dist
+                    .iter()
+                    .find(|(_, w)| {
+                        acc += w;
+                        acc >= mass - 1e-12
+                    })
+                    .or(by_dist.last())
+                    .map_or(f64::INFINITY, |l| l.0);
+                let got = credible_radius_m(&positions, &weights, centre, mass);
+                assert!(
+                    (got - want).abs() <= 1e-12 * want.max(1.0),
+                    "case {case} mass {mass}: {got} vs {want}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn credible_radius_holds_the_requested_mass() {
@@ -715,11 +821,11 @@ mod tests {
         let mut rec = Vec::new();
         let s = 1_000_000_000;
         for k in 0..50 {
-            j.weight_known(0, near([5.0, 5.0]), k * s, &mut rec);
+            j.weight_known(0, pointwise(near([5.0, 5.0])), k * s, &mut rec);
         }
         assert_eq!(j.health.fresh_fraction(1.0), 0.0, "explained as well as ever");
         for k in 50..60 {
-            j.weight_known(0, near([35.0, 35.0]), k * s, &mut rec);
+            j.weight_known(0, pointwise(near([35.0, 35.0])), k * s, &mut rec);
         }
         assert!(j.health.fresh_fraction(1.0) > 0.5, "{:?}", j.health);
         // Everything died and was re-seeded around the last estimate, or is still at (5, 5):
@@ -749,7 +855,7 @@ mod tests {
         off.init();
         off.set.as_mut().expect("set").pos_m.fill([5.0, 5.0]);
         for k in 0..60 {
-            off.weight_known(0, near([35.0, 35.0]), k, &mut rec);
+            off.weight_known(0, pointwise(near([35.0, 35.0])), k, &mut rec);
         }
         off.set.as_mut().expect("set").log_w[0] = 5.0;
         off.set.as_mut().expect("set").normalize();

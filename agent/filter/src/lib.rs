@@ -27,6 +27,7 @@ mod compass;
 mod config;
 mod events;
 mod evidence;
+mod fast_math;
 mod floor_map;
 mod geometry;
 mod group;

@@ -5,6 +5,7 @@
 //! All are robust: a Gaussian in the residual mixed with a small uniform floor, so one reading
 //! through an unmodelled wall (or one multipath range) cannot kill every particle.
 
+use crate::fast_math;
 use crate::path_loss::{MIN_DIST_M, PathLossModel};
 use coloc_types::{BeliefSummary, P2};
 use std::f64::consts::{LN_10, TAU};
@@ -112,6 +113,7 @@ pub struct RssLikelihood {
 
 /// `P(X ≥ x)` for a standard normal X (`erfc` by the Chebyshev fit of Numerical Recipes,
 /// relative error below 1.2e-7).
+#[inline(always)]
 pub fn upper_tail(x: f64) -> f64 {
     let z = x.abs() / std::f64::consts::SQRT_2;
     let t = 1.0 / (1.0 + 0.5 * z);
@@ -122,7 +124,7 @@ pub fn upper_tail(x: f64) -> f64 {
                     + t * (-0.186_288_06
                         + t * (0.278_868_07
                             + t * (-1.135_203_98 + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    let erfc = t * poly.exp();
+    let erfc = t * fast_math::exp(poly);
     if x >= 0.0 { 0.5 * erfc } else { 1.0 - 0.5 * erfc }
 }
 
@@ -159,17 +161,48 @@ impl RssLikelihood {
 
     /// Log-likelihood of `rss_dbm` heard from a tag `dist_m` away.
     pub fn ln_known(&self, rss_dbm: f64, dist_m: f64) -> f64 {
-        let mean = self.model.expected_rss_dbm(dist_m);
+        let dist2_m2 = dist_m * dist_m;
+        match self.floor_dbm {
+            None => self.ln_untruncated(rss_dbm, dist2_m2),
+            Some(floor_dbm) => self.ln_truncated(rss_dbm, dist2_m2, floor_dbm),
+        }
+    }
+
+    /// [`RssLikelihood::ln_known`] at each of `positions` for a tag at `tag_m`, times `scale`,
+    /// into `out` (as long as `positions`). One loop per model, each free of branches, so that
+    /// they vectorize.
+    pub fn ln_known_each(&self, rss_dbm: f64, tag_m: P2, scale: f64, positions: &[P2], out: &mut [f64]) {
+        let dist2 = |p: &P2| (p[0] - tag_m[0]) * (p[0] - tag_m[0]) + (p[1] - tag_m[1]) * (p[1] - tag_m[1]);
+        match self.floor_dbm {
+            None => {
+                for (o, p) in out.iter_mut().zip(positions) {
+                    *o = scale * self.ln_untruncated(rss_dbm, dist2(p));
+                }
+            }
+            Some(floor_dbm) => {
+                for (o, p) in out.iter_mut().zip(positions) {
+                    *o = scale * self.ln_truncated(rss_dbm, dist2(p), floor_dbm);
+                }
+            }
+        }
+    }
+
+    #[inline(always)]
+    fn ln_untruncated(&self, rss_dbm: f64, dist2_m2: f64) -> f64 {
+        let mean = self.model.expected_rss_from_dist2_dbm(dist2_m2);
         let z = (rss_dbm - mean) * self.inv_sigma_db;
         let z2 = z * z;
-        // Far in the tail the Gaussian term is below 1e-13 of the outlier floor: skip exp and ln
-        // (untruncated only: truncation can lift the tail).
-        if z2 > 60.0 && self.floor_dbm.is_none() {
-            self.ln_outlier_density
-        } else {
-            let inlier = self.inlier_norm * (-0.5 * z2).exp() / self.detection(mean, self.model.sigma_db);
-            (inlier + self.outlier_density).ln()
-        }
+        let l = fast_math::ln(self.inlier_norm * fast_math::exp(-0.5 * z2) + self.outlier_density);
+        // Far in the tail the Gaussian term is below 1e-13 of the outlier floor: the floor alone.
+        if z2 > 60.0 { self.ln_outlier_density } else { l }
+    }
+
+    #[inline(always)]
+    fn ln_truncated(&self, rss_dbm: f64, dist2_m2: f64, floor_dbm: f64) -> f64 {
+        let mean = self.model.expected_rss_from_dist2_dbm(dist2_m2);
+        let z = (rss_dbm - mean) * self.inv_sigma_db;
+        let detection = upper_tail((floor_dbm - mean) * self.inv_sigma_db).max(MIN_DETECTION_PROB);
+        fast_math::ln(self.inlier_norm * fast_math::exp(-0.5 * z * z) / detection + self.outlier_density)
     }
 
     /// Log-likelihood, at `reader_m`, of `rss_dbm` heard from a peer's tag, the peer being known
@@ -193,13 +226,13 @@ impl RssLikelihood {
             let [sxx, sxy, syy] = c.cov_m2.map(f64::from);
             let u_sigma_u = spread.share * (dx * dx * (sxx + grow) + 2.0 * dx * dy * sxy + dy * dy * (syy + grow)) / d2;
             let var = sigma2 + k * u_sigma_u.max(0.0) / d2;
-            let mean = self.model.expected_rss_dbm(d2.sqrt());
+            let mean = self.model.expected_rss_from_dist2_dbm(d2);
             let r = rss_dbm - mean;
-            p += f64::from(c.weight) * (-0.5 * r * r / var).exp()
+            p += f64::from(c.weight) * fast_math::exp(-0.5 * r * r / var)
                 / (TAU * var).sqrt()
                 / self.detection(mean, var.sqrt());
         }
-        ((1.0 - self.outlier_prob) * p + self.outlier_density).ln()
+        fast_math::ln((1.0 - self.outlier_prob) * p + self.outlier_density)
     }
 }
 

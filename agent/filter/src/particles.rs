@@ -5,6 +5,7 @@
 //! `u` is at `pos_m[p * users + u]`. Each position carries its own compass heading bias, laid out
 //! alike (zero unless the filter draws one).
 
+use crate::fast_math;
 use coloc_types::P2;
 use rand::Rng;
 use rand::seq::SliceRandom;
@@ -108,8 +109,8 @@ impl ParticleSet {
 
     /// Normalized linear weights (sum 1). Call after a successful [`ParticleSet::normalize`].
     pub fn weights(&self) -> Vec<f64> {
-        let mut w: Vec<f64> = self.log_w.iter().map(|l| l.exp()).collect();
-        let s: f64 = w.iter().sum();
+        let mut w: Vec<f64> = self.log_w.iter().map(|l| fast_math::exp(*l)).collect();
+        let s = fast_math::sum(&w);
         for v in &mut w {
             *v /= s;
         }

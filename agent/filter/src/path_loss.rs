@@ -1,6 +1,8 @@
 //! Log-distance path loss with log-normal shadowing, and its least-squares calibration.
 
+use crate::fast_math;
 use serde::{Deserialize, Serialize};
+use std::f64::consts::LN_10;
 use thiserror::Error;
 
 /// `rss_dbm = p0_dbm − 10·exponent·log10(d / 1 m) + N(0, sigma_db²)`.
@@ -21,6 +23,13 @@ impl PathLossModel {
     /// The model's mean RSS at `dist_m` (distances below [`MIN_DIST_M`] count as that).
     pub fn expected_rss_dbm(&self, dist_m: f64) -> f64 {
         self.p0_dbm - 10.0 * self.exponent * dist_m.max(MIN_DIST_M).log10()
+    }
+
+    /// [`PathLossModel::expected_rss_dbm`] from the squared distance, without a square root.
+    #[inline(always)]
+    pub fn expected_rss_from_dist2_dbm(&self, dist2_m2: f64) -> f64 {
+        // 10·n·log10(d) = (5·n / ln 10)·ln(d²).
+        self.p0_dbm - 5.0 * self.exponent / LN_10 * fast_math::ln(dist2_m2.max(MIN_DIST_M * MIN_DIST_M))
     }
 }
 
