@@ -312,11 +312,13 @@ impl Grid {
             for range in self.ranges(c, r) {
                 for j in range {
                     let (dx, dy) = (self.x[j] - c[0], self.y[j] - c[1]);
-                    if dx.abs() <= r && dy.abs() <= r && dx * dx + dy * dy <= r * r {
-                        w += self.w[j];
-                        sx += self.w[j] * self.x[j];
-                        sy += self.w[j] * self.y[j];
-                    }
+                    // A 0/1 factor rather than a branch: which particles fall inside is what a
+                    // branch predictor cannot guess. Adding 0 leaves the sums as they were.
+                    let inside = dx.abs() <= r && dy.abs() <= r && dx * dx + dy * dy <= r * r;
+                    let wj = if inside { self.w[j] } else { 0.0 };
+                    w += wj;
+                    sx += wj * self.x[j];
+                    sy += wj * self.y[j];
                 }
             }
             (w > 0.0).then(|| [sx / w, sy / w])
