@@ -897,6 +897,14 @@ impl<'a> Node<'a> {
         s.transport_dropped = dropped;
         s.rejected_messages = by_reason.values().sum();
         s.rejected_by_reason = by_reason;
+        (s.beliefs_received, s.belief_bytes_received) = self
+            .peers
+            .iter()
+            .map(|p| &p.sub)
+            .chain(self.discovery.as_ref())
+            .map(MessageSubscriber::received)
+            .fold((0, 0), |(n, b), (pn, pb)| (n + pn, b + pb));
+        s.peak_resident_kb = crate::peak_resident_kb().unwrap_or(0);
     }
 }
 

@@ -6,6 +6,7 @@ mod feed;
 mod monitor;
 mod replay;
 mod router;
+mod scale;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
@@ -32,6 +33,9 @@ struct Cli {
 enum Command {
     /// Run every variant for every user over R seeds; print the table and write DIR.
     Run(RunArgs),
+    /// Run one scenario's crowd at several sizes (--users 4,16,64) for the chosen modes and
+    /// transports; write scale.csv and SVG curves of cost and accuracy against the users.
+    Scale(scale::ScaleArgs),
     /// The coloc-agent program (what `run` starts per user when no newer standalone
     /// coloc-agent binary sits next to this executable); same options as coloc-agent.
     #[command(hide = true)]
@@ -124,6 +128,7 @@ pub(crate) fn stop_on_signals() -> Result<std::sync::Arc<std::sync::atomic::Atom
 fn real_main() -> Result<()> {
     match Cli::parse().command {
         Command::Run(args) => run(args),
+        Command::Scale(args) => scale::scale(args),
         Command::Agent(args) => std::process::exit(i32::from(coloc_agent::status(&args))),
         Command::Eval {
             dataset,
@@ -246,7 +251,7 @@ struct RunArgs {
 }
 
 /// Where and how `run` executes the agents of the individual and decentralized modes.
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Debug, Clone)]
 struct AgentRunArgs {
     /// iceoryx2 or zenoh: one coloc-agent process per user; mem: the same agent loop on one
     /// thread per user; in-process: no transport. Results are identical for the same seed.

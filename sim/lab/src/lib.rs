@@ -22,6 +22,7 @@ mod mode;
 mod outcome;
 mod output;
 pub mod plots;
+pub mod scale;
 mod seed;
 mod setup;
 mod step_errors;

@@ -156,6 +156,12 @@ pub struct AgentBytes {
     pub estimate: u64,
     /// Control messages it sent.
     pub control: u64,
+    /// Peer summaries it took, and their bytes.
+    pub beliefs_received: u64,
+    pub belief_bytes_received: u64,
+    /// Its process's peak resident memory, kB, by the process's own account (0: unknown, or
+    /// no process of its own).
+    pub peak_resident_kb: u64,
     /// False when a process of this agent was killed: its counts are lost with it, so
     /// belief/estimate/control cover only the processes that said `Bye`.
     pub complete: bool,

@@ -146,6 +146,13 @@ pub struct TransportEntry {
     pub wall_s: f64,
     /// Mean over the agents whose counts are complete (not killed).
     pub bytes_per_agent_per_s: KindBytes,
+    /// Peer summaries an agent took per second, and their bytes (mean over complete agents).
+    pub beliefs_received_per_agent_per_s: f64,
+    pub belief_bytes_received_per_agent_per_s: f64,
+    /// Mean peak resident memory of an agent process (its own `VmHWM`), MB, over the agents
+    /// that reported one (`null`: none did; agents sharing one process, as over `mem`, report
+    /// that process's).
+    pub peak_resident_mb_per_agent: Option<f64>,
     /// Agents the world marked lost at a barrier timeout (0 in a healthy run).
     pub barrier_timeouts: usize,
     /// Batches sent again after a pause (an agent's or the world's; 0 in a healthy run).
@@ -342,6 +349,9 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
     let mut e = TransportEntry {
         wall_s: 0.0,
         bytes_per_agent_per_s: KindBytes::default(),
+        peak_resident_mb_per_agent: None,
+        beliefs_received_per_agent_per_s: 0.0,
+        belief_bytes_received_per_agent_per_s: 0.0,
         barrier_timeouts: 0,
         batches_resent: 0,
         peers_marked_lost: 0,
@@ -353,6 +363,7 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         free_running: None,
     };
     let mut agents = 0usize;
+    let mut resident_kb = Vec::new();
     let free: Vec<&FreeRunOutcome> = per_run
         .iter()
         .filter_map(|o| o.transport.as_ref()?.free_running.as_ref())
@@ -380,18 +391,27 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
             k.belief += b.belief as f64;
             k.estimate += b.estimate as f64;
             k.control += b.control as f64;
+            e.beliefs_received_per_agent_per_s += b.beliefs_received as f64;
+            e.belief_bytes_received_per_agent_per_s += b.belief_bytes_received as f64;
+            if b.peak_resident_kb > 0 {
+                resident_kb.push(b.peak_resident_kb as f64);
+            }
         }
         e.outages.extend(t.outages.iter().map(|outage| OutageEntry {
             run,
             outage: outage.clone(),
         }));
     }
+    e.peak_resident_mb_per_agent =
+        (!resident_kb.is_empty()).then(|| resident_kb.iter().sum::<f64>() / resident_kb.len() as f64 / 1024.0);
     let scale = 1.0 / (agents.max(1) as f64 * duration_s);
     let k = &mut e.bytes_per_agent_per_s;
     k.sensors *= scale;
     k.belief *= scale;
     k.estimate *= scale;
     k.control *= scale;
+    e.beliefs_received_per_agent_per_s *= scale;
+    e.belief_bytes_received_per_agent_per_s *= scale;
     any.then_some(e)
 }
 

@@ -137,6 +137,74 @@ pub fn write_map_svg(path: &Path, plot: &MapPlot<'_>) -> Result<(), PlotError> {
     })
 }
 
+/// One labelled curve of (x, y) points, for [`write_curves_svg`].
+#[derive(Debug, Clone)]
+pub struct Curve {
+    pub label: String,
+    pub points: Vec<(f64, f64)>,
+}
+
+/// Writes curves of a quantity against a positive x on a logarithmic x axis (one colour and
+/// marker per curve, a legend and a title), y from 0 (or from its smallest value if negative).
+/// Non-finite points are skipped.
+pub fn write_curves_svg(
+    path: &Path,
+    title: &str,
+    [x_desc, y_desc]: [&str; 2],
+    curves: &[Curve],
+) -> Result<(), PlotError> {
+    let finite = |c: &Curve| -> Vec<(f64, f64)> {
+        (c.points.iter().copied())
+            .filter(|(x, y)| x.is_finite() && *x > 0.0 && y.is_finite())
+            .collect()
+    };
+    let points: Vec<Vec<(f64, f64)>> = curves.iter().map(finite).collect();
+    let all = || points.iter().flatten();
+    let (x_lo, x_hi) = all().fold((f64::INFINITY, 0.0_f64), |(lo, hi), p| (lo.min(p.0), hi.max(p.0)));
+    let (x_lo, x_hi) = if x_lo.is_finite() {
+        (x_lo / 1.2, x_hi * 1.2)
+    } else {
+        (1.0, 10.0)
+    };
+    let (y_lo, y_hi) = all().fold((0.0_f64, 0.0_f64), |(lo, hi), p| (lo.min(p.1), hi.max(p.1)));
+    let y_hi = y_lo + (1.1 * (y_hi - y_lo)).max(1e-9);
+    render(path, (800, 600), |root| {
+        let (title_area, body) = root.split_vertically(TITLE_PX);
+        let centre = (title_area.dim_in_pixel().0 as i32 / 2, TITLE_PX as i32 / 2);
+        title_area.draw_text(
+            title,
+            &TextStyle::from((FONT, 24)).pos(Pos::new(HPos::Center, VPos::Center)),
+            centre,
+        )?;
+        let mut chart = ChartBuilder::on(&body)
+            .margin(MARGIN_PX)
+            .x_label_area_size(X_LABEL_PX)
+            .y_label_area_size(Y_LABEL_PX)
+            .build_cartesian_2d((x_lo..x_hi).log_scale(), y_lo..y_hi)?;
+        chart
+            .configure_mesh()
+            .x_desc(x_desc)
+            .y_desc(y_desc)
+            .label_style((FONT, 14))
+            .axis_desc_style((FONT, 16))
+            .light_line_style(TRANSPARENT)
+            .draw()?;
+        for (i, (c, pts)) in curves.iter().zip(&points).enumerate() {
+            let style = Palette99::pick(i).stroke_width(2);
+            chart
+                .draw_series(LineSeries::new(pts.iter().copied(), style))?
+                .label(c.label.as_str())
+                .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], style));
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, style.filled())))?;
+        }
+        (chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft))
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font((FONT, 16))
+            .draw()
+    })
+}
+
 /// Renders into memory first: plotters' file backend writes on drop and loses I/O errors,
 /// and this keeps drawing and writing failures apart.
 fn render(path: &Path, size: (u32, u32), draw: impl FnOnce(&Root<'_>) -> DrawResult) -> Result<(), PlotError> {

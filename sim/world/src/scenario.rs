@@ -371,6 +371,12 @@ impl Checker<'_> {
 impl Scenario {
     /// Reads and checks a scenario file.
     pub fn load(path: &Path) -> Result<Scenario, ScenarioError> {
+        Scenario::load_sized(path, None)
+    }
+
+    /// Reads and checks a scenario file, its `[crowd]` sized so that the scenario has `users`
+    /// users in all (the listed ones and the crowd's); `None`: as the file says.
+    pub fn load_sized(path: &Path, users: Option<usize>) -> Result<Scenario, ScenarioError> {
         let file = path.display().to_string();
         let text = std::fs::read_to_string(path).map_err(|e| ScenarioError {
             file: file.clone(),
@@ -378,10 +384,15 @@ impl Scenario {
             key: None,
             message: format!("cannot read the scenario: {e}"),
         })?;
-        Scenario::parse(&file, &text)
+        Scenario::parse_sized(&file, &text, users)
     }
 
     pub fn parse(file: &str, text: &str) -> Result<Scenario, ScenarioError> {
+        Scenario::parse_sized(file, text, None)
+    }
+
+    /// [`Scenario::parse`], with the crowd sized as in [`Scenario::load_sized`].
+    pub fn parse_sized(file: &str, text: &str, users: Option<usize>) -> Result<Scenario, ScenarioError> {
         let scenario: Scenario = toml::from_str(text).map_err(|e| {
             let line = e.span().map(|s| line_of_offset(text, s.start));
             // Rendered without the input, the error names the key path on its last line.
@@ -410,6 +421,24 @@ impl Scenario {
         })?;
         let mut scenario = scenario;
         let checker = Checker { file, text };
+        if let Some(n) = users {
+            let listed = scenario.users.len();
+            let Some(crowd) = scenario.crowd.as_mut() else {
+                return Err(ScenarioError {
+                    file: file.to_string(),
+                    line: None,
+                    key: None,
+                    message: format!("has no [crowd] section to make {n} users of"),
+                });
+            };
+            if n <= listed {
+                return Err(checker.err(
+                    &[Seg::Key("crowd"), Seg::Key("users")],
+                    format!("cannot make {n} users in all: {listed} are listed before the crowd"),
+                ));
+            }
+            crowd.users = n - listed;
+        }
         scenario.expand_crowd(&checker)?;
         scenario.check(&checker)?;
         Ok(scenario)
@@ -940,6 +969,22 @@ soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
             "groups walk their own routes"
         );
         assert_eq!(generated[6].route_m.len(), 4, "the last group holds the remainder");
+    }
+
+    /// `coloc-sim scale` sizes one file's crowd to each N of its sweep; the groups already drawn
+    /// for a smaller N stay as they were.
+    #[test]
+    fn a_crowd_is_sized_to_a_total_number_of_users() {
+        let text = with_crowd("users = 3\ngroup_size = 2\nlegs = 4\nmin_leg_m = 3.0\nseed = 1");
+        let as_written = Scenario::parse("x.toml", &text).expect("valid");
+        assert_eq!(as_written.users.len(), 4);
+        let big = Scenario::parse_sized("x.toml", &text, Some(9)).expect("valid");
+        assert_eq!(big.users.len(), 9);
+        assert_eq!(big.users[1].route_m, as_written.users[1].route_m);
+        let e = Scenario::parse_sized("x.toml", &text, Some(1)).expect_err("too few");
+        assert!(e.message.contains("1 are listed before the crowd"), "{e}");
+        let e = Scenario::parse_sized("x.toml", MINIMAL, Some(9)).expect_err("no crowd");
+        assert!(e.message.contains("no [crowd] section"), "{e}");
     }
 
     #[test]

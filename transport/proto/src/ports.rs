@@ -137,6 +137,9 @@ pub struct MessageSubscriber {
     rejected: u64,
     by_reason: BTreeMap<&'static str, u64>,
     last_error: Option<CodecError>,
+    /// Messages taken, and their envelope bytes.
+    received: u64,
+    bytes_received: u64,
 }
 
 impl MessageSubscriber {
@@ -179,6 +182,8 @@ impl MessageSubscriber {
             rejected: 0,
             by_reason: BTreeMap::new(),
             last_error: None,
+            received: 0,
+            bytes_received: 0,
         }
     }
 
@@ -196,6 +201,8 @@ impl MessageSubscriber {
                     } else if !self.first_time(&bytes) {
                         "replayed"
                     } else {
+                        self.received += 1;
+                        self.bytes_received += bytes.len() as u64;
                         return Ok(Some((h, m)));
                     };
                     self.rejected += 1;
@@ -244,6 +251,11 @@ impl MessageSubscriber {
                 return self.try_recv();
             }
         }
+    }
+
+    /// Messages taken (decoded and admitted), and their envelope bytes.
+    pub fn received(&self) -> (u64, u64) {
+        (self.received, self.bytes_received)
     }
 
     /// Messages that arrived but did not decode (those refused on arrival included).

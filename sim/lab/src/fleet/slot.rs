@@ -111,19 +111,39 @@ pub(super) struct Slot {
     pub(super) unexpected: u64,
 }
 
+/// Adds one process's `Bye` counts into its slot's (a restarted agent has several). Written out
+/// field by field so that a new field of `NodeStats` does not compile until it is added here.
 fn add_stats(s: &mut NodeStats, more: &NodeStats) {
-    s.belief_bytes += more.belief_bytes;
-    s.estimate_bytes += more.estimate_bytes;
-    s.control_bytes += more.control_bytes;
-    s.steps += more.steps;
-    s.rejected_messages += more.rejected_messages;
-    s.transport_dropped += more.transport_dropped;
-    s.summaries_lost += more.summaries_lost;
-    s.peers_marked_lost += more.peers_marked_lost;
+    let NodeStats {
+        belief_bytes,
+        estimate_bytes,
+        control_bytes,
+        steps,
+        rejected_messages,
+        transport_dropped,
+        summaries_lost,
+        peers_marked_lost,
+        rejected_by_reason,
+        beliefs_received,
+        belief_bytes_received,
+        peak_resident_kb,
+    } = more;
+    s.belief_bytes += belief_bytes;
+    s.estimate_bytes += estimate_bytes;
+    s.control_bytes += control_bytes;
+    s.steps += steps;
+    s.rejected_messages += rejected_messages;
+    s.transport_dropped += transport_dropped;
+    s.summaries_lost += summaries_lost;
+    s.peers_marked_lost += peers_marked_lost;
     coloc_proto::add_counts(
         &mut s.rejected_by_reason,
-        more.rejected_by_reason.iter().map(|(r, &n)| (r, n)),
+        rejected_by_reason.iter().map(|(r, &n)| (r, n)),
     );
+    s.beliefs_received += beliefs_received;
+    s.belief_bytes_received += belief_bytes_received;
+    // Processes of one agent run one after another: the largest of their peaks.
+    s.peak_resident_kb = s.peak_resident_kb.max(*peak_resident_kb);
 }
 
 impl Slot {
