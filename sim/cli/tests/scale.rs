@@ -1,0 +1,104 @@
+//! `coloc-sim scale` as a user runs it: a small sweep, in-process and over iceoryx2 processes.
+
+mod common;
+use common::{coloc_sim, run_ok, scratch_dir};
+
+/// `tests/scenarios/small.toml` with a crowd of one group of four added.
+fn crowd_scenario(dir: &std::path::Path) -> std::path::PathBuf {
+    let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
+    let small = std::fs::read_to_string(format!("{root}/tests/scenarios/small.toml")).expect("small.toml");
+    let path = dir.join("crowd.toml");
+    let crowd = "\n[crowd]\nusers = 4\ngroup_size = 4\nlegs = 4\nmin_leg_m = 3.0\nseed = 7\n";
+    std::fs::write(&path, small + crowd).expect("written");
+    path
+}
+
+#[test]
+fn a_sweep_writes_a_row_per_point_and_a_plot_per_figure() {
+    let dir = scratch_dir("coloc-cli-scale");
+    let scenario = crowd_scenario(&dir);
+    let out = dir.join("out");
+    let (stdout, _) = run_ok(
+        coloc_sim()
+            .arg("scale")
+            .arg(&scenario)
+            .args([
+                "--users",
+                "16,4,8",
+                "--transports",
+                "in-process,iceoryx2",
+                "--duration-s",
+                "30",
+                "--out",
+            ])
+            .arg(&out),
+    );
+    assert!(
+        stdout.contains("[12/12] 16 users, iceoryx2, decentralized pdr-map:"),
+        "progress per point: {stdout}"
+    );
+    let csv = std::fs::read_to_string(out.join("scale.csv")).expect("scale.csv");
+    let header: Vec<&str> = csv.lines().next().expect("header").split(',').collect();
+    let rows: Vec<Vec<&str>> = csv.lines().skip(1).map(|l| l.split(',').collect()).collect();
+    assert_eq!(rows.len(), 12, "3 sizes × 2 transports × 2 modes: {csv}");
+    let col = |name: &str| header.iter().position(|h| *h == name).expect(name);
+    let get = |users: &str, transport: &str, mode: &str, name: &str| -> f64 {
+        let r = rows
+            .iter()
+            .find(|r| r[0] == users && r[1] == transport && r[2] == mode)
+            .unwrap_or_else(|| panic!("row {users} {transport} {mode}: {csv}"));
+        r[col(name)]
+            .parse()
+            .unwrap_or_else(|_| panic!("{name} of {users} {transport} {mode}: {csv}"))
+    };
+    for users in ["4", "8", "16"] {
+        for transport in ["in-process", "iceoryx2"] {
+            for mode in ["individual", "decentralized"] {
+                let p50 = get(users, transport, mode, "p50_m");
+                assert!(p50 > 0.0 && p50 < 10.0, "{users} {transport} {mode}: {p50}");
+                assert!(get(users, transport, mode, "cpu_ms_per_agent_per_tick") > 0.0);
+                assert!(get(users, transport, mode, "resident_mb_per_agent") > 0.0);
+            }
+            // Lockstep: the transport does not change the result.
+            assert_eq!(
+                get(users, "in-process", "decentralized", "p90_m"),
+                get(users, "iceoryx2", "decentralized", "p90_m")
+            );
+        }
+        // Every agent takes every peer's summaries at 2 Hz (no locality yet), measured by the
+        // agents themselves; an individual agent takes none.
+        let n: f64 = users.parse().expect("a number");
+        let received = get(users, "iceoryx2", "decentralized", "summaries_received_per_agent_per_s");
+        assert!(
+            received >= 1.8 * (n - 1.0) && received <= 2.6 * (n - 1.0),
+            "{users} users: {received} summaries a second"
+        );
+        assert_eq!(
+            get(users, "iceoryx2", "individual", "summaries_received_per_agent_per_s"),
+            0.0
+        );
+    }
+    for figure in ["wall", "cpu", "memory", "sent", "received", "p50", "p90", "coverage90"] {
+        let svg = std::fs::read_to_string(out.join(format!("scale-{figure}.svg"))).expect(figure);
+        assert!(
+            svg.starts_with("<svg") && svg.contains("decentralized pdr-map"),
+            "{figure}"
+        );
+    }
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
+#[test]
+fn a_scenario_without_a_crowd_is_one_line_and_exit_code_2() {
+    let out = coloc_sim()
+        .args(["scale", "tests/scenarios/small.toml", "--users", "4,8"])
+        .output()
+        .expect("runs");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert_eq!(err.lines().count(), 1, "{err}");
+    assert!(
+        err.contains("small.toml") && err.contains("no [crowd] section"),
+        "{err}"
+    );
+}
