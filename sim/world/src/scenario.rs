@@ -971,6 +971,26 @@ soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
         assert_eq!(generated[6].route_m.len(), 4, "the last group holds the remainder");
     }
 
+    /// Every scenario shipped in `scenarios/` loads, its crowd (if any) drawn.
+    #[test]
+    fn every_shipped_scenario_loads() {
+        let dir = concat!(env!("CARGO_MANIFEST_DIR"), "/../../scenarios");
+        let mut loaded = 0;
+        for entry in std::fs::read_dir(dir).expect("scenarios/") {
+            let path = entry.expect("an entry").path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let s = Scenario::load(&path).unwrap_or_else(|e| panic!("{e}"));
+                assert!(!s.users.is_empty() && !s.anchors.is_empty(), "{}", path.display());
+                loaded += 1;
+            }
+        }
+        assert!(loaded >= 6, "{loaded} scenarios");
+        let mall = Scenario::load(Path::new(&format!("{dir}/mall.toml"))).expect("mall");
+        assert_eq!((mall.users.len(), mall.anchors.len()), (64, 49));
+        let [x0, y0, x1, y1] = mall.floor.bounds_m;
+        assert!((x1 - x0) * (y1 - y0) >= 20_000.0);
+    }
+
     /// `coloc-sim scale` sizes one file's crowd to each N of its sweep; the groups already drawn
     /// for a smaller N stay as they were.
     #[test]
