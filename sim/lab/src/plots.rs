@@ -169,13 +169,7 @@ pub fn write_curves_svg(
     let (y_lo, y_hi) = all().fold((0.0_f64, 0.0_f64), |(lo, hi), p| (lo.min(p.1), hi.max(p.1)));
     let y_hi = y_lo + (1.1 * (y_hi - y_lo)).max(1e-9);
     render(path, (800, 600), |root| {
-        let (title_area, body) = root.split_vertically(TITLE_PX);
-        let centre = (title_area.dim_in_pixel().0 as i32 / 2, TITLE_PX as i32 / 2);
-        title_area.draw_text(
-            title,
-            &TextStyle::from((FONT, 24)).pos(Pos::new(HPos::Center, VPos::Center)),
-            centre,
-        )?;
+        let body = below_title(root, title)?;
         let mut chart = ChartBuilder::on(&body)
             .margin(MARGIN_PX)
             .x_label_area_size(X_LABEL_PX)
@@ -197,11 +191,7 @@ pub fn write_curves_svg(
                 .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], style));
             chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, style.filled())))?;
         }
-        (chart.configure_series_labels().position(SeriesLabelPosition::UpperLeft))
-            .background_style(WHITE.mix(0.85))
-            .border_style(BLACK)
-            .label_font((FONT, 16))
-            .draw()
+        draw_legend(&mut chart, SeriesLabelPosition::UpperLeft)
     })
 }
 
@@ -235,10 +225,7 @@ fn titled_chart<'a, 'b>(
     y: Range<f64>,
     [x_desc, y_desc]: [&str; 2],
 ) -> DrawResult<Chart<'a, 'b>> {
-    let (title_area, body) = root.split_vertically(TITLE_PX);
-    let centre = (title_area.dim_in_pixel().0 as i32 / 2, TITLE_PX as i32 / 2);
-    let title_style = TextStyle::from((FONT, 24)).pos(Pos::new(HPos::Center, VPos::Center));
-    title_area.draw_text(title, &title_style, centre)?;
+    let body = below_title(root, title)?;
     let mut chart = ChartBuilder::on(&body)
         .margin(MARGIN_PX)
         .x_label_area_size(X_LABEL_PX)
@@ -256,7 +243,19 @@ fn titled_chart<'a, 'b>(
     Ok(chart)
 }
 
-fn draw_legend<'a, 'b: 'a>(chart: &mut Chart<'a, 'b>, position: SeriesLabelPosition) -> DrawResult {
+/// Draws the title in a strip of its own at the top; returns the area below it.
+fn below_title<'b>(root: &Root<'b>, title: &str) -> DrawResult<Root<'b>> {
+    let (title_area, body) = root.split_vertically(TITLE_PX);
+    let centre = (title_area.dim_in_pixel().0 as i32 / 2, TITLE_PX as i32 / 2);
+    let title_style = TextStyle::from((FONT, 24)).pos(Pos::new(HPos::Center, VPos::Center));
+    title_area.draw_text(title, &title_style, centre)?;
+    Ok(body)
+}
+
+fn draw_legend<'a, 'b: 'a, X: Ranged<ValueType = f64>>(
+    chart: &mut ChartContext<'a, SVGBackend<'b>, Cartesian2d<X, RangedCoordf64>>,
+    position: SeriesLabelPosition,
+) -> DrawResult {
     (chart.configure_series_labels().position(position))
         .background_style(WHITE.mix(0.85))
         .border_style(BLACK)
