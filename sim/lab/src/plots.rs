@@ -9,6 +9,7 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use plotters::coord::Shift;
+use plotters::coord::ranged1d::{AsRangedCoord, ValueFormatter};
 use plotters::coord::types::RangedCoordf64;
 use plotters::element::DashedPathElement;
 use plotters::prelude::*;
@@ -73,7 +74,6 @@ pub enum PlotError {
 
 type DrawResult<T = ()> = Result<T, DrawingAreaErrorKind<io::Error>>;
 type Root<'b> = DrawingArea<SVGBackend<'b>, Shift>;
-type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
 
 /// Writes an empirical CDF (x: 2-D error, m; y: fraction of estimates) with one line per
 /// series, a legend and a title. Non-finite errors are skipped; a series left empty draws
@@ -169,20 +169,7 @@ pub fn write_curves_svg(
     let (y_lo, y_hi) = all().fold((0.0_f64, 0.0_f64), |(lo, hi), p| (lo.min(p.1), hi.max(p.1)));
     let y_hi = y_lo + (1.1 * (y_hi - y_lo)).max(1e-9);
     render(path, (800, 600), |root| {
-        let body = below_title(root, title)?;
-        let mut chart = ChartBuilder::on(&body)
-            .margin(MARGIN_PX)
-            .x_label_area_size(X_LABEL_PX)
-            .y_label_area_size(Y_LABEL_PX)
-            .build_cartesian_2d((x_lo..x_hi).log_scale(), y_lo..y_hi)?;
-        chart
-            .configure_mesh()
-            .x_desc(x_desc)
-            .y_desc(y_desc)
-            .label_style((FONT, 14))
-            .axis_desc_style((FONT, 16))
-            .light_line_style(TRANSPARENT)
-            .draw()?;
+        let mut chart = titled_chart(root, title, (x_lo..x_hi).log_scale(), y_lo..y_hi, [x_desc, y_desc])?;
         for (i, (c, pts)) in curves.iter().zip(&points).enumerate() {
             let style = Palette99::pick(i).stroke_width(2);
             chart
@@ -218,13 +205,17 @@ fn render(path: &Path, size: (u32, u32), draw: impl FnOnce(&Root<'_>) -> DrawRes
 
 /// The title gets its own strip instead of a plotters caption, whose height would come from
 /// estimated text metrics: the map needs the plotting area's exact pixel size.
-fn titled_chart<'a, 'b>(
+fn titled_chart<'a, 'b, X>(
     root: &Root<'b>,
     title: &str,
-    x: Range<f64>,
+    x: X,
     y: Range<f64>,
     [x_desc, y_desc]: [&str; 2],
-) -> DrawResult<Chart<'a, 'b>> {
+) -> DrawResult<ChartContext<'a, SVGBackend<'b>, Cartesian2d<X::CoordDescType, RangedCoordf64>>>
+where
+    X: AsRangedCoord<Value = f64>,
+    X::CoordDescType: ValueFormatter<f64>,
+{
     let body = below_title(root, title)?;
     let mut chart = ChartBuilder::on(&body)
         .margin(MARGIN_PX)
