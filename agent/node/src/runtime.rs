@@ -526,6 +526,7 @@ impl<'a> Node<'a> {
             }
         }
         let received = self.pump_peers()?;
+        self.stats.summaries_received += received.len() as u64;
         let now = self.clock.now();
         for s in received {
             if !self.opts.lockstep && !self.delay.is_zero() {
@@ -897,13 +898,10 @@ impl<'a> Node<'a> {
         s.transport_dropped = dropped;
         s.rejected_messages = by_reason.values().sum();
         s.rejected_by_reason = by_reason;
-        (s.beliefs_received, s.belief_bytes_received) = self
-            .peers
-            .iter()
-            .map(|p| &p.sub)
+        s.belief_bytes_received = (self.peers.iter().map(|p| &p.sub))
             .chain(self.discovery.as_ref())
-            .map(MessageSubscriber::received)
-            .fold((0, 0), |(n, b), (pn, pb)| (n + pn, b + pb));
+            .map(MessageSubscriber::bytes_received)
+            .sum();
         s.peak_resident_kb = crate::peak_resident_kb().unwrap_or(0);
     }
 }

@@ -70,7 +70,7 @@ fn a_sweep_writes_a_row_per_point_and_a_plot_per_figure() {
         let n: f64 = users.parse().expect("a number");
         let received = get(users, "iceoryx2", "decentralized", "summaries_received_per_agent_per_s");
         assert!(
-            received >= 1.8 * (n - 1.0) && received <= 2.6 * (n - 1.0),
+            (received - 2.0 * (n - 1.0)).abs() <= 0.05 * (n - 1.0),
             "{users} users: {received} summaries a second"
         );
         assert_eq!(

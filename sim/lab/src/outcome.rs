@@ -157,7 +157,7 @@ pub struct AgentBytes {
     /// Control messages it sent.
     pub control: u64,
     /// Peer summaries it took, and their bytes.
-    pub beliefs_received: u64,
+    pub summaries_received: u64,
     pub belief_bytes_received: u64,
     /// Its process's peak resident memory, kB, by the process's own account (0: unknown, or
     /// no process of its own).

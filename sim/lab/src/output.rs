@@ -146,8 +146,9 @@ pub struct TransportEntry {
     pub wall_s: f64,
     /// Mean over the agents whose counts are complete (not killed).
     pub bytes_per_agent_per_s: KindBytes,
-    /// Peer summaries an agent took per second, and their bytes (mean over complete agents).
-    pub beliefs_received_per_agent_per_s: f64,
+    /// Peer summaries an agent took per second, and the bytes of its belief topics (summaries
+    /// and start-up pings), means over the complete agents.
+    pub summaries_received_per_agent_per_s: f64,
     pub belief_bytes_received_per_agent_per_s: f64,
     /// Mean peak resident memory of an agent process (its own `VmHWM`), MB, over the agents
     /// that reported one (`null`: none did; agents sharing one process, as over `mem`, report
@@ -350,7 +351,7 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
         wall_s: 0.0,
         bytes_per_agent_per_s: KindBytes::default(),
         peak_resident_mb_per_agent: None,
-        beliefs_received_per_agent_per_s: 0.0,
+        summaries_received_per_agent_per_s: 0.0,
         belief_bytes_received_per_agent_per_s: 0.0,
         barrier_timeouts: 0,
         batches_resent: 0,
@@ -391,7 +392,7 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
             k.belief += b.belief as f64;
             k.estimate += b.estimate as f64;
             k.control += b.control as f64;
-            e.beliefs_received_per_agent_per_s += b.beliefs_received as f64;
+            e.summaries_received_per_agent_per_s += b.summaries_received as f64;
             e.belief_bytes_received_per_agent_per_s += b.belief_bytes_received as f64;
             if b.peak_resident_kb > 0 {
                 resident_kb.push(b.peak_resident_kb as f64);
@@ -410,7 +411,7 @@ fn transport_entry(per_run: &[&ModeOutcome], runs: &[u32], duration_s: f64) -> O
     k.belief *= scale;
     k.estimate *= scale;
     k.control *= scale;
-    e.beliefs_received_per_agent_per_s *= scale;
+    e.summaries_received_per_agent_per_s *= scale;
     e.belief_bytes_received_per_agent_per_s *= scale;
     any.then_some(e)
 }

@@ -24,7 +24,8 @@ pub struct ScaleRow {
     /// Bytes an agent sent per second (summaries, estimates, control; over a transport), or
     /// its summaries' bytes (in-process, decentralized).
     pub sent_bytes_per_agent_per_s: Option<f64>,
-    /// Peer summaries an agent took per second, and their bytes (over a transport).
+    /// Peer summaries an agent took per second, and the bytes of its belief topics (summaries
+    /// and start-up pings; over a transport).
     pub summaries_received_per_agent_per_s: Option<f64>,
     pub summary_bytes_received_per_agent_per_s: Option<f64>,
     pub p50_m: f64,
@@ -62,7 +63,7 @@ pub fn rows(users: usize, transport: &str, report: &RunReport, process_peak_kb: 
                         k.belief + k.estimate + k.control
                     })
                     .or(r.summary_bytes_per_agent_per_s),
-                summaries_received_per_agent_per_s: over_transport.map(|t| t.beliefs_received_per_agent_per_s),
+                summaries_received_per_agent_per_s: over_transport.map(|t| t.summaries_received_per_agent_per_s),
                 summary_bytes_received_per_agent_per_s: over_transport.map(|t| t.belief_bytes_received_per_agent_per_s),
                 p50_m: r.p50_m,
                 p90_m: r.p90_m,

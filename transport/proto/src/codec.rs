@@ -597,7 +597,7 @@ pub(crate) mod tests {
                     summaries_lost: 3,
                     peers_marked_lost: 4,
                     rejected_by_reason: [("replayed".to_string(), 1)].into(),
-                    beliefs_received: 6,
+                    summaries_received: 6,
                     belief_bytes_received: 1 << 20,
                     peak_resident_kb: 9_000,
                 },

@@ -80,9 +80,9 @@ pub struct NodeStats {
     /// `rejected_messages` by reason (`unauthenticated`, `replayed`, `wrong-agent`,
     /// `implausible`, …).
     pub rejected_by_reason: std::collections::BTreeMap<String, u64>,
-    /// Peer summaries taken from the belief topics.
-    pub beliefs_received: u64,
-    /// Their envelope bytes.
+    /// Peer summaries handed to the filter's inbox.
+    pub summaries_received: u64,
+    /// Envelope bytes taken from the belief topics: the summaries and the start-up pings.
     pub belief_bytes_received: u64,
     /// The agent process's peak resident memory (its own `VmHWM`), kB; 0 where unknown.
     pub peak_resident_kb: u64,

@@ -137,8 +137,7 @@ pub struct MessageSubscriber {
     rejected: u64,
     by_reason: BTreeMap<&'static str, u64>,
     last_error: Option<CodecError>,
-    /// Messages taken, and their envelope bytes.
-    received: u64,
+    /// The envelope bytes of the messages taken.
     bytes_received: u64,
 }
 
@@ -182,7 +181,6 @@ impl MessageSubscriber {
             rejected: 0,
             by_reason: BTreeMap::new(),
             last_error: None,
-            received: 0,
             bytes_received: 0,
         }
     }
@@ -201,7 +199,6 @@ impl MessageSubscriber {
                     } else if !self.first_time(&bytes) {
                         "replayed"
                     } else {
-                        self.received += 1;
                         self.bytes_received += bytes.len() as u64;
                         return Ok(Some((h, m)));
                     };
@@ -253,9 +250,9 @@ impl MessageSubscriber {
         }
     }
 
-    /// Messages taken (decoded and admitted), and their envelope bytes.
-    pub fn received(&self) -> (u64, u64) {
-        (self.received, self.bytes_received)
+    /// The envelope bytes of the messages taken (decoded and admitted).
+    pub fn bytes_received(&self) -> u64 {
+        self.bytes_received
     }
 
     /// Messages that arrived but did not decode (those refused on arrival included).

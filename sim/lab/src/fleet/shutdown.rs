@@ -63,7 +63,7 @@ impl FleetRun<'_> {
                 belief: s.stats.belief_bytes,
                 estimate: s.stats.estimate_bytes,
                 control: s.stats.control_bytes,
-                beliefs_received: s.stats.beliefs_received,
+                summaries_received: s.stats.summaries_received,
                 belief_bytes_received: s.stats.belief_bytes_received,
                 peak_resident_kb: s.stats.peak_resident_kb,
                 complete: s.killed_at_s.is_none() && !missing_byes.contains(&s.user),

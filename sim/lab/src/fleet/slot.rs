@@ -124,7 +124,7 @@ fn add_stats(s: &mut NodeStats, more: &NodeStats) {
         summaries_lost,
         peers_marked_lost,
         rejected_by_reason,
-        beliefs_received,
+        summaries_received,
         belief_bytes_received,
         peak_resident_kb,
     } = more;
@@ -140,7 +140,7 @@ fn add_stats(s: &mut NodeStats, more: &NodeStats) {
         &mut s.rejected_by_reason,
         rejected_by_reason.iter().map(|(r, &n)| (r, n)),
     );
-    s.beliefs_received += beliefs_received;
+    s.summaries_received += summaries_received;
     s.belief_bytes_received += belief_bytes_received;
     // Processes of one agent run one after another: the largest of their peaks.
     s.peak_resident_kb = s.peak_resident_kb.max(*peak_resident_kb);
