@@ -253,20 +253,20 @@ impl Grid {
         (0..self.end.len()).flat_map(|k| self.start[k]..self.end[k])
     }
 
-    /// The heaviest untaken particle (the lowest particle index among equals).
+    /// The heaviest untaken particle (the lowest particle index among equals); call
+    /// [`Grid::compact`] first.
     fn heaviest(&self) -> usize {
         self.all()
-            .filter(|&j| !self.taken[j])
             .max_by(|&a, &b| self.w[a].total_cmp(&self.w[b]).then(self.index[b].cmp(&self.index[a])))
             .expect("called with particles remaining")
     }
 
-    /// The untaken particle nearest to `c` (the lowest particle index among equals).
+    /// The untaken particle nearest to `c` (the lowest particle index among equals); call
+    /// [`Grid::compact`] first.
     fn nearest(&self, c: P2) -> usize {
         let consider = |best: &mut Option<(f64, usize)>, j: usize| {
             let d2 = (self.x[j] - c[0]).powi(2) + (self.y[j] - c[1]).powi(2);
-            let closer = best.is_none_or(|(b2, b)| d2 < b2 || (d2 == b2 && self.index[j] < self.index[b]));
-            if !self.taken[j] && closer {
+            if best.is_none_or(|(b2, b)| d2 < b2 || (d2 == b2 && self.index[j] < self.index[b])) {
                 *best = Some((d2, j));
             }
         };

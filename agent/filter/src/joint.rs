@@ -569,15 +569,14 @@ fn moments(positions: &[P2], weights: &[f64]) -> (P2, [[f64; 2]; 2]) {
 /// sort, up to the rounding of sums taken in another order.
 fn credible_radius_m(positions: &[P2], weights: &[f64], centre_m: P2, mass: f64) -> f64 {
     const BINS: usize = 1024;
-    let d2 = |p: &P2| (p[0] - centre_m[0]).powi(2) + (p[1] - centre_m[1]).powi(2);
-    let live = || {
-        positions
-            .iter()
-            .zip(weights)
-            .filter(|(p, w)| **w > 0.0 && d2(p).is_finite())
-            .map(|(p, w)| (d2(p), *w))
-    };
-    let Some(max_d2) = live().map(|(d2, _)| d2).reduce(f64::max) else {
+    let live: Vec<(f64, f64)> = positions
+        .iter()
+        .zip(weights)
+        .filter(|(_, w)| **w > 0.0)
+        .map(|(p, w)| ((p[0] - centre_m[0]).powi(2) + (p[1] - centre_m[1]).powi(2), *w))
+        .filter(|(d2, _)| d2.is_finite())
+        .collect();
+    let Some(max_d2) = live.iter().map(|(d2, _)| *d2).reduce(f64::max) else {
         return f64::INFINITY;
     };
     // A hair of slack so that ten weights of 0.1 do reach 0.9 despite rounding.
@@ -585,7 +584,7 @@ fn credible_radius_m(positions: &[P2], weights: &[f64], centre_m: P2, mass: f64)
     let per_bin = if max_d2 > 0.0 { BINS as f64 / max_d2 } else { 0.0 };
     let bin = |d2: f64| ((d2 * per_bin) as usize).min(BINS - 1);
     let mut mass_in = [0.0; BINS];
-    for (d2, w) in live() {
+    for &(d2, w) in &live {
         mass_in[bin(d2)] += w;
     }
     let mut acc = 0.0;
@@ -594,7 +593,7 @@ fn credible_radius_m(positions: &[P2], weights: &[f64], centre_m: P2, mass: f64)
             acc += m;
             continue;
         }
-        let mut members: Vec<(f64, f64)> = live().filter(|(d2, _)| bin(*d2) == b).collect();
+        let mut members: Vec<(f64, f64)> = live.iter().copied().filter(|(d2, _)| bin(*d2) == b).collect();
         members.sort_by(|a, b| a.0.total_cmp(&b.0));
         for (d2, w) in members {
             acc += w;

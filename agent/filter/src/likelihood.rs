@@ -132,6 +132,12 @@ pub fn upper_tail(x: f64) -> f64 {
 /// the reading is a 1-in-a-million event is not made a likely one.
 const MIN_DETECTION_PROB: f64 = 1e-6;
 
+/// The probability that a reading of mean `mean_dbm` and σ `sigma_db` is above `floor_dbm`.
+#[inline(always)]
+fn detection_above(floor_dbm: f64, mean_dbm: f64, sigma_db: f64) -> f64 {
+    upper_tail((floor_dbm - mean_dbm) / sigma_db).max(MIN_DETECTION_PROB)
+}
+
 impl RssLikelihood {
     pub fn new(model: PathLossModel, outlier_prob: f64) -> Self {
         let outlier_density = outlier_prob / RSS_OUTLIER_SPAN_DB;
@@ -155,8 +161,7 @@ impl RssLikelihood {
 
     /// The probability that a tag whose mean RSS is `mean_dbm` (σ `sigma_db`) is heard at all.
     fn detection(&self, mean_dbm: f64, sigma_db: f64) -> f64 {
-        self.floor_dbm
-            .map_or(1.0, |f| upper_tail((f - mean_dbm) / sigma_db).max(MIN_DETECTION_PROB))
+        self.floor_dbm.map_or(1.0, |f| detection_above(f, mean_dbm, sigma_db))
     }
 
     /// Log-likelihood of `rss_dbm` heard from a tag `dist_m` away.
@@ -201,7 +206,7 @@ impl RssLikelihood {
     fn ln_truncated(&self, rss_dbm: f64, dist2_m2: f64, floor_dbm: f64) -> f64 {
         let mean = self.model.expected_rss_from_dist2_dbm(dist2_m2);
         let z = (rss_dbm - mean) * self.inv_sigma_db;
-        let detection = upper_tail((floor_dbm - mean) * self.inv_sigma_db).max(MIN_DETECTION_PROB);
+        let detection = detection_above(floor_dbm, mean, self.model.sigma_db);
         fast_math::ln(self.inlier_norm * fast_math::exp(-0.5 * z * z) / detection + self.outlier_density)
     }
 
