@@ -81,6 +81,12 @@ pub struct FilterConfig {
     pub heading_bias_sigma_rad: f64,
     /// Distance walked over which that bias decorrelates (its Gauss–Markov length).
     pub heading_bias_length_m: f64,
+    /// Whether an uncorrected compass is trusted only while the field it reads can be the Earth's
+    /// (see `motion.rs`); `false` trusts it always, as before issue 12.
+    pub compass_intensity_check: bool,
+    /// While the compass is not trusted, each hypothesis walks in its own direction instead: σ of
+    /// that direction's random walk per step.
+    pub free_heading_sigma_rad: f64,
     /// Stationary σ of each particle's step-length error, as a log factor on Weinberg's
     /// length (0: no such state): a walker's true K differs from the configured one, which
     /// per-step noise cannot learn.
@@ -197,6 +203,8 @@ impl Default for FilterConfig {
             heading_sigma_rad: 0.3,
             heading_bias_sigma_rad: 0.4,
             heading_bias_length_m: 30.0,
+            compass_intensity_check: true,
+            free_heading_sigma_rad: 0.2,
             step_scale_sigma: 0.0,
             step_scale_length_m: 200.0,
             step_jitter_sigma_m: 0.15,
@@ -305,7 +313,7 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
     let pos = |name, v: f64| (name, v, positive(v), "positive");
     let nonneg = |name, v: f64| (name, v, non_negative(v), "≥ 0");
     let d = &f.step_detector;
-    let checks: [(&'static str, f64, bool, &'static str); 22] = [
+    let checks: [(&'static str, f64, bool, &'static str); 23] = [
         (
             "particles",
             f.particles as f64,
@@ -326,6 +334,7 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
         nonneg("heading_sigma_rad", f.heading_sigma_rad),
         nonneg("heading_bias_sigma_rad", f.heading_bias_sigma_rad),
         pos("heading_bias_length_m", f.heading_bias_length_m),
+        nonneg("free_heading_sigma_rad", f.free_heading_sigma_rad),
         nonneg("step_jitter_sigma_m", f.step_jitter_sigma_m),
         nonneg("random_walk_sigma_m_per_sqrt_s", f.random_walk_sigma_m_per_sqrt_s),
         nonneg("velocity_sigma_mps", f.velocity_sigma_mps),

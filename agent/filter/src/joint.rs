@@ -6,6 +6,7 @@
 //! step through a wall by any one user kills the whole tuple (§2.6).
 
 use crate::clustering::{Cluster, cluster_from};
+use crate::compass::wrap_angle;
 use crate::config::FilterConfig;
 use crate::evidence::EvidenceGrid;
 use crate::fast_math;
@@ -16,6 +17,7 @@ use crate::output::{Recovery, RecoveryKind};
 use crate::particles::{Kld, ParticleSet};
 use crate::rng::Stream;
 use coloc_types::P2;
+use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 use std::sync::Arc;
 
@@ -102,6 +104,11 @@ pub struct JointFilter {
     set: Option<ParticleSet>,
     last_estimate_m: Vec<Option<P2>>,
     last_local_reseed_ns: Vec<Option<u64>>,
+    /// Per user: the compass is not trusted (see [`StepEvent::heading_trusted`]), and each
+    /// hypothesis's `heading_bias_rad` holds its own walking direction instead of a bias.
+    free_heading: Vec<bool>,
+    /// Per user: the last trusted compass heading, where a free direction starts from.
+    last_trusted_heading_rad: Vec<Option<f64>>,
     health: TrackHealth,
     anchor_evidence: AnchorEvidence,
     /// The anchor readings' evidence that fresh particles are drawn from (one user, lost-track
@@ -145,6 +152,8 @@ impl JointFilter {
             set: None,
             last_estimate_m: vec![None; users],
             last_local_reseed_ns: vec![None; users],
+            free_heading: vec![false; users],
+            last_trusted_heading_rad: vec![None; users],
             health: TrackHealth::default(),
             anchor_evidence: AnchorEvidence::default(),
             evidence,
@@ -177,6 +186,8 @@ impl JointFilter {
         self.anchor_evidence = other.anchor_evidence;
         self.evidence.clone_from(&other.evidence);
         self.last_estimate_m.clone_from(&other.last_estimate_m);
+        self.free_heading.clone_from(&other.free_heading);
+        self.last_trusted_heading_rad.clone_from(&other.last_trusted_heading_rad);
     }
 
     /// Draws the prior on first use: uniform over the walkable area. With sparse anchors the first
@@ -212,13 +223,13 @@ impl JointFilter {
         }
     }
 
-    /// Each hypothesis its own compass bias, from the bias's stationary distribution.
+    /// Each hypothesis its own compass bias, from the bias's stationary distribution (a direction
+    /// drawn uniformly, for a user whose compass is not trusted).
     fn draw_hypothesis_states(&mut self, set: &mut ParticleSet) {
-        let sigma = self.filter.heading_bias_sigma_rad;
-        if sigma > 0.0 {
-            for b in &mut set.heading_bias_rad {
-                let n: f64 = StandardNormal.sample(&mut self.rng);
-                *b = sigma * n;
+        let users = set.users;
+        for (i, b) in set.heading_bias_rad.iter_mut().enumerate() {
+            if let Some(v) = self.heading_state_prior(self.free_heading[i % users]) {
+                *b = v;
             }
         }
         self.draw_step_scales(set);
@@ -239,12 +250,41 @@ impl JointFilter {
         }
     }
 
+    /// A draw of one hypothesis's heading state from its prior: the compass bias's stationary
+    /// distribution, or any direction when `free`. `None` (and no draw, so that the random stream
+    /// stays that of a filter without the state) when the bias state is off.
+    fn heading_state_prior(&mut self, free: bool) -> Option<f64> {
+        let sigma = self.filter.heading_bias_sigma_rad;
+        if free {
+            Some(std::f64::consts::TAU * self.rng.random::<f64>() - std::f64::consts::PI)
+        } else if sigma > 0.0 {
+            let n: f64 = StandardNormal.sample(&mut self.rng);
+            Some(sigma * n)
+        } else {
+            None
+        }
+    }
+
     /// Moves user `u` by one PDR step, with the filter's length, heading and jitter noise and each
     /// hypothesis's own compass bias. The bias is a first-order Gauss–Markov process over the
     /// distance walked: a building's magnetic disturbances, and what the compass calibration
     /// absorbed of them where it was fitted, bend many consecutive steps the same way, which
     /// independent per-step noise cannot represent.
+    ///
+    /// A step whose heading is not trusted (a compass reading its own hard iron) moves each
+    /// hypothesis in its own direction, a random walk over steps started from where it last
+    /// walked: the anchors then tell the directions apart, as they tell positions apart.
     pub fn step_user(&mut self, u: usize, step: &StepEvent, recoveries: &mut Vec<Recovery>) {
+        if self.set.is_none() {
+            return;
+        }
+        let trusted = step.heading_trusted;
+        if trusted == self.free_heading[u] {
+            self.switch_heading_state(u, !trusted);
+        }
+        if trusted {
+            self.last_trusted_heading_rad[u] = Some(step.heading_rad);
+        }
         let f = &self.filter;
         let map = self.use_map.then_some(&*self.map);
         let bounds = self.map.bounds_m();
@@ -265,12 +305,20 @@ impl JointFilter {
                 let m: f64 = StandardNormal.sample(&mut self.rng);
                 *scale_ln = keep_scale * *scale_ln + renew_scale * m;
             }
-            let h = step.heading_rad + *bias + f.heading_sigma_rad * n[1];
-            // Without the bias state, no draw: the random stream stays that of the filter before it.
-            if renew > 0.0 {
+            let h = if trusted {
+                let h = step.heading_rad + *bias + f.heading_sigma_rad * n[1];
+                // Without the bias state, no draw: the random stream stays that of the filter before it.
+                if renew > 0.0 {
+                    let m: f64 = StandardNormal.sample(&mut self.rng);
+                    *bias = keep * *bias + renew * m;
+                }
+                h
+            } else {
+                let h = *bias + f.heading_sigma_rad * n[1];
                 let m: f64 = StandardNormal.sample(&mut self.rng);
-                *bias = keep * *bias + renew * m;
-            }
+                *bias += f.free_heading_sigma_rad * m;
+                h
+            };
             let next = [
                 pos[0] + l * h.cos() + f.step_jitter_sigma_m * n[2],
                 pos[1] + l * h.sin() + f.step_jitter_sigma_m * n[3],
@@ -282,6 +330,23 @@ impl JointFilter {
             *pos = [next[0].clamp(bounds[0], bounds[2]), next[1].clamp(bounds[1], bounds[3])];
         }
         self.ensure_alive(step.stamp_ns, recoveries);
+    }
+
+    /// Turns user `u`'s heading state from a compass bias into a free direction (`free`) or back.
+    /// A free direction starts where the hypothesis last walked (the last trusted heading plus its
+    /// bias; any direction before the compass was ever trusted); a bias starts afresh.
+    fn switch_heading_state(&mut self, u: usize, free: bool) {
+        self.free_heading[u] = free;
+        let start = self.last_trusted_heading_rad[u];
+        let Some(mut set) = self.set.take() else { return };
+        let users = set.users;
+        for b in set.heading_bias_rad.iter_mut().skip(u).step_by(users) {
+            match (free, start) {
+                (true, Some(h)) => *b = wrap_angle(h + *b),
+                _ => *b = self.heading_state_prior(free).unwrap_or(0.0),
+            }
+        }
+        self.set = Some(set);
     }
 
     /// Where to re-seed user `u` locally, or `None` for a global re-seed: no estimate yet, or a
@@ -522,24 +587,23 @@ impl JointFilter {
     /// from its stationary distribution. One user's sets only.
     fn draw_afresh(&mut self) {
         let fraction = self.health.fresh_fraction(self.filter.lost_track_max_fraction);
-        let (Some(set), Some(evidence)) = (self.set.as_mut(), self.evidence.as_ref()) else {
-            return;
-        };
-        if fraction <= 0.0 {
+        if fraction <= 0.0 || self.evidence.is_none() {
             return;
         }
+        let (Some(mut set), Some(evidence)) = (self.set.take(), self.evidence.as_ref()) else {
+            return;
+        };
         let n = (fraction * set.len() as f64).round() as usize;
         let fresh = evidence.draw(n, &mut self.rng);
-        let sigma = self.filter.heading_bias_sigma_rad;
         // Resampled particles are in random order of ancestry: overwrite every k-th.
         let stride = (set.len() / n.max(1)).max(1);
         for (p, pos) in (0..set.len()).step_by(stride).zip(fresh) {
             set.pos_m[p] = pos;
-            if sigma > 0.0 {
-                let b: f64 = StandardNormal.sample(&mut self.rng);
-                set.heading_bias_rad[p] = sigma * b;
+            if let Some(b) = self.heading_state_prior(self.free_heading[0]) {
+                set.heading_bias_rad[p] = b;
             }
         }
+        self.set = Some(set);
         // The fresh particles start the averages anew: the next readings judge the new belief.
         self.health.fast = self.health.slow;
     }
@@ -715,6 +779,7 @@ mod tests {
             stamp_ns: k,
             length_m: 0.7,
             heading_rad: 0.0,
+            heading_trusted: true,
         };
         // A bias that never decorrelates: every particle walks a straight line at its own angle.
         let mut j = open_floor_filter(0.2, f64::INFINITY);
@@ -749,6 +814,7 @@ mod tests {
                 stamp_ns: k,
                 length_m: 0.7,
                 heading_rad: 1.0,
+                heading_trusted: true,
             };
             j.step_user(0, &step, &mut Vec::new());
         }
@@ -756,6 +822,56 @@ mod tests {
         assert!((std_dev(end) - 0.2).abs() < 0.01, "stationary σ: {}", std_dev(end));
         let corr = start.iter().zip(end).map(|(a, b)| a * b).sum::<f64>() / start.len() as f64 / 0.04;
         assert!((corr - (-1.0f64).exp()).abs() < 0.05, "correlation {corr}");
+    }
+
+    #[test]
+    fn an_untrusted_compass_leaves_each_particle_walking_its_own_way() {
+        let step = |k: u64, heading_rad: f64, heading_trusted: bool| StepEvent {
+            stamp_ns: k,
+            length_m: 0.7,
+            heading_rad,
+            heading_trusted,
+        };
+        // Never trusted: every direction alike, each particle straight on (no turn noise).
+        let mut j = open_floor_filter(0.2, f64::INFINITY);
+        j.filter.free_heading_sigma_rad = 0.0;
+        for k in 0..20 {
+            j.step_user(0, &step(k, 1.0, false), &mut Vec::new());
+        }
+        let set = j.particles().expect("set");
+        let n = set.pos_m.len() as f64;
+        let mean = [0, 1].map(|i| set.pos_m.iter().map(|p| p[i]).sum::<f64>() / n);
+        assert!(dist_m(mean, [0.0, 0.0]) < 0.5, "no preferred direction: mean {mean:?}");
+        assert!(set.pos_m.iter().all(|p| (dist_m(*p, [0.0, 0.0]) - 14.0).abs() < 1e-9));
+        // Trusted east, then a compass that reads north but is not trusted: the particles keep
+        // going east, each at its own bias, and the compass is taken again once it is trusted.
+        let mut j = open_floor_filter(0.2, f64::INFINITY);
+        j.filter.free_heading_sigma_rad = 0.0;
+        for k in 0..10 {
+            j.step_user(0, &step(k, 0.0, true), &mut Vec::new());
+        }
+        let bias = j.particles().expect("set").heading_bias_rad.clone();
+        let at_switch = j.particles().expect("set").pos_m.clone();
+        for k in 10..20 {
+            j.step_user(0, &step(k, std::f64::consts::FRAC_PI_2, false), &mut Vec::new());
+        }
+        let before_trusted = j.particles().expect("set").pos_m.clone();
+        for ((p, q), b) in before_trusted.iter().zip(&at_switch).zip(&bias) {
+            let d = [p[0] - q[0], p[1] - q[1]];
+            assert!((d[1].atan2(d[0]) - b).abs() < 1e-9, "{d:?} should point at {b} rad");
+        }
+        j.step_user(0, &step(20, std::f64::consts::FRAC_PI_2, true), &mut Vec::new());
+        let set = j.particles().expect("set");
+        assert!(
+            (std_dev(&set.heading_bias_rad) - 0.2).abs() < 0.01,
+            "a fresh bias: {}",
+            std_dev(&set.heading_bias_rad)
+        );
+        for ((p, q), b) in set.pos_m.iter().zip(&before_trusted).zip(&set.heading_bias_rad) {
+            let d = [p[0] - q[0], p[1] - q[1]];
+            let want = std::f64::consts::FRAC_PI_2 + b;
+            assert!((d[1].atan2(d[0]) - want).abs() < 1e-9, "{d:?} should point at {want} rad");
+        }
     }
 
     #[test]
@@ -786,6 +902,7 @@ mod tests {
             stamp_ns: 1,
             length_m: 1.5,
             heading_rad: 0.0,
+            heading_trusted: true,
         };
         j.step_user(0, &step, &mut rec);
         let set = j.particles().expect("set");
@@ -894,6 +1011,7 @@ mod tests {
                 stamp_ns: k,
                 length_m: 0.7,
                 heading_rad: 0.0,
+                heading_trusted: true,
             };
             j.step_user(0, &step, &mut Vec::new());
         }

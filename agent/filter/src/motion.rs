@@ -12,6 +12,11 @@ use std::collections::VecDeque;
 /// Level-field samples for the ellipse fit are taken at this period.
 const COMPASS_SAMPLE_PERIOD_NS: u64 = 250_000_000;
 const COMPASS_MAX_SAMPLES: usize = 2400;
+/// The intensity of the geomagnetic field anywhere on the Earth's surface, µT (the World Magnetic
+/// Model's total-intensity chart: about 22 µT over the South Atlantic to 67 µT near the south
+/// magnetic pole; NOAA/BGS, *The US/UK World Magnetic Model for 2020–2025*, 2020). A phone that
+/// reads a field outside it reads its own hard iron or nearby steel, not north.
+const EARTH_FIELD_UT: std::ops::RangeInclusive<f64> = 22.0..=67.0;
 
 /// A detected step: when, how long (Weinberg) and which way (the map frame).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -22,6 +27,9 @@ pub struct StepEvent {
     pub length_m: f64,
     /// The compass heading (corrected when the variant corrects it), map frame.
     pub heading_rad: f64,
+    /// Whether that heading can point north: corrected, or read from a field whose intensity can
+    /// be the Earth's. When not, a filter walks each hypothesis in its own direction.
+    pub heading_trusted: bool,
 }
 
 /// The steps a filter of `variant` would take from one phone's recording: the front-end an agent
@@ -61,6 +69,7 @@ enum AccelOutcome {
 pub(crate) struct MotionFrontEnd {
     variant: Variant,
     weinberg_k: f64,
+    intensity_check: bool,
     magnetic_north_map_rad: f64,
     compass_refit_ns: u64,
     compass_min_samples: usize,
@@ -68,6 +77,8 @@ pub(crate) struct MotionFrontEnd {
     gravity_mps2: Option<[f64; 3]>,
     last_accel_ns: Option<u64>,
     level_mag_ut: Option<[f64; 2]>,
+    /// The field's intensity, averaged as `level_mag_ut`.
+    field_ut: Option<f64>,
     compass_samples: VecDeque<[f64; 2]>,
     last_compass_sample_ns: Option<u64>,
     last_compass_fit_ns: Option<u64>,
@@ -79,6 +90,7 @@ impl MotionFrontEnd {
         MotionFrontEnd {
             variant,
             weinberg_k: f.weinberg_k,
+            intensity_check: f.compass_intensity_check,
             magnetic_north_map_rad,
             compass_refit_ns: (f.compass_refit_interval_s * 1e9) as u64,
             compass_min_samples: f.compass_min_samples,
@@ -86,6 +98,7 @@ impl MotionFrontEnd {
             gravity_mps2: None,
             last_accel_ns: None,
             level_mag_ut: None,
+            field_ut: None,
             compass_samples: VecDeque::new(),
             last_compass_sample_ns: None,
             last_compass_fit_ns: None,
@@ -149,9 +162,12 @@ impl MotionFrontEnd {
         let Some(level) = self.level_mag_ut else {
             return AccelOutcome::StepOnly;
         };
-        let level = match (self.variant.corrects_compass(), &self.correction) {
-            (true, Some(c)) => c.apply(level),
-            _ => level,
+        let (level, heading_trusted) = match (self.variant.corrects_compass(), &self.correction) {
+            (true, Some(c)) => (c.apply(level), true),
+            _ => (
+                level,
+                !self.intensity_check || self.field_ut.is_some_and(|f| EARTH_FIELD_UT.contains(&f)),
+            ),
         };
         let heading_rad = heading_rad(level, self.magnetic_north_map_rad);
         let length_m = weinberg_step_length_m(self.weinberg_k, step.a_max_mps2, step.a_min_mps2);
@@ -162,6 +178,7 @@ impl MotionFrontEnd {
             stamp_ns: step.stamp_ns,
             length_m,
             heading_rad,
+            heading_trusted,
         })
     }
 
@@ -170,6 +187,9 @@ impl MotionFrontEnd {
         if !s.mag_ut.iter().all(|v| v.is_finite()) {
             return false;
         }
+        let [x, y, z] = s.mag_ut;
+        let intensity = (x * x + y * y + z * z).sqrt();
+        self.field_ut = Some(self.field_ut.map_or(intensity, |f| f + 0.1 * (intensity - f)));
         let Some(g) = self.gravity_mps2 else { return true };
         let Some(level) = level_components(g, s.mag_ut) else {
             return true;
@@ -204,5 +224,55 @@ impl MotionFrontEnd {
             }
         }
         true
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Ten seconds of walking east at 2 steps/s on a level phone, the field of `hard_iron_ut`
+    /// added to the Earth's (22 µT horizontal, 40 µT down).
+    fn walk(hard_iron_ut: [f64; 3]) -> (Vec<AccelSample>, Vec<MagSample>) {
+        let stamps = (1..=500u64).map(|i| i * 20_000_000);
+        let accel = stamps
+            .clone()
+            .map(|t| {
+                let ph = std::f64::consts::TAU * (t as f64 * 1e-9) * 2.0;
+                AccelSample {
+                    stamp_ns: t,
+                    accel_mps2: [0.0, 0.0, 9.81 + 3.0 * ph.sin()],
+                }
+            })
+            .collect();
+        let mag = stamps
+            .map(|t| MagSample {
+                stamp_ns: t,
+                mag_ut: [-22.0 + hard_iron_ut[0], hard_iron_ut[1], -40.0 + hard_iron_ut[2]],
+            })
+            .collect();
+        (accel, mag)
+    }
+
+    #[test]
+    fn a_compass_reading_a_field_the_earth_cannot_have_is_not_trusted() {
+        let on = FilterConfig::default();
+        let off = FilterConfig {
+            compass_intensity_check: false,
+            ..FilterConfig::default()
+        };
+        // A phone's own hard iron as the xyz10 phone reports it (scenarios/README.md), and the
+        // 2 µT of a calibrated one.
+        for (hard_iron_ut, earth_like) in [([-56.0, -91.0, -302.0], false), ([2.0, -1.5, 1.5], true)] {
+            let (accel, mag) = walk(hard_iron_ut);
+            for variant in [Variant::PdrRaw, Variant::Pdr] {
+                let steps = replay_steps(variant, &on, std::f64::consts::FRAC_PI_2, &accel, &mag);
+                assert!(steps.len() >= 18, "{} steps", steps.len());
+                // No turn, so the ellipse fit never corrects the compass: Pdr reads it raw too.
+                assert!(steps.iter().all(|s| s.heading_trusted == earth_like), "{variant:?} {hard_iron_ut:?}");
+                let steps = replay_steps(variant, &off, std::f64::consts::FRAC_PI_2, &accel, &mag);
+                assert!(steps.iter().all(|s| s.heading_trusted), "unchecked: {variant:?}");
+            }
+        }
     }
 }
