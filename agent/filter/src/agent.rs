@@ -8,7 +8,7 @@ use crate::events::{Event, merge, usable_rss_dbm};
 use crate::geometry::dist_m;
 use crate::joint::{JointFilter, pointwise};
 use crate::likelihood::{PeerSpread, RangeLikelihood, RssLikelihood};
-use crate::link_memory::LinkMemory;
+use crate::link_memory::{Coherence, LinkMemory};
 use crate::motion::MotionFrontEnd;
 use crate::output::{AgentOutput, Recovery, RecoveryKind};
 #[cfg(test)]
@@ -259,9 +259,11 @@ impl Agent {
             out.unused_readings += 1;
             return;
         };
-        let link = self
-            .range_links
-            .weight(0, r.tag, r.stamp_ns, self.cfg.filter.range_coherence_s);
+        let coherence = Coherence {
+            time_s: self.cfg.filter.range_coherence_s,
+            length_m: 0.0,
+        };
+        let link = self.range_links.weight(0, r.tag, r.stamp_ns, 0.0, coherence);
         self.weight_known(
             pointwise(|p| link * l.ln(r.range_m, dist_m(p, anchor))),
             r.stamp_ns,
@@ -274,7 +276,13 @@ impl Agent {
         let Some(rss) = usable_rss_dbm(r, &mut out.rejected_samples) else {
             return;
         };
-        let link = self.links.weight(0, r.tag, r.stamp_ns, self.cfg.filter.rss_coherence_s);
+        let link = self.links.weight(
+            0,
+            r.tag,
+            r.stamp_ns,
+            self.motion.walked_m(),
+            self.cfg.filter.rss_coherence(),
+        );
         if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
             let l = self.anchor_rss;
             let ln_each = |ps: &[P2], out: &mut [f64]| l.ln_known_each(rss, anchor, link, ps, out);

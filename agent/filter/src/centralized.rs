@@ -295,7 +295,10 @@ impl CentralFilter {
                     let Some(rss) = usable_rss_dbm(r, &mut out.rejected_samples) else {
                         continue;
                     };
-                    let link = self.links.weight(u, r.tag, r.stamp_ns, self.cfg.filter.rss_coherence_s);
+                    let walked_m = self.motion[u].walked_m();
+                    let link = self
+                        .links
+                        .weight(u, r.tag, r.stamp_ns, walked_m, self.cfg.filter.rss_coherence());
                     if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
                         let l = self.anchor_rss;
                         let ln_each = |ps: &[P2], out: &mut [f64]| l.ln_known_each(rss, anchor, link, ps, out);

@@ -127,6 +127,9 @@ pub struct FilterConfig {
     /// The coherence time the likelihood assumes of a link's shadowing: readings of one link this
     /// close in time count for less (see `link_memory.rs`); 0: every reading counts in full.
     pub rss_coherence_s: f64,
+    /// The distance the reader walks over which a link's shadowing decorrelates (0: the
+    /// coherence is in time only); with both, each carries half (see `link_memory.rs`).
+    pub rss_decorrelation_m: f64,
     /// The same for a ranging link's error (one AP's multipath, which a slowly walking phone
     /// keeps for a while): ranges of one AP this close in time count for less; 0: in full.
     pub range_coherence_s: f64,
@@ -194,6 +197,16 @@ pub enum DoubleCounting {
     None,
 }
 
+impl FilterConfig {
+    /// How long and how far the filter assumes a link's RSS shadowing persists.
+    pub(crate) fn rss_coherence(&self) -> crate::link_memory::Coherence {
+        crate::link_memory::Coherence {
+            time_s: self.rss_coherence_s,
+            length_m: self.rss_decorrelation_m,
+        }
+    }
+}
+
 impl Default for FilterConfig {
     fn default() -> Self {
         FilterConfig {
@@ -204,8 +217,8 @@ impl Default for FilterConfig {
             heading_bias_sigma_rad: 0.4,
             heading_bias_length_m: 30.0,
             compass_intensity_check: true,
-            free_heading_sigma_rad: 0.2,
-            step_scale_sigma: 0.0,
+            free_heading_sigma_rad: 0.8,
+            step_scale_sigma: 0.05,
             step_scale_length_m: 200.0,
             step_jitter_sigma_m: 0.15,
             random_walk_sigma_m_per_sqrt_s: 1.5,
@@ -222,6 +235,7 @@ impl Default for FilterConfig {
             rss_outlier_prob: 0.05,
             rss_censoring: false,
             rss_coherence_s: 0.0,
+            rss_decorrelation_m: 0.0,
             range_coherence_s: 0.0,
             compass_refit_interval_s: 10.0,
             compass_min_samples: 24,
@@ -381,7 +395,7 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
 /// KLD-sampling and the links' coherence time.
 fn validate_sampling(f: &FilterConfig) -> Result<(), ConfigError> {
     let positive = |v: f64| v.is_finite() && v > 0.0;
-    let checks: [(&'static str, f64, bool, &'static str); 5] = [
+    let checks: [(&'static str, f64, bool, &'static str); 6] = [
         ("kld_epsilon", f.kld_epsilon, positive(f.kld_epsilon), "> 0"),
         ("kld_bin_m", f.kld_bin_m, positive(f.kld_bin_m), "> 0"),
         (
@@ -394,6 +408,12 @@ fn validate_sampling(f: &FilterConfig) -> Result<(), ConfigError> {
             "rss_coherence_s",
             f.rss_coherence_s,
             f.rss_coherence_s.is_finite() && f.rss_coherence_s >= 0.0,
+            "≥ 0",
+        ),
+        (
+            "rss_decorrelation_m",
+            f.rss_decorrelation_m,
+            f.rss_decorrelation_m.is_finite() && f.rss_decorrelation_m >= 0.0,
             "≥ 0",
         ),
         (

@@ -187,7 +187,8 @@ impl JointFilter {
         self.evidence.clone_from(&other.evidence);
         self.last_estimate_m.clone_from(&other.last_estimate_m);
         self.free_heading.clone_from(&other.free_heading);
-        self.last_trusted_heading_rad.clone_from(&other.last_trusted_heading_rad);
+        self.last_trusted_heading_rad
+            .clone_from(&other.last_trusted_heading_rad);
     }
 
     /// Draws the prior on first use: uniform over the walkable area. With sparse anchors the first
@@ -756,6 +757,7 @@ mod tests {
         let filter = FilterConfig {
             particles: 4000,
             step_length_sigma_m: 0.0,
+            step_scale_sigma: 0.0,
             heading_sigma_rad: 0.0,
             step_jitter_sigma_m: 0.0,
             heading_bias_sigma_rad: bias_sigma_rad,
@@ -870,7 +872,10 @@ mod tests {
         for ((p, q), b) in set.pos_m.iter().zip(&before_trusted).zip(&set.heading_bias_rad) {
             let d = [p[0] - q[0], p[1] - q[1]];
             let want = std::f64::consts::FRAC_PI_2 + b;
-            assert!((d[1].atan2(d[0]) - want).abs() < 1e-9, "{d:?} should point at {want} rad");
+            assert!(
+                (d[1].atan2(d[0]) - want).abs() < 1e-9,
+                "{d:?} should point at {want} rad"
+            );
         }
     }
 

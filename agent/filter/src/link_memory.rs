@@ -1,29 +1,47 @@
 //! Readings of one link (a tag heard by one reader) repeat part of the same shadowing while it
 //! lasts (people and doors near the link, the reader standing still): counted as independent, a
 //! few seconds of one link make the filter sure of the wrong place. With the shadowing an AR(1)
-//! process of correlation `ρ = exp(−Δt/τ)` between a link's readings, each new reading carries
+//! process of correlation `ρ` between a link's consecutive readings, each new reading carries
 //! `(1 − ρ)/(1 + ρ)` of an independent reading's information about a position; its
-//! log-likelihood is weighted by that.
+//! log-likelihood is weighted by that. `ρ = exp(−Δt/τ)` for a shadowing that changes with time
+//! only; with a decorrelation length `d` as well, half of it changes with time and half with the
+//! distance the reader walked (Gudmundson's spatial model): `ρ = ½·exp(−Δt/τ) + ½·exp(−Δd/d)`,
+//! so that a reader standing still keeps repeating its spatial half.
 
 use coloc_types::TagId;
 use std::collections::HashMap;
 
 #[derive(Debug, Clone, Default)]
 pub(crate) struct LinkMemory {
-    last_ns: HashMap<(usize, TagId), u64>,
+    /// Per link: when it was last read, and how far the reader had walked then.
+    last: HashMap<(usize, TagId), (u64, f64)>,
+}
+
+/// How long and how far a link's shadowing persists (0: not at all).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Coherence {
+    pub(crate) time_s: f64,
+    pub(crate) length_m: f64,
 }
 
 impl LinkMemory {
-    /// The weight of a reading of `tag` by reader `reader` at `stamp_ns`, with coherence `tau_s`
-    /// (0: every reading counts in full); a link's first reading counts in full.
-    pub(crate) fn weight(&mut self, reader: usize, tag: TagId, stamp_ns: u64, tau_s: f64) -> f64 {
-        if tau_s <= 0.0 {
+    /// The weight of a reading of `tag` by reader `reader` at `stamp_ns`, the reader having
+    /// walked `walked_m` in all (no coherence: every reading counts in full); a link's first
+    /// reading counts in full.
+    pub(crate) fn weight(&mut self, reader: usize, tag: TagId, stamp_ns: u64, walked_m: f64, c: Coherence) -> f64 {
+        if c.time_s <= 0.0 && c.length_m <= 0.0 {
             return 1.0;
         }
-        let Some(prev) = self.last_ns.insert((reader, tag), stamp_ns) else {
+        let Some((prev_ns, prev_m)) = self.last.insert((reader, tag), (stamp_ns, walked_m)) else {
             return 1.0;
         };
-        let rho = (-(stamp_ns.saturating_sub(prev) as f64 * 1e-9) / tau_s).exp();
+        let in_time = || (-(stamp_ns.saturating_sub(prev_ns) as f64 * 1e-9) / c.time_s).exp();
+        let in_space = || (-(walked_m - prev_m).abs() / c.length_m).exp();
+        let rho = match (c.time_s > 0.0, c.length_m > 0.0) {
+            (true, true) => 0.5 * (in_time() + in_space()),
+            (true, false) => in_time(),
+            _ => in_space(),
+        };
         (1.0 - rho) / (1.0 + rho)
     }
 }
@@ -36,13 +54,37 @@ mod tests {
     fn close_readings_of_one_link_count_little_and_distant_ones_almost_in_full() {
         let mut m = LinkMemory::default();
         let s = 1_000_000_000;
-        assert_eq!(m.weight(0, TagId(1), 0, 5.0), 1.0, "first reading");
+        let c = |time_s, length_m| Coherence { time_s, length_m };
+        let time = c(5.0, 0.0);
+        assert_eq!(m.weight(0, TagId(1), 0, 0.0, time), 1.0, "first reading");
         // 2.5 s later: ρ = e^−0.5.
-        let rho = (-0.5f64).exp();
-        assert!((m.weight(0, TagId(1), 5 * s / 2, 5.0) - (1.0 - rho) / (1.0 + rho)).abs() < 1e-12);
-        assert_eq!(m.weight(0, TagId(2), 3 * s, 5.0), 1.0, "another link");
-        assert_eq!(m.weight(1, TagId(1), 3 * s, 5.0), 1.0, "another reader");
-        assert!(m.weight(0, TagId(1), 60 * s, 5.0) > 0.99, "a minute later");
-        assert_eq!(m.weight(0, TagId(1), 61 * s, 0.0), 1.0, "off");
+        let w = |rho: f64| (1.0 - rho) / (1.0 + rho);
+        assert!((m.weight(0, TagId(1), 5 * s / 2, 0.0, time) - w((-0.5f64).exp())).abs() < 1e-12);
+        assert_eq!(m.weight(0, TagId(2), 3 * s, 0.0, time), 1.0, "another link");
+        assert_eq!(m.weight(1, TagId(1), 3 * s, 0.0, time), 1.0, "another reader");
+        assert!(m.weight(0, TagId(1), 60 * s, 0.0, time) > 0.99, "a minute later");
+        assert_eq!(m.weight(0, TagId(1), 61 * s, 0.0, c(0.0, 0.0)), 1.0, "off");
+    }
+
+    #[test]
+    fn a_reader_standing_still_keeps_repeating_the_spatial_half_of_the_shadowing() {
+        let mut m = LinkMemory::default();
+        let s = 1_000_000_000;
+        let both = Coherence {
+            time_s: 5.0,
+            length_m: 2.0,
+        };
+        let w = |rho: f64| (1.0 - rho) / (1.0 + rho);
+        m.weight(0, TagId(1), 0, 10.0, both);
+        // A minute later without a step: the time half has decorrelated, the place has not.
+        let still = m.weight(0, TagId(1), 60 * s, 10.0, both);
+        assert!((still - w(0.5 * ((-12.0f64).exp() + 1.0))).abs() < 1e-12, "{still}");
+        assert!(still < 0.34);
+        // 2.5 s and 3 m later.
+        let walking = m.weight(0, TagId(1), 125 * s / 2, 13.0, both);
+        assert!((walking - w(0.5 * ((-0.5f64).exp() + (-1.5f64).exp()))).abs() < 1e-12);
+        // Walked 40 m but half a second later: only the time half is still repeated.
+        let far = m.weight(0, TagId(1), 63 * s, 53.0, both);
+        assert!((far - w(0.5 * ((-0.1f64).exp() + (-20.0f64).exp()))).abs() < 1e-12);
     }
 }

@@ -77,6 +77,8 @@ pub(crate) struct MotionFrontEnd {
     gravity_mps2: Option<[f64; 3]>,
     last_accel_ns: Option<u64>,
     level_mag_ut: Option<[f64; 2]>,
+    /// The distance walked so far, by Weinberg's length of every detected step.
+    walked_m: f64,
     /// The field's intensity, averaged as `level_mag_ut`.
     field_ut: Option<f64>,
     compass_samples: VecDeque<[f64; 2]>,
@@ -98,6 +100,7 @@ impl MotionFrontEnd {
             gravity_mps2: None,
             last_accel_ns: None,
             level_mag_ut: None,
+            walked_m: 0.0,
             field_ut: None,
             compass_samples: VecDeque::new(),
             last_compass_sample_ns: None,
@@ -108,6 +111,11 @@ impl MotionFrontEnd {
 
     pub(crate) fn compass_calibrated(&self) -> bool {
         self.correction.is_some()
+    }
+
+    /// The distance walked so far (every variant counts its steps).
+    pub(crate) fn walked_m(&self) -> f64 {
+        self.walked_m
     }
 
     /// Feeds an accelerometer or magnetometer sample (other events are not motion): counts the
@@ -156,6 +164,10 @@ impl MotionFrontEnd {
         let Some(step) = self.steps.push(s.stamp_ns, s.accel_mps2) else {
             return AccelOutcome::Nothing;
         };
+        let length_m = weinberg_step_length_m(self.weinberg_k, step.a_max_mps2, step.a_min_mps2);
+        if length_m.is_finite() {
+            self.walked_m += length_m;
+        }
         if !self.variant.uses_pdr() {
             return AccelOutcome::StepOnly;
         }
@@ -170,7 +182,6 @@ impl MotionFrontEnd {
             ),
         };
         let heading_rad = heading_rad(level, self.magnetic_north_map_rad);
-        let length_m = weinberg_step_length_m(self.weinberg_k, step.a_max_mps2, step.a_min_mps2);
         if !(heading_rad.is_finite() && length_m.is_finite()) {
             return AccelOutcome::Rejected;
         }
@@ -269,7 +280,10 @@ mod tests {
                 let steps = replay_steps(variant, &on, std::f64::consts::FRAC_PI_2, &accel, &mag);
                 assert!(steps.len() >= 18, "{} steps", steps.len());
                 // No turn, so the ellipse fit never corrects the compass: Pdr reads it raw too.
-                assert!(steps.iter().all(|s| s.heading_trusted == earth_like), "{variant:?} {hard_iron_ut:?}");
+                assert!(
+                    steps.iter().all(|s| s.heading_trusted == earth_like),
+                    "{variant:?} {hard_iron_ut:?}"
+                );
                 let steps = replay_steps(variant, &off, std::f64::consts::FRAC_PI_2, &accel, &mag);
                 assert!(steps.iter().all(|s| s.heading_trusted), "unchecked: {variant:?}");
             }
