@@ -113,6 +113,10 @@ pub fn xyz10_filter(trace: &Xyz10Trace) -> FilterConfig {
         heading_sigma_rad: 0.15,
         heading_bias_sigma_rad: 0.0,
         step_jitter_sigma_m: 0.05,
+        // The step-length factor state was chosen on the simulated world after this evaluation's
+        // motion noise was fixed; these walks keep that noise (README: with the state, `pdr-map`
+        // scores worse here).
+        step_scale_sigma: 0.0,
         ..FilterConfig::default()
     }
 }
