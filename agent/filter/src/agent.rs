@@ -8,7 +8,7 @@ use crate::events::{Event, merge, usable_rss_dbm};
 use crate::geometry::dist_m;
 use crate::joint::{JointFilter, pointwise};
 use crate::likelihood::{PeerSpread, RangeLikelihood, RssLikelihood};
-use crate::link_memory::{Coherence, LinkMemory};
+use crate::link_memory::LinkMemory;
 use crate::motion::MotionFrontEnd;
 use crate::output::{AgentOutput, Recovery, RecoveryKind};
 #[cfg(test)]
@@ -259,11 +259,9 @@ impl Agent {
             out.unused_readings += 1;
             return;
         };
-        let coherence = Coherence {
-            time_s: self.cfg.filter.range_coherence_s,
-            length_m: 0.0,
-        };
-        let link = self.range_links.weight(0, r.tag, r.stamp_ns, 0.0, coherence);
+        let link = self
+            .range_links
+            .weight(0, r.tag, r.stamp_ns, 0.0, self.cfg.filter.range_coherence());
         self.weight_known(
             pointwise(|p| link * l.ln(r.range_m, dist_m(p, anchor))),
             r.stamp_ns,

@@ -205,6 +205,14 @@ impl FilterConfig {
             length_m: self.rss_decorrelation_m,
         }
     }
+
+    /// How long the filter assumes a ranging link's error persists (in time only).
+    pub(crate) fn range_coherence(&self) -> crate::link_memory::Coherence {
+        crate::link_memory::Coherence {
+            time_s: self.range_coherence_s,
+            length_m: 0.0,
+        }
+    }
 }
 
 impl Default for FilterConfig {

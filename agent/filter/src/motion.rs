@@ -17,6 +17,13 @@ const COMPASS_MAX_SAMPLES: usize = 2400;
 /// magnetic pole; NOAA/BGS, *The US/UK World Magnetic Model for 2020–2025*, 2020). A phone that
 /// reads a field outside it reads its own hard iron or nearby steel, not north.
 const EARTH_FIELD_UT: std::ops::RangeInclusive<f64> = 22.0..=67.0;
+/// The magnetometer's light average against sensor noise: the gain of an exponential average
+/// (about 0.2 s at 50 Hz).
+const MAG_SMOOTHING: f64 = 0.1;
+
+fn smoothed(prev: Option<f64>, x: f64) -> f64 {
+    prev.map_or(x, |p| p + MAG_SMOOTHING * (x - p))
+}
 
 /// A detected step: when, how long (Weinberg) and which way (the map frame).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -200,16 +207,13 @@ impl MotionFrontEnd {
         }
         let [x, y, z] = s.mag_ut;
         let intensity = (x * x + y * y + z * z).sqrt();
-        self.field_ut = Some(self.field_ut.map_or(intensity, |f| f + 0.1 * (intensity - f)));
+        self.field_ut = Some(smoothed(self.field_ut, intensity));
         let Some(g) = self.gravity_mps2 else { return true };
         let Some(level) = level_components(g, s.mag_ut) else {
             return true;
         };
-        // A light average (about 0.2 s at 50 Hz) against sensor noise.
-        self.level_mag_ut = Some(match self.level_mag_ut {
-            None => level,
-            Some(p) => [p[0] + 0.1 * (level[0] - p[0]), p[1] + 0.1 * (level[1] - p[1])],
-        });
+        let prev = self.level_mag_ut;
+        self.level_mag_ut = Some([0, 1].map(|i| smoothed(prev.map(|p| p[i]), level[i])));
         if self
             .last_compass_sample_ns
             .is_none_or(|t| s.stamp_ns >= t + COMPASS_SAMPLE_PERIOD_NS)
