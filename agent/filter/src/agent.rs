@@ -279,7 +279,7 @@ impl Agent {
             r.tag,
             r.stamp_ns,
             self.motion.walked_m(),
-            self.cfg.filter.rss_coherence(),
+            self.cfg.filter.rss_coherence(self.cfg.variant),
         );
         if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
             let l = self.anchor_rss;

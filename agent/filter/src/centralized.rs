@@ -296,9 +296,13 @@ impl CentralFilter {
                         continue;
                     };
                     let walked_m = self.motion[u].walked_m();
-                    let link = self
-                        .links
-                        .weight(u, r.tag, r.stamp_ns, walked_m, self.cfg.filter.rss_coherence());
+                    let link = self.links.weight(
+                        u,
+                        r.tag,
+                        r.stamp_ns,
+                        walked_m,
+                        self.cfg.filter.rss_coherence(self.cfg.variant),
+                    );
                     if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
                         let l = self.anchor_rss;
                         let ln_each = |ps: &[P2], out: &mut [f64]| l.ln_known_each(rss, anchor, link, ps, out);

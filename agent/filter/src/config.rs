@@ -130,6 +130,9 @@ pub struct FilterConfig {
     /// The distance the reader walks over which a link's shadowing decorrelates (0: the
     /// coherence is in time only); with both, each carries half (see `link_memory.rs`).
     pub rss_decorrelation_m: f64,
+    /// The variants whose RSS links are weighted by that coherence (the others count every
+    /// reading in full).
+    pub rss_coherence_variants: Vec<Variant>,
     /// The same for a ranging link's error (one AP's multipath, which a slowly walking phone
     /// keeps for a while): ranges of one AP this close in time count for less; 0: in full.
     pub range_coherence_s: f64,
@@ -198,8 +201,14 @@ pub enum DoubleCounting {
 }
 
 impl FilterConfig {
-    /// How long and how far the filter assumes a link's RSS shadowing persists.
-    pub(crate) fn rss_coherence(&self) -> crate::link_memory::Coherence {
+    /// How long and how far `variant`'s filter assumes a link's RSS shadowing persists.
+    pub(crate) fn rss_coherence(&self, variant: Variant) -> crate::link_memory::Coherence {
+        if !self.rss_coherence_variants.contains(&variant) {
+            return crate::link_memory::Coherence {
+                time_s: 0.0,
+                length_m: 0.0,
+            };
+        }
         crate::link_memory::Coherence {
             time_s: self.rss_coherence_s,
             length_m: self.rss_decorrelation_m,
@@ -244,6 +253,7 @@ impl Default for FilterConfig {
             rss_censoring: false,
             rss_coherence_s: 0.0,
             rss_decorrelation_m: 0.0,
+            rss_coherence_variants: Variant::ALL.to_vec(),
             range_coherence_s: 0.0,
             compass_refit_interval_s: 10.0,
             compass_min_samples: 24,
