@@ -4,6 +4,7 @@
 use crate::clustering::ClusterSeed;
 use crate::floor_map::FloorMap;
 use crate::likelihood::RangeModel;
+use crate::link_memory::Coherence;
 use crate::path_loss::PathLossModel;
 use crate::pdr::StepDetectorConfig;
 use coloc_types::{MAX_SUMMARY_CLUSTERS, P2, TagId, UserId};
@@ -133,6 +134,10 @@ pub struct FilterConfig {
     /// The variants whose RSS links are weighted by that coherence (the others count every
     /// reading in full).
     pub rss_coherence_variants: Vec<Variant>,
+    /// The share of an anchor link's shadowing that persists as that coherence says, the rest
+    /// new with every reading: ρ = share · ρ_coherence. Unset: `coloc-sim run` measures it on
+    /// the scenario's calibration walk (readings against the true distances), elsewhere 1.
+    pub rss_coherence_share: Option<f64>,
     /// The same for a ranging link's error (one AP's multipath, which a slowly walking phone
     /// keeps for a while): ranges of one AP this close in time count for less; 0: in full.
     pub range_coherence_s: f64,
@@ -202,24 +207,27 @@ pub enum DoubleCounting {
 
 impl FilterConfig {
     /// How long and how far `variant`'s filter assumes a link's RSS shadowing persists.
-    pub(crate) fn rss_coherence(&self, variant: Variant) -> crate::link_memory::Coherence {
+    pub fn rss_coherence(&self, variant: Variant) -> Coherence {
         if !self.rss_coherence_variants.contains(&variant) {
-            return crate::link_memory::Coherence {
+            return Coherence {
                 time_s: 0.0,
                 length_m: 0.0,
+                share: 0.0,
             };
         }
-        crate::link_memory::Coherence {
+        Coherence {
             time_s: self.rss_coherence_s,
             length_m: self.rss_decorrelation_m,
+            share: self.rss_coherence_share.unwrap_or(1.0),
         }
     }
 
     /// How long the filter assumes a ranging link's error persists (in time only).
-    pub(crate) fn range_coherence(&self) -> crate::link_memory::Coherence {
-        crate::link_memory::Coherence {
+    pub(crate) fn range_coherence(&self) -> Coherence {
+        Coherence {
             time_s: self.range_coherence_s,
             length_m: 0.0,
+            share: 1.0,
         }
     }
 }
@@ -254,6 +262,7 @@ impl Default for FilterConfig {
             rss_coherence_s: 0.0,
             rss_decorrelation_m: 0.0,
             rss_coherence_variants: Variant::ALL.to_vec(),
+            rss_coherence_share: None,
             range_coherence_s: 0.0,
             compass_refit_interval_s: 10.0,
             compass_min_samples: 24,
@@ -413,7 +422,7 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
 /// KLD-sampling and the links' coherence time.
 fn validate_sampling(f: &FilterConfig) -> Result<(), ConfigError> {
     let positive = |v: f64| v.is_finite() && v > 0.0;
-    let checks: [(&'static str, f64, bool, &'static str); 6] = [
+    let checks: [(&'static str, f64, bool, &'static str); 7] = [
         ("kld_epsilon", f.kld_epsilon, positive(f.kld_epsilon), "> 0"),
         ("kld_bin_m", f.kld_bin_m, positive(f.kld_bin_m), "> 0"),
         (
@@ -433,6 +442,12 @@ fn validate_sampling(f: &FilterConfig) -> Result<(), ConfigError> {
             f.rss_decorrelation_m,
             f.rss_decorrelation_m.is_finite() && f.rss_decorrelation_m >= 0.0,
             "≥ 0",
+        ),
+        (
+            "rss_coherence_share",
+            f.rss_coherence_share.unwrap_or(1.0),
+            f.rss_coherence_share.is_none_or(|v| (0.0..=1.0).contains(&v)),
+            "within [0, 1]",
         ),
         (
             "range_coherence_s",

@@ -55,6 +55,7 @@ pub use group::Group;
 pub use inbox::{Delivery, DeliveryError, Inbox};
 pub use joint::UserBelief;
 pub use likelihood::{RangeModel, upper_tail};
+pub use link_memory::Coherence;
 pub use motion::{StepEvent, replay_steps};
 pub use output::{AgentOutput, Recovery, RecoveryKind};
 pub use path_loss::{FitError, MIN_DIST_M, PathLossFit, PathLossModel, fit_path_loss};

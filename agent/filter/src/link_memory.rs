@@ -17,11 +17,30 @@ pub(crate) struct LinkMemory {
     last: HashMap<(usize, TagId), (u64, f64)>,
 }
 
-/// How long and how far a link's shadowing persists (0: not at all).
+/// How long and how far a link's shadowing persists (0: not at all), and how much of it does.
 #[derive(Debug, Clone, Copy)]
-pub(crate) struct Coherence {
-    pub(crate) time_s: f64,
-    pub(crate) length_m: f64,
+pub struct Coherence {
+    /// The coherence time of the part that changes with time (0: none).
+    pub time_s: f64,
+    /// The decorrelation length of the part that changes with the reader's walk (0: none).
+    pub length_m: f64,
+    /// The share of the shadowing that persists so (the rest is new with every reading).
+    pub share: f64,
+}
+
+impl Coherence {
+    /// The correlation of the persisting part between two readings of a link `dt_s` apart in
+    /// time, the reader having walked `walked_m` between them (0 with no coherence at all).
+    pub fn rho(&self, dt_s: f64, walked_m: f64) -> f64 {
+        let in_time = || (-dt_s / self.time_s).exp();
+        let in_space = || (-walked_m.abs() / self.length_m).exp();
+        match (self.time_s > 0.0, self.length_m > 0.0) {
+            (true, true) => 0.5 * (in_time() + in_space()),
+            (true, false) => in_time(),
+            (false, true) => in_space(),
+            (false, false) => 0.0,
+        }
+    }
 }
 
 impl LinkMemory {
@@ -35,13 +54,7 @@ impl LinkMemory {
         let Some((prev_ns, prev_m)) = self.last.insert((reader, tag), (stamp_ns, walked_m)) else {
             return 1.0;
         };
-        let in_time = || (-(stamp_ns.saturating_sub(prev_ns) as f64 * 1e-9) / c.time_s).exp();
-        let in_space = || (-(walked_m - prev_m).abs() / c.length_m).exp();
-        let rho = match (c.time_s > 0.0, c.length_m > 0.0) {
-            (true, true) => 0.5 * (in_time() + in_space()),
-            (true, false) => in_time(),
-            _ => in_space(),
-        };
+        let rho = c.share * c.rho(stamp_ns.saturating_sub(prev_ns) as f64 * 1e-9, walked_m - prev_m);
         (1.0 - rho) / (1.0 + rho)
     }
 }
@@ -54,7 +67,11 @@ mod tests {
     fn close_readings_of_one_link_count_little_and_distant_ones_almost_in_full() {
         let mut m = LinkMemory::default();
         let s = 1_000_000_000;
-        let c = |time_s, length_m| Coherence { time_s, length_m };
+        let c = |time_s, length_m| Coherence {
+            time_s,
+            length_m,
+            share: 1.0,
+        };
         let time = c(5.0, 0.0);
         assert_eq!(m.weight(0, TagId(1), 0, 0.0, time), 1.0, "first reading");
         // 2.5 s later: ρ = e^−0.5.
@@ -73,6 +90,7 @@ mod tests {
         let both = Coherence {
             time_s: 5.0,
             length_m: 2.0,
+            share: 1.0,
         };
         let w = |rho: f64| (1.0 - rho) / (1.0 + rho);
         m.weight(0, TagId(1), 0, 10.0, both);
@@ -86,6 +104,25 @@ mod tests {
         // Walked 40 m but half a second later: only the time half is still repeated.
         let far = m.weight(0, TagId(1), 63 * s, 53.0, both);
         assert!((far - w(0.5 * ((-0.1f64).exp() + (-20.0f64).exp()))).abs() < 1e-12);
+    }
+
+    #[test]
+    fn only_the_persisting_share_of_the_shadowing_is_discounted() {
+        let s = 1_000_000_000;
+        let w = |rho: f64| (1.0 - rho) / (1.0 + rho);
+        let weight_after_2_5_s = |share| {
+            let c = Coherence {
+                time_s: 5.0,
+                length_m: 0.0,
+                share,
+            };
+            let mut m = LinkMemory::default();
+            m.weight(0, TagId(1), 0, 0.0, c);
+            m.weight(0, TagId(1), 5 * s / 2, 0.0, c)
+        };
+        assert!((weight_after_2_5_s(1.0) - w((-0.5f64).exp())).abs() < 1e-12);
+        assert!((weight_after_2_5_s(0.4) - w(0.4 * (-0.5f64).exp())).abs() < 1e-12);
+        assert_eq!(weight_after_2_5_s(0.0), 1.0, "nothing persists: every reading in full");
     }
 
     #[test]

@@ -211,6 +211,12 @@ fn real_main() -> Result<()> {
                 r.body_attenuation_db,
                 r.sensitivity_dbm
             );
+            if let Some(p) = fits.persistence {
+                println!(
+                    "anchor shadowing: {:.2} of it persists as the filter's rss coherence assumes ({} pairs of consecutive readings)",
+                    p.share, p.pairs
+                );
+            }
             Ok(())
         }
     }
@@ -393,6 +399,9 @@ fn run(args: RunArgs) -> Result<()> {
             "calibrated {link} path loss: P0 {:.1} dBm, exponent {:.2}, sigma {:.1} dB ({} pairs)",
             c.p0_dbm, c.exponent, c.sigma_db, c.pairs
         );
+    }
+    if let Some(share) = s.calibration.persistent_share {
+        println!("calibrated anchor shadowing: {share:.2} of it persists as the filter's rss coherence assumes");
     }
     print!("{}", coloc_lab::table(&s.results));
     print!("{}", coloc_lab::latency_table(&s.results));

@@ -68,7 +68,7 @@ pub(crate) fn run_centralized(job: &Job<'_>) -> Result<ModeOutcome, ConfigError>
         variant,
         filter: FilterConfig {
             particles,
-            ..sc.filter.clone()
+            ..setup.filter()
         },
         anchor_path_loss: setup.radio.anchor.model,
         peer_path_loss: setup.radio.peer.model,

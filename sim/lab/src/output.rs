@@ -244,6 +244,10 @@ pub struct CalibrationSummary {
     pub exponent: f64,
     pub sigma_db: f64,
     pub pairs: usize,
+    /// Anchor links, with the filter's RSS coherence on: the share of the shadowing that
+    /// persists as that coherence says, measured on the walk (`setup::Persistence`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub persistent_share: Option<f64>,
 }
 
 #[derive(Debug, Serialize)]
@@ -461,15 +465,19 @@ fn entry(mode: Mode, variant: Variant, per_run: &[&ModeOutcome], runs: &[u32], s
 }
 
 pub fn calibration_summaries(fits: &RadioFits) -> (CalibrationSummary, CalibrationSummary) {
-    (calibration_summary(&fits.anchor), calibration_summary(&fits.peer))
+    (
+        calibration_summary(&fits.anchor, fits.persistence.map(|p| p.share)),
+        calibration_summary(&fits.peer, None),
+    )
 }
 
-fn calibration_summary(fit: &PathLossFit) -> CalibrationSummary {
+fn calibration_summary(fit: &PathLossFit, persistent_share: Option<f64>) -> CalibrationSummary {
     CalibrationSummary {
         p0_dbm: fit.model.p0_dbm,
         exponent: fit.model.exponent,
         sigma_db: fit.model.sigma_db,
         pairs: fit.pairs,
+        persistent_share,
     }
 }
 

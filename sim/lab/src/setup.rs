@@ -4,7 +4,8 @@
 use crate::exec::Exec;
 use crate::mode::Mode;
 use coloc_filter::{
-    AgentConfig, Cooperation, Delivery, FitError, FloorMap, PathLossFit, Variant, dist_m, fit_path_loss,
+    AgentConfig, Coherence, Cooperation, Delivery, FilterConfig, FitError, FloorMap, PathLossFit, PathLossModel,
+    Variant, dist_m, fit_path_loss,
 };
 use coloc_types::{P2, RfidReading, TagId};
 use coloc_world::{Scenario, UserRecording, World, simulate, stamp_ns};
@@ -18,7 +19,48 @@ pub struct RadioFits {
     pub peer: PathLossFit,
     /// The weakest reading of the calibration walk: where the readers stop reporting.
     pub floor_dbm: Option<f64>,
+    /// How much of the anchor links' shadowing persists as the filter's coherence assumes
+    /// (`None`: the filter assumes none, or the walk read no link twice).
+    pub persistence: Option<Persistence>,
 }
+
+/// The share of the anchor readings' error (against the true distance) that repeats from one
+/// reading of a link to the next as the filter's coherence model says.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Persistence {
+    /// The share, in [0, 1].
+    pub share: f64,
+    /// Pairs of consecutive readings of one link it was measured on.
+    pub pairs: usize,
+}
+
+/// Readings of one link further apart than this are not paired.
+const PERSISTENCE_MAX_GAP_S: f64 = 10.0;
+
+/// `E[e₁e₂] = share · σ² · ρ(Δt, Δd)` over pairs of consecutive readings of one link, solved for
+/// the share by least squares through the origin on the pairs' products, clamped to [0, 1].
+fn measure_persistence(readings: &[(UserAndTag, f64, P2, f64)], coherence: Coherence) -> Option<Persistence> {
+    let n = readings.len() as f64;
+    let var = readings.iter().map(|r| r.3 * r.3).sum::<f64>() / n;
+    let mut last: std::collections::HashMap<UserAndTag, (f64, P2, f64)> = std::collections::HashMap::new();
+    let (mut products, mut model, mut pairs) = (0.0, 0.0, 0usize);
+    for &(link, t_s, at_m, e) in readings {
+        if let Some((t0, p0, e0)) = last.insert(link, (t_s, at_m, e))
+            && t_s - t0 <= PERSISTENCE_MAX_GAP_S
+        {
+            let rho = coherence.rho(t_s - t0, dist_m(p0, at_m));
+            products += rho * e0 * e;
+            model += rho * rho * var;
+            pairs += 1;
+        }
+    }
+    (pairs > 0 && model > 0.0 && var > 0.0).then(|| Persistence {
+        share: (products / model).clamp(0.0, 1.0),
+        pairs,
+    })
+}
+
+type UserAndTag = (u32, TagId);
 
 /// Fits both path-loss models on the scenario's calibration walk: the users walk the calibration
 /// routes (their own when the scenario gives none) with the calibration seed, and every reading
@@ -44,11 +86,38 @@ pub fn calibrate(sc: &Scenario, map: &FloorMap) -> Result<RadioFits, FitError> {
         .map(|(_, reader_m, _, wearer_m, rss)| (dist_m(reader_m, wearer_m), rss))
         .collect();
     let floor_dbm = anchor_pairs.iter().chain(&peer_pairs).map(|p| p.1).reduce(f64::min);
+    let anchor = fit_path_loss(&anchor_pairs)?;
+    let coherence = Coherence {
+        share: 1.0,
+        ..sc.filter.rss_coherence(Variant::Pdr)
+    };
+    let persistence = (coherence.time_s > 0.0 || coherence.length_m > 0.0)
+        .then(|| {
+            let residuals = anchor_residuals(&world, &anchors, anchor.model);
+            measure_persistence(&residuals, coherence)
+        })
+        .flatten();
     Ok(RadioFits {
         floor_dbm,
-        anchor: fit_path_loss(&anchor_pairs)?,
+        anchor,
         peer: fit_path_loss(&peer_pairs)?,
+        persistence,
     })
+}
+
+/// Every anchor reading of the calibration walk as (its link, when, where the reader truly was,
+/// its error against `model` at the true distance), in time order per reader.
+fn anchor_residuals(world: &World, anchors: &[(TagId, P2)], model: PathLossModel) -> Vec<(UserAndTag, f64, P2, f64)> {
+    world
+        .users
+        .iter()
+        .flat_map(|rec| {
+            anchor_readings(rec, anchors, &rec.rfid).map(|(r, true_m, anchor_m, rss)| {
+                let e = rss - model.expected_rss_dbm(dist_m(true_m, anchor_m));
+                ((rec.user.0, r.tag), r.stamp_ns as f64 * 1e-9, true_m, e)
+            })
+        })
+        .collect()
 }
 
 /// The anchor readings among `rfid` (heard by `rec`) as (reading, the reader's true position then,
@@ -86,6 +155,21 @@ pub(crate) fn peer_readings<'a>(
     })
 }
 
+impl RunSetup<'_> {
+    /// The scenario's filter settings, with the shadowing's persistence as the calibration
+    /// measured it unless the scenario sets it.
+    pub(crate) fn filter(&self) -> FilterConfig {
+        FilterConfig {
+            rss_coherence_share: self
+                .sc
+                .filter
+                .rss_coherence_share
+                .or(self.radio.persistence.map(|p| p.share)),
+            ..self.sc.filter.clone()
+        }
+    }
+}
+
 /// What every run of a scenario shares.
 #[derive(Debug, Clone)]
 pub struct RunSetup<'a> {
@@ -116,7 +200,7 @@ pub(crate) fn agent_configs(
         .map(|rec| AgentConfig {
             user: rec.user,
             variant,
-            filter: sc.filter.clone(),
+            filter: setup.filter(),
             path_loss: setup.radio.anchor.model,
             anchors: sc.anchor_positions(),
             map: Arc::clone(&setup.map),
@@ -143,5 +227,47 @@ pub(crate) fn delivery(setup: &RunSetup<'_>, seed: u64) -> Delivery {
         delay_ticks: p.delay_ticks(setup.sc.run.tick_s),
         tick_ns,
         delay_ms: p.delay_ms,
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand_distr::{Distribution, StandardNormal};
+
+    #[test]
+    fn the_persisting_share_of_a_known_shadowing_is_measured_back() {
+        // One link read every 2.5 s standing still, a time-only coherence of 5 s: the persisting
+        // part is an AR(1) of correlation e^−0.5 per reading, the rest new every reading.
+        let coherence = Coherence {
+            time_s: 5.0,
+            length_m: 0.0,
+            share: 1.0,
+        };
+        let rho = (-0.5f64).exp();
+        let measure = |share: f64, seed| {
+            let mut rng = coloc_filter::stream(seed, "test", 0);
+            let mut normal = || -> f64 { StandardNormal.sample(&mut rng) };
+            let mut persisting = normal();
+            let readings: Vec<_> = (0..20_000)
+                .map(|k| {
+                    persisting = rho * persisting + (1.0 - rho * rho).sqrt() * normal();
+                    let e = 7.0 * (share.sqrt() * persisting + (1.0 - share).sqrt() * normal());
+                    ((1, TagId(1)), k as f64 * 2.5, [0.0, 0.0], e)
+                })
+                .collect();
+            measure_persistence(&readings, coherence).expect("pairs")
+        };
+        for (share, seed) in [(0.0, 1), (0.4, 2), (1.0, 3)] {
+            let p = measure(share, seed);
+            assert_eq!(p.pairs, 19_999);
+            assert!((p.share - share).abs() < 0.05, "{share}: measured {}", p.share);
+        }
+        // Readings further apart than the gap are not paired.
+        let far = [
+            ((1, TagId(1)), 0.0, [0.0, 0.0], 1.0),
+            ((1, TagId(1)), 30.0, [0.0, 0.0], 1.0),
+        ];
+        assert_eq!(measure_persistence(&far, coherence), None);
     }
 }
