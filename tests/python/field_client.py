@@ -202,6 +202,16 @@ def main():
                 print(f"estimate at {est['position_m']} m (90 % within {est['radius90_m']} m)")
             return
         counted = check_bad_input(agent, args, checker, seq)
+        if not checker.seen.get("control"):
+            # The agent's start-up Hellos can go out before this session's subscription is
+            # matched (a loaded machine); an agent left without a batch asks for the next one
+            # with a Hello every second, so wait for that.
+            for key, _, m in agent.messages(5.0):
+                if m is None:
+                    raise SystemExit(f"{key}: a message that is not JSON")
+                checker.check(m, key)
+                if checker.seen.get("control"):
+                    break
         print(f"bad input counted by reason after {counted:.2f} s; validated {checker.seen}")
         for kind in ("sensors", "estimate", "status", "control"):
             if not checker.seen.get(kind):

@@ -87,16 +87,15 @@ pub fn calibrate(sc: &Scenario, map: &FloorMap) -> Result<RadioFits, FitError> {
         .collect();
     let floor_dbm = anchor_pairs.iter().chain(&peer_pairs).map(|p| p.1).reduce(f64::min);
     let anchor = fit_path_loss(&anchor_pairs)?;
-    let coherence = Coherence {
+    // The coherence of the variants that use it (one setting for all of them).
+    let f = &sc.filter;
+    let coherence = f.rss_coherence_variants.first().map(|&v| Coherence {
         share: 1.0,
-        ..sc.filter.rss_coherence(Variant::Pdr)
-    };
-    let persistence = (coherence.time_s > 0.0 || coherence.length_m > 0.0)
-        .then(|| {
-            let residuals = anchor_residuals(&world, &anchors, anchor.model);
-            measure_persistence(&residuals, coherence)
-        })
-        .flatten();
+        ..f.rss_coherence(v)
+    });
+    let persistence = coherence
+        .filter(|c| c.time_s > 0.0 || c.length_m > 0.0)
+        .and_then(|c| measure_persistence(&anchor_residuals(&world, &anchors, anchor.model), c));
     Ok(RadioFits {
         floor_dbm,
         anchor,
