@@ -539,3 +539,30 @@ fn first_bad(checks: &[(&'static str, f64, bool, &'static str)]) -> Result<(), C
         None => Ok(()),
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn only_the_listed_variants_weight_their_links() {
+        let f = FilterConfig {
+            rss_coherence_s: 5.0,
+            rss_decorrelation_m: 2.0,
+            rss_coherence_variants: vec![Variant::Pdr, Variant::PdrMap],
+            ..FilterConfig::default()
+        };
+        let s = 1_000_000_000;
+        for v in Variant::ALL {
+            let mut m = crate::link_memory::LinkMemory::default();
+            m.weight(0, coloc_types::TagId(1), 0, 0.0, f.rss_coherence(v));
+            let repeated = m.weight(0, coloc_types::TagId(1), s / 2, 0.5, f.rss_coherence(v));
+            assert_eq!(
+                repeated < 0.5,
+                f.rss_coherence_variants.contains(&v),
+                "{}: {repeated}",
+                v.name()
+            );
+        }
+    }
+}

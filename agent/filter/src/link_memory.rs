@@ -124,27 +124,4 @@ mod tests {
         assert!((weight_after_2_5_s(0.4) - w(0.4 * (-0.5f64).exp())).abs() < 1e-12);
         assert_eq!(weight_after_2_5_s(0.0), 1.0, "nothing persists: every reading in full");
     }
-
-    #[test]
-    fn only_the_listed_variants_weight_their_links() {
-        use crate::config::{FilterConfig, Variant};
-        let f = FilterConfig {
-            rss_coherence_s: 5.0,
-            rss_decorrelation_m: 2.0,
-            rss_coherence_variants: vec![Variant::Pdr, Variant::PdrMap],
-            ..FilterConfig::default()
-        };
-        let s = 1_000_000_000;
-        for v in Variant::ALL {
-            let mut m = LinkMemory::default();
-            m.weight(0, TagId(1), 0, 0.0, f.rss_coherence(v));
-            let repeated = m.weight(0, TagId(1), s / 2, 0.5, f.rss_coherence(v));
-            assert_eq!(
-                repeated < 0.5,
-                f.rss_coherence_variants.contains(&v),
-                "{}: {repeated}",
-                v.name()
-            );
-        }
-    }
 }
