@@ -311,6 +311,7 @@ impl Agent {
         self.heard.insert(summary.user, r.stamp_ns);
         let (omega, share) = match f.double_counting {
             DoubleCounting::SplitPeerPosition => (1.0, self.heard.len() as f64),
+            DoubleCounting::SplitAmongHeard => (f.double_counting.peer_weight(self.heard.len()), 1.0),
             rule => (rule.peer_weight(peers.iter().filter(fresh).count()), 1.0),
         };
         let spread = PeerSpread {
@@ -617,6 +618,47 @@ mod tests {
             }
         }
         assert_eq!(total, (30, 10));
+    }
+
+    #[test]
+    fn split_among_heard_counts_the_peers_heard_not_every_fresh_summary() {
+        // One peer heard, three more with fresh summaries from across the floor and never heard:
+        // split among the heard, the one reading counts in full; among the fresh, a quarter.
+        let model = PathLossModel {
+            p0_dbm: -50.0,
+            exponent: 2.0,
+            sigma_db: 3.0,
+        };
+        let run = |rule: DoubleCounting| {
+            let mut a = agent(Variant::Rss, vec![], [0.0, 0.0, 40.0, 40.0]);
+            a.cfg.anchors.clear();
+            a.cfg.filter.double_counting = rule;
+            cooperating(&mut a, model);
+            let mut last = None;
+            for k in 1..=6u64 {
+                let stamp_ns = k * 500_000_000;
+                let mut peers = vec![peer_summary(k - 1, stamp_ns - 500_000_000, [30.0, 30.0])];
+                peers.extend((3..6).map(|u| BeliefSummary {
+                    user: UserId(u),
+                    tags: vec![TagId(100 + u)],
+                    ..peer_summary(k - 1, stamp_ns - 500_000_000, [5.0, 5.0])
+                }));
+                last = Some(a.step(&peer_reading(stamp_ns, model.expected_rss_dbm(2.0)), &peers));
+            }
+            last.expect("stepped")
+        };
+        let (heard, fresh) = (
+            run(DoubleCounting::SplitAmongHeard),
+            run(DoubleCounting::SplitAmongPeers),
+        );
+        assert_eq!((heard.peer_updates, fresh.peer_updates), (1, 1));
+        assert!(
+            heard.credible90_m < 0.8 * fresh.credible90_m,
+            "heard {} m, fresh {} m",
+            heard.credible90_m,
+            fresh.credible90_m
+        );
+        assert!(dist_m(heard.estimate_m, [30.0, 30.0]) < 6.0, "{:?}", heard.estimate_m);
     }
 
     #[test]

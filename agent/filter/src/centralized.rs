@@ -7,7 +7,7 @@
 //! product of every user's weights; and per user (the default), each user's positions by that
 //! user's own weights, which keeps the filter usable when several users share one tuple.
 
-use crate::config::{ConfigError, FilterConfig, Variant, validate_filter, validate_models};
+use crate::config::{ConfigError, DoubleCounting, FilterConfig, Variant, validate_filter, validate_models};
 use crate::events::{Event, merge, usable_rss_dbm};
 use crate::floor_map::FloorMap;
 use crate::geometry::dist_m;
@@ -93,6 +93,8 @@ pub struct CentralFilter {
     last_tick_ns: Option<u64>,
     reseeds: usize,
     links: LinkMemory,
+    /// Per user, when each other user's tag was last heard (for [`DoubleCounting::SplitAmongHeard`]).
+    heard: Vec<std::collections::BTreeMap<usize, u64>>,
 }
 
 /// The particle engine behind either resampling scheme.
@@ -234,7 +236,7 @@ impl CentralFilter {
         ])?;
         let f = &cfg.filter;
         let floor = cfg.rss_floor_dbm.filter(|_| f.rss_censoring);
-        let motion = cfg
+        let motion: Vec<MotionFrontEnd> = cfg
             .user_tags
             .iter()
             .map(|_| MotionFrontEnd::new(cfg.variant, f, cfg.magnetic_north_map_rad))
@@ -243,6 +245,7 @@ impl CentralFilter {
             filter: Engine::new(&cfg, rng),
             anchor_rss: RssLikelihood::new(cfg.anchor_path_loss, f.rss_outlier_prob).truncated(floor),
             peer_rss: RssLikelihood::new(cfg.peer_path_loss, f.rss_outlier_prob).truncated(floor),
+            heard: vec![std::collections::BTreeMap::new(); motion.len()],
             motion,
             cfg,
             last_tick_ns: None,
@@ -312,6 +315,15 @@ impl CentralFilter {
                         && v != u
                     {
                         let l = self.peer_rss;
+                        let omega = if self.cfg.filter.double_counting == DoubleCounting::SplitAmongHeard {
+                            let max_age_ns = (self.cfg.filter.peer_max_age_s * 1e9) as u64;
+                            let heard = &mut self.heard[u];
+                            heard.retain(|_, t| r.stamp_ns.saturating_sub(*t) <= max_age_ns);
+                            heard.insert(v, r.stamp_ns);
+                            DoubleCounting::SplitAmongHeard.peer_weight(heard.len())
+                        } else {
+                            omega
+                        };
                         let w = link * omega;
                         self.reseeds += self.filter.weight_pair(u, v, |d| l.ln_known(rss, d), w, r.stamp_ns);
                         out.peer_updates += 1;

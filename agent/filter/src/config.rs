@@ -188,6 +188,10 @@ pub enum DoubleCounting {
     /// summary: all peers together count as one independent source, as covariance intersection
     /// would weigh estimates whose correlation is unknown.
     SplitAmongPeers,
+    /// As [`DoubleCounting::SplitAmongPeers`], n the peers actually heard (their tag read)
+    /// within `peer_max_age_s`, this one included, rather than every peer with a fresh summary:
+    /// a summary from across the building is no evidence a reading here re-uses.
+    SplitAmongHeard,
     /// Publish the belief of a second, individual filter (same steps, anchors and ranges, no
     /// peer readings) and fuse peers into the estimate only: a summary then never holds what
     /// its receiver told its sender, and peers' summaries are independent of each other, so
@@ -506,11 +510,13 @@ fn validate_lost_track(f: &FilterConfig) -> Result<(), ConfigError> {
 }
 
 impl DoubleCounting {
-    /// The weight of one peer reading's log-likelihood when `peers` other users have fresh
-    /// information (see the variants).
+    /// The weight of one peer reading's log-likelihood when `peers` other users count (fresh
+    /// or heard, see the variants).
     pub(crate) fn peer_weight(self, peers: usize) -> f64 {
         match self {
-            DoubleCounting::SplitAmongPeers | DoubleCounting::SplitPeerPosition => 1.0 / peers.max(1) as f64,
+            DoubleCounting::SplitAmongPeers | DoubleCounting::SplitAmongHeard | DoubleCounting::SplitPeerPosition => {
+                1.0 / peers.max(1) as f64
+            }
             DoubleCounting::PublishIndividual | DoubleCounting::None => 1.0,
         }
     }
