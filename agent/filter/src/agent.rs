@@ -314,6 +314,7 @@ impl Agent {
             DoubleCounting::SplitAmongHeard => (f.double_counting.peer_weight(self.heard.len()), 1.0),
             rule => (rule.peer_weight(peers.iter().filter(fresh).count()), 1.0),
         };
+        let omega = omega * f.peer_correlation_factor(&l.model, rss);
         let spread = PeerSpread {
             drift_sigma_m_per_sqrt_s: f.peer_drift_sigma_m_per_sqrt_s,
             age_s: age_s(summary),

@@ -324,7 +324,7 @@ impl CentralFilter {
                         } else {
                             omega
                         };
-                        let w = link * omega;
+                        let w = link * omega * self.cfg.filter.peer_correlation_factor(&l.model, rss);
                         self.reseeds += self.filter.weight_pair(u, v, |d| l.ln_known(rss, d), w, r.stamp_ns);
                         out.peer_updates += 1;
                     }

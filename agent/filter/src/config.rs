@@ -175,6 +175,12 @@ pub struct FilterConfig {
     pub peer_drift_sigma_m_per_sqrt_s: f64,
     /// Summaries older than this are ignored (the peer is considered gone).
     pub peer_max_age_s: f64,
+    /// How far apart two users' position errors stay correlated (0: not modelled). Users close
+    /// together hear the same anchors through the same shadows and walls, so a near peer's
+    /// belief errs as ours does; a peer reading's weight is scaled by (1 − ρ)/(1 + ρ),
+    /// ρ = exp(−d/L), d the distance the reading's RSS reads (the information two estimates of
+    /// correlation ρ add to one of them).
+    pub peer_correlation_length_m: f64,
 }
 
 /// The double-counting rule. A peer's summary already holds what that peer learnt from us and
@@ -280,6 +286,7 @@ impl Default for FilterConfig {
             fused_fallback_window_s: 20.0,
             peer_drift_sigma_m_per_sqrt_s: 1.0,
             peer_max_age_s: 5.0,
+            peer_correlation_length_m: 0.0,
         }
     }
 }
@@ -358,7 +365,7 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
     let pos = |name, v: f64| (name, v, positive(v), "positive");
     let nonneg = |name, v: f64| (name, v, non_negative(v), "≥ 0");
     let d = &f.step_detector;
-    let checks: [(&'static str, f64, bool, &'static str); 23] = [
+    let checks: [(&'static str, f64, bool, &'static str); 24] = [
         (
             "particles",
             f.particles as f64,
@@ -374,6 +381,7 @@ pub fn validate_filter(f: &FilterConfig) -> Result<(), ConfigError> {
         ),
         nonneg("peer_drift_sigma_m_per_sqrt_s", f.peer_drift_sigma_m_per_sqrt_s),
         pos("peer_max_age_s", f.peer_max_age_s),
+        nonneg("peer_correlation_length_m", f.peer_correlation_length_m),
         ("weinberg_k", f.weinberg_k, positive(f.weinberg_k), "positive"),
         nonneg("step_length_sigma_m", f.step_length_sigma_m),
         nonneg("heading_sigma_rad", f.heading_sigma_rad),
@@ -509,6 +517,20 @@ fn validate_lost_track(f: &FilterConfig) -> Result<(), ConfigError> {
     first_bad(&checks)
 }
 
+impl FilterConfig {
+    /// The factor on a peer reading's weight for the correlation of the two users' errors, from
+    /// the distance the reading of `rss_dbm` reads through `model`
+    /// (see [`FilterConfig::peer_correlation_length_m`]).
+    pub(crate) fn peer_correlation_factor(&self, model: &PathLossModel, rss_dbm: f64) -> f64 {
+        if self.peer_correlation_length_m <= 0.0 {
+            return 1.0;
+        }
+        let dist_m = 10f64.powf((model.p0_dbm - rss_dbm) / (10.0 * model.exponent));
+        let rho = (-dist_m / self.peer_correlation_length_m).exp();
+        (1.0 - rho) / (1.0 + rho)
+    }
+}
+
 impl DoubleCounting {
     /// The weight of one peer reading's log-likelihood when `peers` other users count (fresh
     /// or heard, see the variants).
@@ -549,6 +571,24 @@ fn first_bad(checks: &[(&'static str, f64, bool, &'static str)]) -> Result<(), C
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_near_peer_weighs_less_than_a_far_one_by_the_error_correlation() {
+        let model = PathLossModel {
+            p0_dbm: -50.0,
+            exponent: 2.0,
+            sigma_db: 6.0,
+        };
+        let mut f = FilterConfig::default();
+        assert_eq!(f.peer_correlation_factor(&model, -50.0), 1.0, "off by default");
+        f.peer_correlation_length_m = 5.0;
+        // Read at 1 m: ρ = e^(−0.2); at 100 m, ρ ≈ 2e−9.
+        let rho = (-0.2f64).exp();
+        assert!((f.peer_correlation_factor(&model, -50.0) - (1.0 - rho) / (1.0 + rho)).abs() < 1e-12);
+        assert!((f.peer_correlation_factor(&model, model.expected_rss_dbm(100.0)) - 1.0).abs() < 1e-8);
+        let at = |d: f64| f.peer_correlation_factor(&model, model.expected_rss_dbm(d));
+        assert!(at(2.0) < at(5.0) && at(5.0) < at(20.0));
+    }
 
     #[test]
     fn only_the_listed_variants_weight_their_links() {
