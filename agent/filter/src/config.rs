@@ -216,6 +216,18 @@ pub enum DoubleCounting {
 }
 
 impl FilterConfig {
+    /// The factor on a peer reading's weight for the correlation of the two users' errors, from
+    /// the distance the reading of `rss_dbm` reads through `model`
+    /// (see [`FilterConfig::peer_correlation_length_m`]).
+    pub(crate) fn peer_correlation_factor(&self, model: &PathLossModel, rss_dbm: f64) -> f64 {
+        if self.peer_correlation_length_m <= 0.0 {
+            return 1.0;
+        }
+        let dist_m = 10f64.powf((model.p0_dbm - rss_dbm) / (10.0 * model.exponent));
+        let rho = (-dist_m / self.peer_correlation_length_m).exp();
+        (1.0 - rho) / (1.0 + rho)
+    }
+
     /// How long and how far `variant`'s filter assumes a link's RSS shadowing persists.
     pub fn rss_coherence(&self, variant: Variant) -> Coherence {
         if !self.rss_coherence_variants.contains(&variant) {
@@ -515,20 +527,6 @@ fn validate_lost_track(f: &FilterConfig) -> Result<(), ConfigError> {
         ),
     ];
     first_bad(&checks)
-}
-
-impl FilterConfig {
-    /// The factor on a peer reading's weight for the correlation of the two users' errors, from
-    /// the distance the reading of `rss_dbm` reads through `model`
-    /// (see [`FilterConfig::peer_correlation_length_m`]).
-    pub(crate) fn peer_correlation_factor(&self, model: &PathLossModel, rss_dbm: f64) -> f64 {
-        if self.peer_correlation_length_m <= 0.0 {
-            return 1.0;
-        }
-        let dist_m = 10f64.powf((model.p0_dbm - rss_dbm) / (10.0 * model.exponent));
-        let rho = (-dist_m / self.peer_correlation_length_m).exp();
-        (1.0 - rho) / (1.0 + rho)
-    }
 }
 
 impl DoubleCounting {
