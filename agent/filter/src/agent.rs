@@ -322,7 +322,14 @@ impl Agent {
         };
         self.filter.weight(
             0,
-            |p| link * omega * l.ln_peer(rss, p, summary, spread),
+            |p| {
+                let ln = if f.peer_sigma_points {
+                    l.ln_peer_sigma_points(rss, p, summary, spread)
+                } else {
+                    l.ln_peer(rss, p, summary, spread)
+                };
+                link * omega * ln
+            },
             r.stamp_ns,
             &mut out.recoveries,
         );

@@ -175,6 +175,9 @@ pub struct FilterConfig {
     pub peer_drift_sigma_m_per_sqrt_s: f64,
     /// Summaries older than this are ignored (the peer is considered gone).
     pub peer_max_age_s: f64,
+    /// Marginalize a peer reading over each summary cluster by sigma points rather than by
+    /// linearization (`RssLikelihood::ln_peer_sigma_points`).
+    pub peer_sigma_points: bool,
     /// How far apart two users' position errors stay correlated (0: not modelled). Users close
     /// together hear the same anchors through the same shadows and walls, so a near peer's
     /// belief errs as ours does; a peer reading's weight is scaled by (1 − ρ)/(1 + ρ),
@@ -298,6 +301,7 @@ impl Default for FilterConfig {
             fused_fallback_window_s: 20.0,
             peer_drift_sigma_m_per_sqrt_s: 1.0,
             peer_max_age_s: 5.0,
+            peer_sigma_points: false,
             peer_correlation_length_m: 0.0,
         }
     }

@@ -8,7 +8,7 @@
 use crate::fast_math;
 use crate::path_loss::{MIN_DIST_M, PathLossModel};
 use coloc_types::{BeliefSummary, P2};
-use std::f64::consts::{LN_10, TAU};
+use std::f64::consts::{LN_10, SQRT_2, TAU};
 
 /// The RSS span over which an outlier reading is uniformly distributed.
 const RSS_OUTLIER_SPAN_DB: f64 = 60.0;
@@ -216,9 +216,8 @@ impl RssLikelihood {
     /// Linearized marginalization over each cluster (mean μ, covariance Σ): the peer's position
     /// uncertainty along the line of sight becomes extra dB variance,
     /// `σ² + (10·n / ln 10)² · uᵀ Σ' u / d²`, with `Σ' = Σ + drift²·age·I`. It costs one
-    /// exp per cluster and particle; sigma points would cost five. The linearization is poor only
-    /// when the peer's spread is comparable to the distance, which is where the path-loss model
-    /// itself (clamped at 0.5 m, body-shadowed) is least trustworthy anyway.
+    /// exp per cluster and particle; sigma points ([`RssLikelihood::ln_peer_sigma_points`]) cost
+    /// four. The linearization is poor when the peer's spread is comparable to the distance.
     pub fn ln_peer(&self, rss_dbm: f64, reader_m: P2, summary: &BeliefSummary, spread: PeerSpread) -> f64 {
         let k = (10.0 * self.model.exponent / LN_10).powi(2);
         let sigma2 = self.model.sigma_db * self.model.sigma_db;
@@ -236,6 +235,40 @@ impl RssLikelihood {
             p += f64::from(c.weight) * fast_math::exp(-0.5 * r * r / var)
                 / (TAU * var).sqrt()
                 / self.detection(mean, var.sqrt());
+        }
+        fast_math::ln((1.0 - self.outlier_prob) * p + self.outlier_density)
+    }
+
+    /// As [`RssLikelihood::ln_peer`], each cluster marginalized over its four sigma points
+    /// (μ ± √2·Lᵢ, `Σ' = L Lᵀ`, weight ¼ each: the unscented rule with κ = 0) instead of
+    /// linearized: four exps per cluster and particle instead of one. It is no closer to the
+    /// exact integral than the linearization on the shapes tested below; what it does to the
+    /// cooperative filter is measured in the README.
+    pub fn ln_peer_sigma_points(&self, rss_dbm: f64, reader_m: P2, summary: &BeliefSummary, spread: PeerSpread) -> f64 {
+        let sigma2 = self.model.sigma_db * self.model.sigma_db;
+        let norm = 0.25 / (TAU * sigma2).sqrt();
+        let grow = spread.drift_var_m2();
+        let mut p = 0.0;
+        for c in &summary.clusters {
+            let [sxx, sxy, syy] = c.cov_m2.map(|v| spread.share * f64::from(v));
+            let (sxx, syy) = (sxx + spread.share * grow, syy + spread.share * grow);
+            // Cholesky of the 2 × 2 covariance, its columns scaled by √2.
+            let l11 = sxx.max(1e-12).sqrt();
+            let l21 = sxy / l11;
+            let l22 = (syy - l21 * l21).max(0.0).sqrt();
+            let cols = [[l11, l21], [0.0, l22]].map(|[x, y]| [x * SQRT_2, y * SQRT_2]);
+            let mu = [f64::from(c.mean_m[0]), f64::from(c.mean_m[1])];
+            let mut q = 0.0;
+            for [cx, cy] in cols {
+                for sign in [1.0, -1.0] {
+                    let (dx, dy) = (reader_m[0] - mu[0] - sign * cx, reader_m[1] - mu[1] - sign * cy);
+                    let d2 = (dx * dx + dy * dy).max(MIN_DIST_M * MIN_DIST_M);
+                    let mean = self.model.expected_rss_from_dist2_dbm(d2);
+                    let r = rss_dbm - mean;
+                    q += fast_math::exp(-0.5 * r * r / sigma2) / self.detection(mean, self.model.sigma_db);
+                }
+            }
+            p += f64::from(c.weight) * norm * q;
         }
         fast_math::ln((1.0 - self.outlier_prob) * p + self.outlier_density)
     }
@@ -303,6 +336,56 @@ mod tests {
             }
         }
         total
+    }
+
+    /// Total variation between two likelihood surfaces over the reader's position, each
+    /// normalized over the grid.
+    fn surface_distance(a: &[f64], b: &[f64]) -> f64 {
+        let (sa, sb): (f64, f64) = (a.iter().sum(), b.iter().sum());
+        0.5 * a.iter().zip(b).map(|(x, y)| (x / sa - y / sb).abs()).sum::<f64>()
+    }
+
+    #[test]
+    fn sigma_points_approximate_the_peer_integral_near_and_far() {
+        // What the filter weighs its particles by: the likelihood of one reading as a function
+        // of the reader's position, here near a peer whose spread is the distance.
+        let l = RssLikelihood::new(MODEL, 1e-12);
+        let spread = PeerSpread {
+            share: 1.0,
+            drift_sigma_m_per_sqrt_s: 0.0,
+            age_s: 0.0,
+        };
+        let (mean, cov) = ([0.0, 0.0], [2.0, 0.0, 2.0]);
+        let peer = gaussian_peer(mean, cov.map(|v| v as f32));
+        let rss = MODEL.expected_rss_dbm(1.5);
+        let readers: Vec<P2> = (0..11)
+            .flat_map(|i| (0..11).map(move |j| [-5.0 + i as f64, -5.0 + j as f64]))
+            .collect();
+        let exact: Vec<f64> = readers.iter().map(|&r| brute_force(rss, r, mean, cov)).collect();
+        let lin: Vec<f64> = readers
+            .iter()
+            .map(|&r| l.ln_peer(rss, r, &peer, spread).exp())
+            .collect();
+        let sp: Vec<f64> = readers
+            .iter()
+            .map(|&r| l.ln_peer_sigma_points(rss, r, &peer, spread).exp())
+            .collect();
+        let (d_lin, d_sp) = (surface_distance(&lin, &exact), surface_distance(&sp, &exact));
+        assert!(
+            d_sp < 0.2 && d_lin < 0.2,
+            "linearized {d_lin:.3}, sigma points {d_sp:.3}"
+        );
+        // Far from the peer, within 15 % of the integral (measured: 10 % at +8 dB).
+        let (far, far_cov) = ([8.0, 0.0], [4.0, 0.0, 4.0]);
+        let far_peer = gaussian_peer(far, far_cov.map(|v| v as f32));
+        for offset_db in [-6.0, 0.0, 8.0] {
+            let rss = MODEL.expected_rss_dbm(8.0) + offset_db;
+            let exact = brute_force(rss, [0.0, 0.0], far, far_cov);
+            let err = (l.ln_peer_sigma_points(rss, [0.0, 0.0], &far_peer, spread).exp() / exact)
+                .ln()
+                .abs();
+            assert!(err < 0.15, "{offset_db} dB: {err}");
+        }
     }
 
     #[test]
