@@ -3,7 +3,7 @@
 //! belief summaries, behind one pure `step` function.
 
 use crate::belief::summarize;
-use crate::config::{AgentConfig, ConfigError, DoubleCounting, validate_filter, validate_models};
+use crate::config::{AgentConfig, ConfigError, DoubleCounting, heard_within, validate_filter, validate_models};
 use crate::events::{Event, merge, usable_rss_dbm};
 use crate::geometry::dist_m;
 use crate::joint::{JointFilter, pointwise};
@@ -305,13 +305,10 @@ impl Agent {
             out.unused_readings += 1;
             return;
         };
-        // The peers heard within peer_max_age_s, this one included.
-        let max_age_ns = (f.peer_max_age_s * 1e9) as u64;
-        self.heard.retain(|_, t| r.stamp_ns.saturating_sub(*t) <= max_age_ns);
-        self.heard.insert(summary.user, r.stamp_ns);
+        let heard = heard_within(&mut self.heard, summary.user, r.stamp_ns, f.peer_max_age_s);
         let (omega, share) = match f.double_counting {
-            DoubleCounting::SplitPeerPosition => (1.0, self.heard.len() as f64),
-            DoubleCounting::SplitAmongHeard => (f.double_counting.peer_weight(self.heard.len()), 1.0),
+            DoubleCounting::SplitPeerPosition => (1.0, heard as f64),
+            DoubleCounting::SplitAmongHeard => (f.double_counting.peer_weight(heard), 1.0),
             rule => (rule.peer_weight(peers.iter().filter(fresh).count()), 1.0),
         };
         let omega = omega * f.peer_correlation_factor(&l.model, rss);
@@ -320,16 +317,14 @@ impl Agent {
             age_s: age_s(summary),
             share,
         };
+        let ln_peer = if f.peer_sigma_points {
+            RssLikelihood::ln_peer_sigma_points
+        } else {
+            RssLikelihood::ln_peer
+        };
         self.filter.weight(
             0,
-            |p| {
-                let ln = if f.peer_sigma_points {
-                    l.ln_peer_sigma_points(rss, p, summary, spread)
-                } else {
-                    l.ln_peer(rss, p, summary, spread)
-                };
-                link * omega * ln
-            },
+            |p| link * omega * ln_peer(&l, rss, p, summary, spread),
             r.stamp_ns,
             &mut out.recoveries,
         );

@@ -7,7 +7,9 @@
 //! product of every user's weights; and per user (the default), each user's positions by that
 //! user's own weights, which keeps the filter usable when several users share one tuple.
 
-use crate::config::{ConfigError, DoubleCounting, FilterConfig, Variant, validate_filter, validate_models};
+use crate::config::{
+    ConfigError, DoubleCounting, FilterConfig, Variant, heard_within, validate_filter, validate_models,
+};
 use crate::events::{Event, merge, usable_rss_dbm};
 use crate::floor_map::FloorMap;
 use crate::geometry::dist_m;
@@ -315,16 +317,18 @@ impl CentralFilter {
                         && v != u
                     {
                         let l = self.peer_rss;
-                        let omega = if self.cfg.filter.double_counting == DoubleCounting::SplitAmongHeard {
-                            let max_age_ns = (self.cfg.filter.peer_max_age_s * 1e9) as u64;
-                            let heard = &mut self.heard[u];
-                            heard.retain(|_, t| r.stamp_ns.saturating_sub(*t) <= max_age_ns);
-                            heard.insert(v, r.stamp_ns);
-                            DoubleCounting::SplitAmongHeard.peer_weight(heard.len())
+                        let f = &self.cfg.filter;
+                        let omega = if f.double_counting == DoubleCounting::SplitAmongHeard {
+                            f.double_counting.peer_weight(heard_within(
+                                &mut self.heard[u],
+                                v,
+                                r.stamp_ns,
+                                f.peer_max_age_s,
+                            ))
                         } else {
                             omega
                         };
-                        let w = link * omega * self.cfg.filter.peer_correlation_factor(&l.model, rss);
+                        let w = link * omega * f.peer_correlation_factor(&l.model, rss);
                         self.reseeds += self.filter.weight_pair(u, v, |d| l.ln_known(rss, d), w, r.stamp_ns);
                         out.peer_updates += 1;
                     }

@@ -533,6 +533,21 @@ fn validate_lost_track(f: &FilterConfig) -> Result<(), ConfigError> {
     first_bad(&checks)
 }
 
+/// Records that `peer` was heard at `stamp_ns`, forgets those last heard more than `max_age_s`
+/// before it, and returns how many remain (this one included): the n of
+/// [`DoubleCounting::SplitAmongHeard`] and [`DoubleCounting::SplitPeerPosition`].
+pub(crate) fn heard_within<K: Ord>(
+    heard: &mut std::collections::BTreeMap<K, u64>,
+    peer: K,
+    stamp_ns: u64,
+    max_age_s: f64,
+) -> usize {
+    let max_age_ns = (max_age_s * 1e9) as u64;
+    heard.retain(|_, t| stamp_ns.saturating_sub(*t) <= max_age_ns);
+    heard.insert(peer, stamp_ns);
+    heard.len()
+}
+
 impl DoubleCounting {
     /// The weight of one peer reading's log-likelihood when `peers` other users count (fresh
     /// or heard, see the variants).
