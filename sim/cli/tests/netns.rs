@@ -101,6 +101,16 @@ impl Procs {
         pid
     }
 
+    /// Panics if a child spawned at index `from` or later has already ended (a router or agent
+    /// that died mid-run would otherwise show only as a worse accuracy).
+    fn assert_running_since(&mut self, from: usize) {
+        for c in &mut self.0[from..] {
+            if let Ok(Some(status)) = c.try_wait() {
+                panic!("process {} ended before the feeders did: {status}", c.id());
+            }
+        }
+    }
+
     /// SIGTERM to every child still running, then reaps them all.
     fn stop(&mut self) {
         for c in &mut self.0 {
@@ -238,6 +248,7 @@ fn wildcard(addr: &str) -> bool {
 /// The three agents and feeders through the router; returns each feeder's stdout. `during`
 /// runs while they play.
 fn localize(chain: &Chain, procs: &mut Procs, during: impl FnOnce(&[u32])) -> Vec<String> {
+    let first = procs.0.len();
     chain.router(procs);
     let zero_s = unix_s() + 3.0;
     let agents: Vec<u32> = (1..=3)
@@ -254,6 +265,7 @@ fn localize(chain: &Chain, procs: &mut Procs, during: impl FnOnce(&[u32])) -> Ve
         .collect();
     during(&agents);
     let out = feeders.into_iter().map(finished_ok).collect();
+    procs.assert_running_since(first);
     procs.stop();
     out
 }
