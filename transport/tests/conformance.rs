@@ -439,9 +439,19 @@ fn cross_process_killed_publisher(kind: BackendKind) {
     peer.child.kill().unwrap();
     peer.child.wait().unwrap();
     let t0 = Instant::now();
-    while sub.try_recv().unwrap().is_some() {}
-    // Nothing more arrives, and waiting returns on time.
-    assert!(!wait_any(&[sub.as_ref()], Duration::from_millis(200)).unwrap());
+    // What was already on the wire when the process died may still come, in order; then nothing
+    // more arrives, and waiting returns on time.
+    while wait_any(&[sub.as_ref()], Duration::from_millis(200)).unwrap() {
+        while let Some(m) = sub.try_recv().unwrap() {
+            let i = u64::from_le_bytes(m[..8].try_into().unwrap());
+            assert!(last.is_none_or(|l| i > l), "out of order after the kill");
+            last = Some(i);
+        }
+        assert!(
+            t0.elapsed() < Duration::from_secs(2),
+            "messages still arrive 2 s after the kill"
+        );
+    }
     assert!(
         wait_until(|| sub.publishers().unwrap() == 0, WAIT),
         "killed publisher still counted"
