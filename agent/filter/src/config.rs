@@ -163,6 +163,10 @@ pub struct FilterConfig {
     pub lost_track_fast_rate: f64,
     /// Most of the particles one resampling may draw afresh.
     pub lost_track_max_fraction: f64,
+    /// For this long after its first anchor reading, the long-term average follows the short
+    /// one, so that the start-up's broad belief does not set the level later readings are judged
+    /// against (0: from the first reading, as before).
+    pub lost_track_warmup_s: f64,
     /// A cooperative agent keeps its anchor-only filter beside the fused one, and when the
     /// anchor readings of the last `fused_fallback_window_s` were predicted better by the
     /// anchor-only belief by more than this log Bayes factor, the fused belief is replaced by it:
@@ -297,6 +301,7 @@ impl Default for FilterConfig {
             lost_track_slow_rate: 0.001,
             lost_track_fast_rate: 0.1,
             lost_track_max_fraction: 0.25,
+            lost_track_warmup_s: 0.0,
             fused_fallback_ln_bf: 0.0,
             fused_fallback_window_s: 20.0,
             peer_drift_sigma_m_per_sqrt_s: 1.0,
@@ -491,7 +496,7 @@ fn validate_sampling(f: &FilterConfig) -> Result<(), ConfigError> {
 /// error state.
 fn validate_lost_track(f: &FilterConfig) -> Result<(), ConfigError> {
     let (slow, fast) = (f.lost_track_slow_rate, f.lost_track_fast_rate);
-    let checks: [(&'static str, f64, bool, &'static str); 7] = [
+    let checks: [(&'static str, f64, bool, &'static str); 8] = [
         (
             "fused_fallback_ln_bf",
             f.fused_fallback_ln_bf,
@@ -528,6 +533,12 @@ fn validate_lost_track(f: &FilterConfig) -> Result<(), ConfigError> {
             f.lost_track_max_fraction,
             (0.0..=1.0).contains(&f.lost_track_max_fraction),
             "in [0, 1]",
+        ),
+        (
+            "lost_track_warmup_s",
+            f.lost_track_warmup_s,
+            f.lost_track_warmup_s.is_finite() && f.lost_track_warmup_s >= 0.0,
+            "≥ 0",
         ),
     ];
     first_bad(&checks)

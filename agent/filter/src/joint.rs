@@ -44,26 +44,33 @@ pub struct UserBelief {
 /// short-term average falls below the long-term one, and the next resampling draws a fraction
 /// `1 − fast/slow` of the particles afresh. Recovery by re-seeding only happens when every
 /// particle is dead, which a belief locked on a wrong but open corridor never is.
+///
+/// The long-term average starts from the first reading, taken under the broad start-up belief:
+/// at the default slow rate it still remembers half of that after some 700 readings (minutes),
+/// so the short one stays above it and nothing fires. `lost_track_warmup_s` lets the long one
+/// follow the short one for that long first.
 #[derive(Debug, Clone, Copy, Default)]
 struct TrackHealth {
     slow: f64,
     fast: f64,
+    first_ns: Option<u64>,
 }
 
 impl TrackHealth {
-    fn observe(&mut self, likelihood: f64, slow_rate: f64, fast_rate: f64) {
+    fn observe(&mut self, likelihood: f64, slow_rate: f64, fast_rate: f64, stamp_ns: u64, warmup_s: f64) {
         if !(likelihood.is_finite() && likelihood >= 0.0) {
             return;
         }
+        let first_ns = *self.first_ns.get_or_insert(stamp_ns);
         if self.slow == 0.0 {
-            *self = TrackHealth {
-                slow: likelihood,
-                fast: likelihood,
-            };
+            (self.slow, self.fast) = (likelihood, likelihood);
             return;
         }
         self.slow += slow_rate * (likelihood - self.slow);
         self.fast += fast_rate * (likelihood - self.fast);
+        if (stamp_ns.saturating_sub(first_ns) as f64) * 1e-9 < warmup_s {
+            self.slow = self.fast;
+        }
     }
 
     /// The fraction of particles to draw afresh, at most `max`.
@@ -445,7 +452,8 @@ impl JointFilter {
             }
             let (sw, swl) = (fast_math::sum(&scratch.before), fast_math::sum(&scratch.after));
             if sw > 0.0 && slow > 0.0 {
-                self.health.observe(swl / sw, slow, fast);
+                self.health
+                    .observe(swl / sw, slow, fast, stamp_ns, self.filter.lost_track_warmup_s);
             }
             if sw > 0.0 && compare {
                 self.anchor_evidence
@@ -921,6 +929,31 @@ mod tests {
         assert!(alive[10..].iter().all(|a| *a));
         // User 1 did not move in any particle.
         assert!(set.user_positions(1).iter().all(|p| *p == [20.0, 5.0]));
+    }
+
+    /// A start-up belief that explains its first readings badly sets the long-term level low:
+    /// without a warm-up, a later drop to a third of what the belief explained for five minutes
+    /// draws nothing afresh; with 60 s of warm-up it draws close to half.
+    #[test]
+    fn a_warm_up_keeps_the_start_up_from_setting_the_long_term_level() {
+        let s = 1_000_000_000;
+        let run = |warmup_s: f64| {
+            let mut h = TrackHealth::default();
+            let feed = |h: &mut TrackHealth, from: u64, to: u64, likelihood: f64| {
+                for k in from..to {
+                    h.observe(likelihood, 0.001, 0.1, k * s, warmup_s);
+                }
+            };
+            feed(&mut h, 0, 30, 0.01);
+            feed(&mut h, 30, 330, 0.1);
+            let steady = h.fresh_fraction(1.0);
+            feed(&mut h, 330, 340, 0.03);
+            (steady, h.fresh_fraction(1.0))
+        };
+        assert_eq!(run(0.0), (0.0, 0.0), "the start-up's level hides the drop");
+        let (steady, dropped) = run(60.0);
+        assert!(steady < 0.01, "{steady}");
+        assert!(dropped > 0.3, "{dropped}");
     }
 
     /// A belief sure of a wrong place: the readings it explains well at first, then badly; the
