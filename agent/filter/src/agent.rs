@@ -7,7 +7,7 @@ use crate::config::{AgentConfig, ConfigError, DoubleCounting, heard_within, vali
 use crate::events::{Event, merge, usable_rss_dbm};
 use crate::geometry::dist_m;
 use crate::joint::{JointFilter, pointwise};
-use crate::likelihood::{PeerSpread, RangeLikelihood, RssLikelihood};
+use crate::likelihood::{PeerSigmaPoints, PeerSpread, RangeLikelihood, RssLikelihood};
 use crate::link_memory::LinkMemory;
 use crate::motion::MotionFrontEnd;
 use crate::output::{AgentOutput, Recovery, RecoveryKind};
@@ -317,14 +317,16 @@ impl Agent {
             age_s: age_s(summary),
             share,
         };
-        let ln_peer = if f.peer_sigma_points {
-            RssLikelihood::ln_peer_sigma_points
-        } else {
-            RssLikelihood::ln_peer
-        };
+        let points = f.peer_sigma_points.then(|| PeerSigmaPoints::new(summary, spread));
         self.filter.weight(
             0,
-            |p| link * omega * ln_peer(&l, rss, p, summary, spread),
+            |p| {
+                link * omega
+                    * match &points {
+                        Some(points) => l.ln_peer_sigma_points(rss, p, points),
+                        None => l.ln_peer(rss, p, summary, spread),
+                    }
+            },
             r.stamp_ns,
             &mut out.recoveries,
         );

@@ -180,7 +180,7 @@ pub struct FilterConfig {
     /// Summaries older than this are ignored (the peer is considered gone).
     pub peer_max_age_s: f64,
     /// Marginalize a peer reading over each summary cluster by sigma points rather than by
-    /// linearization (`RssLikelihood::ln_peer_sigma_points`).
+    /// linearization (`RssLikelihood::ln_peer_sigma_points`, `PeerSigmaPoints`).
     pub peer_sigma_points: bool,
     /// How far apart two users' position errors stay correlated (0: not modelled). Users close
     /// together hear the same anchors through the same shadows and walls, so a near peer's

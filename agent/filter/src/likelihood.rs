@@ -240,24 +240,15 @@ impl RssLikelihood {
     }
 
     /// As [`RssLikelihood::ln_peer`], each cluster marginalized over its four sigma points
-    /// (μ ± √2·Lᵢ, `Σ' = L Lᵀ`, weight ¼ each: the unscented rule with κ = 0) instead of
-    /// linearized: four exps per cluster and particle instead of one. It is no closer to the
-    /// exact integral than the linearization on the shapes tested below; what it does to the
-    /// cooperative filter is measured in the README.
-    pub fn ln_peer_sigma_points(&self, rss_dbm: f64, reader_m: P2, summary: &BeliefSummary, spread: PeerSpread) -> f64 {
+    /// ([`PeerSigmaPoints`], made once per reading) instead of linearized: four exps per cluster
+    /// and particle instead of one. It is no closer to the exact integral than the linearization
+    /// on the shapes tested below; what it does to the cooperative filter is measured in the
+    /// README.
+    pub fn ln_peer_sigma_points(&self, rss_dbm: f64, reader_m: P2, points: &PeerSigmaPoints) -> f64 {
         let sigma2 = self.model.sigma_db * self.model.sigma_db;
         let norm = 0.25 / (TAU * sigma2).sqrt();
-        let grow = spread.drift_var_m2();
         let mut p = 0.0;
-        for c in &summary.clusters {
-            let [sxx, sxy, syy] = c.cov_m2.map(|v| spread.share * f64::from(v));
-            let (sxx, syy) = (sxx + spread.share * grow, syy + spread.share * grow);
-            // Cholesky of the 2 × 2 covariance, its columns scaled by √2.
-            let l11 = sxx.max(1e-12).sqrt();
-            let l21 = sxy / l11;
-            let l22 = (syy - l21 * l21).max(0.0).sqrt();
-            let cols = [[l11, l21], [0.0, l22]].map(|[x, y]| [x * SQRT_2, y * SQRT_2]);
-            let mu = [f64::from(c.mean_m[0]), f64::from(c.mean_m[1])];
+        for (weight, mu, cols) in &points.clusters {
             let mut q = 0.0;
             for [cx, cy] in cols {
                 for sign in [1.0, -1.0] {
@@ -268,9 +259,40 @@ impl RssLikelihood {
                     q += fast_math::exp(-0.5 * r * r / sigma2) / self.detection(mean, self.model.sigma_db);
                 }
             }
-            p += f64::from(c.weight) * norm * q;
+            p += weight * norm * q;
         }
         fast_math::ln((1.0 - self.outlier_prob) * p + self.outlier_density)
+    }
+}
+
+/// A peer summary's clusters as sigma points, μ ± √2·Lᵢ with `Σ' = L Lᵀ` (the cluster's
+/// covariance grown by the peer's drift and scaled by its share), weight ¼ each: the unscented
+/// rule with κ = 0. They do not depend on the reader, so they are made once per reading.
+#[derive(Debug, Clone)]
+pub struct PeerSigmaPoints {
+    /// (cluster weight, mean, the two scaled Cholesky columns).
+    clusters: Vec<(f64, P2, [P2; 2])>,
+}
+
+impl PeerSigmaPoints {
+    pub fn new(summary: &BeliefSummary, spread: PeerSpread) -> Self {
+        let grow = spread.drift_var_m2();
+        let clusters = summary
+            .clusters
+            .iter()
+            .map(|c| {
+                let [sxx, sxy, syy] = c.cov_m2.map(|v| spread.share * f64::from(v));
+                let (sxx, syy) = (sxx + spread.share * grow, syy + spread.share * grow);
+                // Cholesky of the 2 × 2 covariance, its columns scaled by √2.
+                let l11 = sxx.max(1e-12).sqrt();
+                let l21 = sxy / l11;
+                let l22 = (syy - l21 * l21).max(0.0).sqrt();
+                let cols = [[l11, l21], [0.0, l22]].map(|[x, y]| [x * SQRT_2, y * SQRT_2]);
+                let mu = [f64::from(c.mean_m[0]), f64::from(c.mean_m[1])];
+                (f64::from(c.weight), mu, cols)
+            })
+            .collect();
+        PeerSigmaPoints { clusters }
     }
 }
 
@@ -368,7 +390,10 @@ mod tests {
             .collect();
         let sp: Vec<f64> = readers
             .iter()
-            .map(|&r| l.ln_peer_sigma_points(rss, r, &peer, spread).exp())
+            .map(|&r| {
+                l.ln_peer_sigma_points(rss, r, &PeerSigmaPoints::new(&peer, spread))
+                    .exp()
+            })
             .collect();
         let (d_lin, d_sp) = (surface_distance(&lin, &exact), surface_distance(&sp, &exact));
         assert!(
@@ -381,7 +406,8 @@ mod tests {
         for offset_db in [-6.0, 0.0, 8.0] {
             let rss = MODEL.expected_rss_dbm(8.0) + offset_db;
             let exact = brute_force(rss, [0.0, 0.0], far, far_cov);
-            let err = (l.ln_peer_sigma_points(rss, [0.0, 0.0], &far_peer, spread).exp() / exact)
+            let points = PeerSigmaPoints::new(&far_peer, spread);
+            let err = (l.ln_peer_sigma_points(rss, [0.0, 0.0], &points).exp() / exact)
                 .ln()
                 .abs();
             assert!(err < 0.15, "{offset_db} dB: {err}");
