@@ -429,11 +429,13 @@ fn cross_process_killed_publisher(kind: BackendKind) {
     let mut peer = Peer::spawn([vec!["publish".to_string()], peer_args].concat(), false);
     peer.expect("READY");
     let mut last = None;
-    for _ in 0..20 {
-        let m = recv(sub.as_mut());
+    let mut in_order = |m: &[u8], when: &str| {
         let i = u64::from_le_bytes(m[..8].try_into().unwrap());
-        assert!(last.is_none_or(|l| i > l), "out of order");
+        assert!(last.is_none_or(|l| i > l), "out of order {when}");
         last = Some(i);
+    };
+    for _ in 0..20 {
+        in_order(&recv(sub.as_mut()), "before the kill");
     }
     assert_eq!(wait_for_publishers(sub.as_mut(), 1, WAIT).unwrap(), 1);
     peer.child.kill().unwrap();
@@ -443,9 +445,7 @@ fn cross_process_killed_publisher(kind: BackendKind) {
     // more arrives, and waiting returns on time.
     while wait_any(&[sub.as_ref()], Duration::from_millis(200)).unwrap() {
         while let Some(m) = sub.try_recv().unwrap() {
-            let i = u64::from_le_bytes(m[..8].try_into().unwrap());
-            assert!(last.is_none_or(|l| i > l), "out of order after the kill");
-            last = Some(i);
+            in_order(&m, "after the kill");
         }
         assert!(
             t0.elapsed() < Duration::from_secs(2),
