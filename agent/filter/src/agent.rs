@@ -5,8 +5,8 @@
 use crate::belief::summarize;
 use crate::config::{AgentConfig, ConfigError, DoubleCounting, heard_within, validate_filter, validate_models};
 use crate::events::{Event, merge, usable_rss_dbm};
-use crate::geometry::dist_m;
-use crate::joint::{JointFilter, pointwise};
+use crate::joint::JointFilter;
+use crate::known::KnownReading;
 use crate::likelihood::{PeerSigmaPoints, PeerSpread, RangeLikelihood, RssLikelihood};
 use crate::link_memory::LinkMemory;
 use crate::motion::MotionFrontEnd;
@@ -241,11 +241,10 @@ impl Agent {
     }
 
     /// A reading of something at a known place (anchor RSS, a range): both filters take it.
-    /// `ln_each(positions, out)` writes the reading's log-likelihood at each position.
-    fn weight_known(&mut self, ln_each: impl Fn(&[P2], &mut [f64]), stamp_ns: u64, out: &mut AgentOutput) {
-        self.filter.weight_known(0, &ln_each, stamp_ns, &mut out.recoveries);
+    fn weight_known(&mut self, reading: &KnownReading, stamp_ns: u64, out: &mut AgentOutput) {
+        self.filter.weight_known(0, reading, stamp_ns, &mut out.recoveries);
         if let Some(own) = self.own.as_mut() {
-            own.weight_known(0, &ln_each, stamp_ns, &mut out.recoveries);
+            own.weight_known(0, reading, stamp_ns, &mut out.recoveries);
         }
     }
 
@@ -262,11 +261,13 @@ impl Agent {
         let link = self
             .range_links
             .weight(0, r.tag, r.stamp_ns, 0.0, self.cfg.filter.range_coherence());
-        self.weight_known(
-            pointwise(|p| link * l.ln(r.range_m, dist_m(p, anchor))),
-            r.stamp_ns,
-            out,
-        );
+        let reading = KnownReading::Range {
+            model: l,
+            range_m: r.range_m,
+            anchor_m: anchor,
+            scale: link,
+        };
+        self.weight_known(&reading, r.stamp_ns, out);
         out.range_updates += 1;
     }
 
@@ -282,9 +283,13 @@ impl Agent {
             self.cfg.filter.rss_coherence(self.cfg.variant),
         );
         if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
-            let l = self.anchor_rss;
-            let ln_each = |ps: &[P2], out: &mut [f64]| l.ln_known_each(rss, anchor, link, ps, out);
-            self.weight_known(ln_each, r.stamp_ns, out);
+            let reading = KnownReading::Rss {
+                model: self.anchor_rss,
+                rss_dbm: rss,
+                tag_m: anchor,
+                scale: link,
+            };
+            self.weight_known(&reading, r.stamp_ns, out);
             out.rss_updates += 1;
             return;
         }
@@ -343,6 +348,7 @@ mod tests {
     use super::*;
     use crate::config::{Cooperation, FilterConfig, Variant};
     use crate::floor_map::FloorMap;
+    use crate::geometry::dist_m;
     use crate::likelihood::RangeModel;
     use crate::path_loss::PathLossModel;
     use crate::pdr::GRAVITY_MPS2;

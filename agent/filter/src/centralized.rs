@@ -14,6 +14,7 @@ use crate::events::{Event, merge, usable_rss_dbm};
 use crate::floor_map::FloorMap;
 use crate::geometry::dist_m;
 use crate::joint::{JointFilter, UserBelief};
+use crate::known::KnownReading;
 use crate::likelihood::RssLikelihood;
 use crate::link_memory::LinkMemory;
 use crate::motion::{MotionFrontEnd, StepEvent};
@@ -160,12 +161,11 @@ impl Engine {
         r.len()
     }
 
-    /// A reading of something at a known place (lost-track detection sees it);
-    /// `ln_each(positions, out)` writes its log-likelihood at each position.
-    fn weight(&mut self, u: usize, ln_each: impl Fn(&[P2], &mut [f64]), stamp_ns: u64) -> usize {
+    /// A reading of something at a known place (lost-track detection sees it).
+    fn weight(&mut self, u: usize, reading: &KnownReading, stamp_ns: u64) -> usize {
         let mut r = Vec::new();
         let (f, k) = self.holding(u);
-        f.weight_known(k, ln_each, stamp_ns, &mut r);
+        f.weight_known(k, reading, stamp_ns, &mut r);
         r.len()
     }
 
@@ -309,9 +309,13 @@ impl CentralFilter {
                         self.cfg.filter.rss_coherence(self.cfg.variant),
                     );
                     if let Some(&(_, anchor)) = self.cfg.anchors.iter().find(|(t, _)| *t == r.tag) {
-                        let l = self.anchor_rss;
-                        let ln_each = |ps: &[P2], out: &mut [f64]| l.ln_known_each(rss, anchor, link, ps, out);
-                        self.reseeds += self.filter.weight(u, ln_each, r.stamp_ns);
+                        let reading = KnownReading::Rss {
+                            model: self.anchor_rss,
+                            rss_dbm: rss,
+                            tag_m: anchor,
+                            scale: link,
+                        };
+                        self.reseeds += self.filter.weight(u, &reading, r.stamp_ns);
                         out.rss_updates += 1;
                     } else if let Some(v) = self.cfg.user_tags.iter().position(|t| *t == r.tag)
                         && v != u
@@ -355,7 +359,6 @@ impl CentralFilter {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::joint::pointwise;
     use crate::rng::stream;
 
     fn two_users(resampling: CentralResampling) -> Engine {
@@ -398,9 +401,10 @@ mod tests {
     #[test]
     fn a_reading_between_users_places_the_reader_against_the_wearers_belief() {
         let mut e = two_users(CentralResampling::PerUser);
-        let at_wearer = gaussian(0.0, 0.3);
-        let mut reseeds = e.weight(1, pointwise(|p| at_wearer(dist_m(p, [15.0, 4.0]))), 0);
-        reseeds += e.weight(0, pointwise(|p| gaussian(5.0, 0.3)(p[0])), 0);
+        let at_wearer = KnownReading::Fn(|p| gaussian(0.0, 0.3)(dist_m(p, [15.0, 4.0])));
+        let on_line = KnownReading::Fn(|p| gaussian(5.0, 0.3)(p[0]));
+        let mut reseeds = e.weight(1, &at_wearer, 0);
+        reseeds += e.weight(0, &on_line, 0);
         let before = e.estimate();
         assert!(
             (before[0].mean_m[1] - 10.0).abs() < 1.5,
@@ -429,7 +433,8 @@ mod tests {
         for (resampling, spared) in [(CentralResampling::PerUser, true), (CentralResampling::Joint, false)] {
             let mut e = two_users(resampling);
             let before = e.estimate();
-            e.weight(0, pointwise(|p| if p[0] < 10.0 { 0.0 } else { f64::NEG_INFINITY }), 0);
+            let left = KnownReading::Fn(|p| if p[0] < 10.0 { 0.0 } else { f64::NEG_INFINITY });
+            e.weight(0, &left, 0);
             let after = e.estimate();
             assert!(after[0].mean_m[0] < 10.0, "{resampling:?}: user 0 kept its left half");
             assert_eq!(

@@ -308,19 +308,14 @@ impl Grid {
             .max_by(|a, b| a.1.total_cmp(&b.1).then(b.0.cmp(&a.0)))
             .map_or((0, 0), |(cell, _)| cell);
         let near = |c: P2, r: f64| {
-            let (mut w, mut sx, mut sy) = (0.0, 0.0, 0.0);
+            let mut sums = [0.0; 3];
             for range in self.ranges(c, r) {
-                for j in range {
-                    let (dx, dy) = (self.x[j] - c[0], self.y[j] - c[1]);
-                    // A 0/1 factor rather than a branch: which particles fall inside is what a
-                    // branch predictor cannot guess. Adding 0 leaves the sums as they were.
-                    let inside = dx.abs() <= r && dy.abs() <= r && dx * dx + dy * dy <= r * r;
-                    let wj = if inside { self.w[j] } else { 0.0 };
-                    w += wj;
-                    sx += wj * self.x[j];
-                    sy += wj * self.y[j];
+                let part = weighted_sums_within(&self.x[range.clone()], &self.y[range.clone()], &self.w[range], c, r);
+                for (s, p) in sums.iter_mut().zip(part) {
+                    *s += p;
                 }
             }
+            let [w, sx, sy] = sums;
             (w > 0.0).then(|| [sx / w, sy / w])
         };
         let r = self.cell_m;
@@ -337,6 +332,32 @@ impl Grid {
         }
         c
     }
+}
+
+/// The weight, and the weighted sums of x and y, of the particles within `r` of `c`, in four
+/// interleaved partial sums (independent additions, which vectorize), in a fixed order.
+fn weighted_sums_within(xs: &[f64], ys: &[f64], ws: &[f64], c: P2, r: f64) -> [f64; 3] {
+    let mut acc = [[0.0f64; 4]; 3];
+    let mut add = |lane: usize, x: f64, y: f64, w: f64| {
+        let (dx, dy) = (x - c[0], y - c[1]);
+        // A 0/1 factor rather than a branch: which particles fall inside is what a branch
+        // predictor cannot guess. Adding 0 leaves the sums as they were.
+        let w = if dx * dx + dy * dy <= r * r { w } else { 0.0 };
+        acc[0][lane] += w;
+        acc[1][lane] += w * x;
+        acc[2][lane] += w * y;
+    };
+    let (xc, yc, wc) = (xs.chunks_exact(4), ys.chunks_exact(4), ws.chunks_exact(4));
+    let rest = (xc.remainder(), yc.remainder(), wc.remainder());
+    for ((x, y), w) in xc.zip(yc).zip(wc) {
+        for lane in 0..4 {
+            add(lane, x[lane], y[lane], w[lane]);
+        }
+    }
+    for (lane, ((x, y), w)) in rest.0.iter().zip(rest.1).zip(rest.2).enumerate() {
+        add(lane, *x, *y, *w);
+    }
+    acc.map(|lanes| lanes.iter().sum())
 }
 
 #[cfg(test)]

@@ -12,6 +12,7 @@ use crate::evidence::EvidenceGrid;
 use crate::fast_math;
 use crate::floor_map::FloorMap;
 use crate::geometry::dist_m;
+use crate::known::KnownReading;
 use crate::motion::StepEvent;
 use crate::output::{Recovery, RecoveryKind};
 use crate::particles::{Kld, ParticleSet};
@@ -123,6 +124,9 @@ pub struct JointFilter {
     evidence: Option<EvidenceGrid>,
     /// Effective sample size over the particle count at the last estimate.
     ess_fraction: f64,
+    /// Σ e^w over the log-weights as the last anchor reading left them, while nothing else has
+    /// changed them since (`None` otherwise): lost-track detection needs it at every reading.
+    sum_w: Option<f64>,
     scratch: Scratch,
 }
 
@@ -136,15 +140,6 @@ struct Scratch {
     /// Each particle's linear weight before and after the reading.
     before: Vec<f64>,
     after: Vec<f64>,
-}
-
-/// A likelihood of one position as one of every position, for [`JointFilter::weight_known`].
-pub(crate) fn pointwise(ln_likelihood: impl Fn(P2) -> f64) -> impl Fn(&[P2], &mut [f64]) {
-    move |positions, out| {
-        for (o, p) in out.iter_mut().zip(positions) {
-            *o = ln_likelihood(*p);
-        }
-    }
 }
 
 impl JointFilter {
@@ -165,6 +160,7 @@ impl JointFilter {
             anchor_evidence: AnchorEvidence::default(),
             evidence,
             ess_fraction: 1.0,
+            sum_w: None,
             scratch: Scratch::default(),
         }
     }
@@ -189,6 +185,7 @@ impl JointFilter {
     /// its own random stream.
     pub fn adopt(&mut self, other: &JointFilter) {
         self.set.clone_from(&other.set);
+        self.sum_w = other.sum_w;
         self.health = other.health;
         self.anchor_evidence = other.anchor_evidence;
         self.evidence.clone_from(&other.evidence);
@@ -286,6 +283,7 @@ impl JointFilter {
         if self.set.is_none() {
             return;
         }
+        self.sum_w = None;
         let trusted = step.heading_trusted;
         if trusted == self.free_heading[u] {
             self.switch_heading_state(u, !trusted);
@@ -414,12 +412,11 @@ impl JointFilter {
 
     /// As [`JointFilter::weight`], for a reading of something at a known place (an anchor, a
     /// range): also feeds lost-track detection with how likely the belief found the reading.
-    /// `ln_each(positions, out)` writes the log-likelihood at each position: one call for every
-    /// particle, so that the likelihood's loop vectorizes.
-    pub fn weight_known(
+    /// The likelihood is taken at every particle in one call, so that its loop vectorizes.
+    pub(crate) fn weight_known(
         &mut self,
         u: usize,
-        ln_each: impl Fn(&[P2], &mut [f64]),
+        reading: &KnownReading,
         stamp_ns: u64,
         recoveries: &mut Vec<Recovery>,
     ) {
@@ -429,28 +426,36 @@ impl JointFilter {
         let scratch = &mut self.scratch;
         scratch.ln.resize(n, 0.0);
         if set.users == 1 {
-            ln_each(&set.pos_m, &mut scratch.ln);
+            reading.ln_each(&set.pos_m, &mut scratch.ln);
         } else {
             scratch.pos.clear();
             scratch.pos.extend(set.pos_m.iter().skip(u).step_by(set.users));
-            ln_each(&scratch.pos, &mut scratch.ln);
+            reading.ln_each(&scratch.pos, &mut scratch.ln);
         }
         let compare = self.filter.fused_fallback_ln_bf > 0.0;
-        if (slow > 0.0 || compare) && set.users == 1 {
+        let cached_sum = self.sum_w.take();
+        let watch = (slow > 0.0 || compare) && set.users == 1;
+        let mut sum_after = None;
+        if watch {
             // The belief's predictive likelihood of the reading: Σ w·L over normalized weights.
-            scratch.before.resize(n, 0.0);
-            scratch.after.resize(n, 0.0);
-            for (((w, l), before), after) in set
-                .log_w
-                .iter()
-                .zip(&scratch.ln)
-                .zip(&mut scratch.before)
-                .zip(&mut scratch.after)
-            {
-                *before = fast_math::exp(*w);
-                *after = fast_math::exp(*w + l);
-            }
-            let (sw, swl) = (fast_math::sum(&scratch.before), fast_math::sum(&scratch.after));
+            let before_sum = |before: &mut Vec<f64>| {
+                before.clear();
+                before.extend(set.log_w.iter().map(|w| fast_math::exp(*w)));
+                fast_math::sum(before)
+            };
+            // Σ e^w is what the previous reading left, unless something changed the weights since.
+            let sw = match cached_sum {
+                Some(sw) => {
+                    debug_assert!((sw - before_sum(&mut scratch.before)).abs() <= 1e-9 * sw, "stale Σ e^w");
+                    sw
+                }
+                None => before_sum(&mut scratch.before),
+            };
+            scratch.after.clear();
+            scratch
+                .after
+                .extend(set.log_w.iter().zip(&scratch.ln).map(|(w, l)| fast_math::exp(*w + l)));
+            let swl = fast_math::sum(&scratch.after);
             if sw > 0.0 && slow > 0.0 {
                 self.health
                     .observe(swl / sw, slow, fast, stamp_ns, self.filter.lost_track_warmup_s);
@@ -460,13 +465,18 @@ impl JointFilter {
                     .observe(swl / sw, stamp_ns, self.filter.fused_fallback_window_s);
             }
             if let Some(e) = self.evidence.as_mut() {
-                e.add(&ln_each, stamp_ns);
+                e.add(*reading, stamp_ns);
             }
+            // Normalizing divides every e^w by the largest.
+            let top = scratch.after.iter().copied().fold(0.0, f64::max);
+            sum_after = (top > 0.0 && top.is_finite()).then(|| swl / top);
         }
         for (w, l) in set.log_w.iter_mut().zip(&scratch.ln) {
             *w += l;
         }
+        let reseeds = recoveries.len();
         self.ensure_alive(stamp_ns, recoveries);
+        self.sum_w = sum_after.filter(|_| recoveries.len() == reseeds);
     }
 
     /// Adds `ln_likelihood(particle index, position of user u)`: for a likelihood that also
@@ -478,6 +488,7 @@ impl JointFilter {
         stamp_ns: u64,
         recoveries: &mut Vec<Recovery>,
     ) {
+        self.sum_w = None;
         let Some(set) = self.set.as_mut() else { return };
         let users = set.users;
         for (p, w) in set.log_w.iter_mut().enumerate() {
@@ -495,6 +506,7 @@ impl JointFilter {
         stamp_ns: u64,
         recoveries: &mut Vec<Recovery>,
     ) {
+        self.sum_w = None;
         let Some(set) = self.set.as_mut() else { return };
         let users = set.users;
         for (p, w) in set.log_w.iter_mut().enumerate() {
@@ -510,6 +522,7 @@ impl JointFilter {
         if set.normalize() {
             return;
         }
+        self.sum_w = None;
         let n = set.len();
         let bounds = self.map.bounds_m();
         let centres: Vec<Option<P2>> = (0..self.users).map(|u| self.local_reseed_centre(u, stamp_ns)).collect();
@@ -573,6 +586,7 @@ impl JointFilter {
         };
         let resampled = ess < f.resample_ess_fraction * set.len() as f64;
         if resampled {
+            self.sum_w = None;
             if self.users == 1 && f.kld_max_particles > 0 {
                 let kld = Kld {
                     epsilon: f.kld_epsilon,
@@ -599,7 +613,7 @@ impl JointFilter {
         if fraction <= 0.0 || self.evidence.is_none() {
             return;
         }
-        let (Some(mut set), Some(evidence)) = (self.set.take(), self.evidence.as_ref()) else {
+        let (Some(mut set), Some(evidence)) = (self.set.take(), self.evidence.as_mut()) else {
             return;
         };
         let n = (fraction * set.len() as f64).round() as usize;
@@ -971,15 +985,16 @@ mod tests {
         j.init();
         // Everyone at (5, 5), the truth at (35, 35).
         j.set.as_mut().expect("set").pos_m.fill([5.0, 5.0]);
-        let near = |at: P2| move |p: P2| -0.5 * (dist_m(p, at) / 2.0).powi(2);
+        let near_start = KnownReading::Fn(|p| -0.5 * (dist_m(p, [5.0, 5.0]) / 2.0).powi(2));
+        let near_truth = KnownReading::Fn(|p| -0.5 * (dist_m(p, [35.0, 35.0]) / 2.0).powi(2));
         let mut rec = Vec::new();
         let s = 1_000_000_000;
         for k in 0..50 {
-            j.weight_known(0, pointwise(near([5.0, 5.0])), k * s, &mut rec);
+            j.weight_known(0, &near_start, k * s, &mut rec);
         }
         assert_eq!(j.health.fresh_fraction(1.0), 0.0, "explained as well as ever");
         for k in 50..60 {
-            j.weight_known(0, pointwise(near([35.0, 35.0])), k * s, &mut rec);
+            j.weight_known(0, &near_truth, k * s, &mut rec);
         }
         assert!(j.health.fresh_fraction(1.0) > 0.5, "{:?}", j.health);
         // Everything died and was re-seeded around the last estimate, or is still at (5, 5):
@@ -1009,7 +1024,7 @@ mod tests {
         off.init();
         off.set.as_mut().expect("set").pos_m.fill([5.0, 5.0]);
         for k in 0..60 {
-            off.weight_known(0, pointwise(near([35.0, 35.0])), k, &mut rec);
+            off.weight_known(0, &near_truth, k, &mut rec);
         }
         off.set.as_mut().expect("set").log_w[0] = 5.0;
         off.set.as_mut().expect("set").normalize();

@@ -6,6 +6,7 @@
 //! through an unmodelled wall (or one multipath range) cannot kill every particle.
 
 use crate::fast_math;
+use crate::lookup;
 use crate::path_loss::{MIN_DIST_M, PathLossModel};
 use coloc_types::{BeliefSummary, P2};
 use std::f64::consts::{LN_10, SQRT_2, TAU};
@@ -102,9 +103,13 @@ impl RangeLikelihood {
 pub struct RssLikelihood {
     pub model: PathLossModel,
     outlier_prob: f64,
-    inlier_norm: f64,
     outlier_density: f64,
     ln_outlier_density: f64,
+    /// ln(inlier density at its peak / outlier density): the reading's log-likelihood is
+    /// `ln_outlier_density + softplus(ln_inlier_over_outlier − z²/2 − ln P(detected))`.
+    ln_inlier_over_outlier: f64,
+    softplus: lookup::Softplus,
+    ln_upper_tail: &'static lookup::CubicTable,
     inv_sigma_db: f64,
     /// Readings below this are never reported: the reading's model is then the Gaussian
     /// truncated there (`None`: untruncated).
@@ -131,6 +136,7 @@ pub fn upper_tail(x: f64) -> f64 {
 /// The smallest detection probability a truncated reading is divided by: a particle so far that
 /// the reading is a 1-in-a-million event is not made a likely one.
 const MIN_DETECTION_PROB: f64 = 1e-6;
+const LN_MIN_DETECTION_PROB: f64 = -13.815_510_557_964_274;
 
 /// The probability that a reading of mean `mean_dbm` and σ `sigma_db` is above `floor_dbm`.
 #[inline(always)]
@@ -141,10 +147,13 @@ fn detection_above(floor_dbm: f64, mean_dbm: f64, sigma_db: f64) -> f64 {
 impl RssLikelihood {
     pub fn new(model: PathLossModel, outlier_prob: f64) -> Self {
         let outlier_density = outlier_prob / RSS_OUTLIER_SPAN_DB;
+        let inlier_norm = (1.0 - outlier_prob) / (model.sigma_db * TAU.sqrt());
         RssLikelihood {
+            softplus: lookup::softplus(),
+            ln_upper_tail: lookup::ln_upper_tail(),
             model,
             outlier_prob,
-            inlier_norm: (1.0 - outlier_prob) / (model.sigma_db * TAU.sqrt()),
+            ln_inlier_over_outlier: (inlier_norm / outlier_density).ln(),
             outlier_density,
             ln_outlier_density: outlier_density.ln(),
             inv_sigma_db: 1.0 / model.sigma_db,
@@ -192,22 +201,29 @@ impl RssLikelihood {
         }
     }
 
+    /// `ln(inlier · e^(−z²/2) + outlier)`, the robust mixture, as `ln outlier + softplus(…)`:
+    /// no `exp` or `ln` of its own.
     #[inline(always)]
     fn ln_untruncated(&self, rss_dbm: f64, dist2_m2: f64) -> f64 {
         let mean = self.model.expected_rss_from_dist2_dbm(dist2_m2);
         let z = (rss_dbm - mean) * self.inv_sigma_db;
-        let z2 = z * z;
-        let l = fast_math::ln(self.inlier_norm * fast_math::exp(-0.5 * z2) + self.outlier_density);
-        // Far in the tail the Gaussian term is below 1e-13 of the outlier floor: the floor alone.
-        if z2 > 60.0 { self.ln_outlier_density } else { l }
+        self.ln_outlier_density + self.softplus.at(self.ln_inlier_over_outlier - 0.5 * z * z)
     }
 
+    /// `ln(inlier · e^(−z²/2) / P(detected) + outlier)`, P(detected) at least
+    /// [`MIN_DETECTION_PROB`].
     #[inline(always)]
     fn ln_truncated(&self, rss_dbm: f64, dist2_m2: f64, floor_dbm: f64) -> f64 {
         let mean = self.model.expected_rss_from_dist2_dbm(dist2_m2);
         let z = (rss_dbm - mean) * self.inv_sigma_db;
-        let detection = detection_above(floor_dbm, mean, self.model.sigma_db);
-        fast_math::ln(self.inlier_norm * fast_math::exp(-0.5 * z * z) / detection + self.outlier_density)
+        let ln_detection = self
+            .ln_upper_tail
+            .at((floor_dbm - mean) * self.inv_sigma_db)
+            .max(LN_MIN_DETECTION_PROB);
+        self.ln_outlier_density
+            + self
+                .softplus
+                .at(self.ln_inlier_over_outlier - 0.5 * z * z - ln_detection)
     }
 
     /// Log-likelihood, at `reader_m`, of `rss_dbm` heard from a peer's tag, the peer being known

@@ -92,12 +92,17 @@ impl ParticleSet {
     /// Shifts log-weights so the largest is 0. Returns `false` when no particle has a finite
     /// weight (all dead, or NaN crept in): the caller must re-seed.
     pub fn normalize(&mut self) -> bool {
-        let max = self
-            .log_w
-            .iter()
-            .copied()
-            .filter(|w| !w.is_nan())
-            .fold(f64::NEG_INFINITY, f64::max);
+        // `f64::max` passes over NaN; four running maxima vectorize, and a maximum is exact in
+        // any order.
+        let mut lanes = [f64::NEG_INFINITY; 4];
+        let chunks = self.log_w.chunks_exact(4);
+        let rest = chunks.remainder().iter().copied().fold(f64::NEG_INFINITY, f64::max);
+        for c in chunks {
+            for (m, w) in lanes.iter_mut().zip(c) {
+                *m = m.max(*w);
+            }
+        }
+        let max = lanes.into_iter().fold(rest, f64::max);
         if !max.is_finite() {
             return false;
         }
