@@ -71,10 +71,13 @@ pub(crate) fn cluster_from(
             }
         };
         let (mut w, mut sx, mut sy, mut sxx, mut sxy, mut syy, mut n) = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0u32);
-        let mut take = |grid: &mut Grid, j: usize| {
-            grid.take(j);
+        // Every particle within the radius (and in line of sight) joins. Whether one does is
+        // what a branch predictor cannot guess: a 0/1 factor instead, as adding 0 leaves the sums
+        // as they were.
+        let mut take = |grid: &mut Grid, j: usize, joins: bool| {
+            grid.take_if(j, joins);
             let (dx, dy) = (grid.x[j] - c[0], grid.y[j] - c[1]);
-            let wi = grid.w[j];
+            let wi = if joins { grid.w[j] } else { 0.0 };
             // Moments relative to the seed keep the covariance accurate far from the origin.
             w += wi;
             sx += wi * dx;
@@ -82,21 +85,17 @@ pub(crate) fn cluster_from(
             sxx += wi * dx * dx;
             sxy += wi * dx * dy;
             syy += wi * dy * dy;
-            n += 1;
+            n += u32::from(joins);
         };
-        take(&mut grid, anchor);
+        take(&mut grid, anchor, true);
         let ranges: Vec<_> = grid.ranges(c, radius_m).collect();
         for range in ranges {
             for j in range {
-                if grid.taken[j] {
-                    continue;
-                }
                 let p = grid.pos(j);
                 let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
-                if dx * dx + dy * dy > r2 || map.is_some_and(|m| !m.line_of_sight(c, p)) {
-                    continue;
-                }
-                take(&mut grid, j);
+                let joins = !grid.taken[j] & (dx * dx + dy * dy <= r2);
+                let joins = joins && map.is_none_or(|m| m.line_of_sight(c, p));
+                take(&mut grid, j, joins);
             }
         }
         let (mx, my) = (sx / w, sy / w);
@@ -203,11 +202,12 @@ impl Grid {
         [self.x[j], self.y[j]]
     }
 
-    fn take(&mut self, j: usize) {
-        debug_assert!(!self.taken[j]);
-        self.taken[j] = true;
-        self.remaining -= 1;
-        self.dirty[self.cell_of[j]] = true;
+    /// Takes particle `j` if `joins`.
+    fn take_if(&mut self, j: usize, joins: bool) {
+        debug_assert!(!(joins && self.taken[j]));
+        self.taken[j] |= joins;
+        self.remaining -= usize::from(joins);
+        self.dirty[self.cell_of[j]] |= joins;
     }
 
     /// Moves the taken members out of the live range of every cell that lost one (keeping the

@@ -178,6 +178,11 @@ impl ParticleSet {
 }
 
 fn gather_tuples<T: Copy>(v: &[T], ancestors: &[usize], users: usize) -> Vec<T> {
+    if users == 1 {
+        // One user's sets (every agent's): a plain gather, which a flat map of one-element
+        // slices does not compile to.
+        return ancestors.iter().map(|&j| v[j]).collect();
+    }
     ancestors
         .iter()
         .flat_map(|&j| v[j * users..(j + 1) * users].iter().copied())
