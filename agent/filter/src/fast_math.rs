@@ -56,6 +56,22 @@ pub fn ln(x: f64) -> f64 {
     // Subnormals: scale into the normal range first.
     let tiny = x < f64::MIN_POSITIVE;
     let xs = if tiny { x * 18_014_398_509_481_984.0 } else { x };
+    let y = ln_scaled(xs, if tiny { 54.0 } else { 0.0 });
+    let y = if x == 0.0 { f64::NEG_INFINITY } else { y };
+    let y = if x == f64::INFINITY { x } else { y };
+    if x < 0.0 || x.is_nan() { f64::NAN } else { y }
+}
+
+/// [`ln`] of a positive, finite, normal `x` (at least `f64::MIN_POSITIVE`), to the bit, without
+/// the checks for the values it excludes: for the loops whose argument is clamped away from 0.
+#[inline(always)]
+pub fn ln_normal(x: f64) -> f64 {
+    ln_scaled(x, 0.0)
+}
+
+/// `ln(xs) − scale_log2 · ln 2` for a positive normal `xs`.
+#[inline(always)]
+fn ln_scaled(xs: f64, scale_log2: f64) -> f64 {
     let bits = xs.to_bits();
     // x = m·2ᵉ with m in [√½, √2): take the exponent field, and if the mantissa is above √2
     // halve it and count one more.
@@ -64,7 +80,7 @@ pub fn ln(x: f64) -> f64 {
     let m = if big { 0.5 * m1 } else { m1 };
     // The exponent field as a double without an integer conversion (which would not vectorize).
     let field = f64::from_bits((bits >> 52) | 0x4330_0000_0000_0000) - 4_503_599_627_370_496.0;
-    let e = field - 1023.0 + if big { 1.0 } else { 0.0 } - if tiny { 54.0 } else { 0.0 };
+    let e = field - 1023.0 + if big { 1.0 } else { 0.0 } - scale_log2;
     // ln m = ln(1 + f) = 2 atanh(s), s = f / (2 + f), as in fdlibm's e_log.c (Lg1…Lg7: its
     // minimax coefficients, error below 2⁻⁵⁸·⁴⁵).
     let f = m - 1.0;
@@ -78,10 +94,7 @@ pub fn ln(x: f64) -> f64 {
                 + w * (1.818_357_216_161_805_012e-1 + w * 1.479_819_860_511_658_591e-1)));
     let r = t2 + t1;
     let hfsq = 0.5 * f * f;
-    let y = e * LN2_HI - ((hfsq - (s * (hfsq + r) + e * LN2_LO)) - f);
-    let y = if x == 0.0 { f64::NEG_INFINITY } else { y };
-    let y = if x == f64::INFINITY { x } else { y };
-    if x < 0.0 || x.is_nan() { f64::NAN } else { y }
+    e * LN2_HI - ((hfsq - (s * (hfsq + r) + e * LN2_LO)) - f)
 }
 
 /// `Σ xs` in eight interleaved partial sums: independent additions that pipeline and vectorize
@@ -150,5 +163,13 @@ mod tests {
         assert_eq!(ln(f64::INFINITY), f64::INFINITY);
         assert_eq!(ln(f64::MAX), f64::MAX.ln());
         assert!(ln(-1.0).is_nan() && ln(f64::NAN).is_nan());
+    }
+
+    #[test]
+    fn ln_normal_is_ln_to_the_bit() {
+        for x in samples(-700.0, 700.0).map(f64::exp).chain(samples(0.25, 1e4)) {
+            assert_eq!(ln_normal(x).to_bits(), ln(x).to_bits(), "{x}");
+        }
+        assert_eq!(ln_normal(f64::MIN_POSITIVE), ln(f64::MIN_POSITIVE));
     }
 }

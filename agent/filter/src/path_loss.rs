@@ -28,8 +28,9 @@ impl PathLossModel {
     /// [`PathLossModel::expected_rss_dbm`] from the squared distance, without a square root.
     #[inline(always)]
     pub fn expected_rss_from_dist2_dbm(&self, dist2_m2: f64) -> f64 {
-        // 10·n·log10(d) = (5·n / ln 10)·ln(d²).
-        self.p0_dbm - 5.0 * self.exponent / LN_10 * fast_math::ln(dist2_m2.max(MIN_DIST_M * MIN_DIST_M))
+        // 10·n·log10(d) = (5·n / ln 10)·ln(d²); the clamp keeps 0 and NaN (`max` passes over
+        // NaN) away from the logarithm.
+        self.p0_dbm - 5.0 * self.exponent / LN_10 * fast_math::ln_normal(dist2_m2.max(MIN_DIST_M * MIN_DIST_M))
     }
 }
 
