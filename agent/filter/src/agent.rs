@@ -41,6 +41,8 @@ pub struct Agent {
     range_links: LinkMemory,
     /// The compass heading of the last step (dead-reckoning variants).
     heading_rad: Option<f64>,
+    /// Scratch for the peer likelihood's per-particle sums.
+    peer_sums: Vec<f64>,
 }
 
 impl Agent {
@@ -96,6 +98,7 @@ impl Agent {
             links: LinkMemory::default(),
             range_links: LinkMemory::default(),
             heading_rad: None,
+            peer_sums: Vec::new(),
         })
     }
 
@@ -322,19 +325,23 @@ impl Agent {
             age_s: age_s(summary),
             share,
         };
-        let points = f.peer_sigma_points.then(|| PeerSigmaPoints::new(summary, spread));
-        self.filter.weight(
-            0,
-            |p| {
-                link * omega
-                    * match &points {
-                        Some(points) => l.ln_peer_sigma_points(rss, p, points),
-                        None => l.ln_peer(rss, p, summary, spread),
-                    }
-            },
-            r.stamp_ns,
-            &mut out.recoveries,
-        );
+        if f.peer_sigma_points {
+            let points = PeerSigmaPoints::new(summary, spread);
+            self.filter.weight(
+                0,
+                |p| link * omega * l.ln_peer_sigma_points(rss, p, &points),
+                r.stamp_ns,
+                &mut out.recoveries,
+            );
+        } else {
+            let sums = &mut self.peer_sums;
+            self.filter.weight_each(
+                0,
+                |ps, ln| l.ln_peer_each(rss, summary, spread, (ps, link * omega), sums, ln),
+                r.stamp_ns,
+                &mut out.recoveries,
+            );
+        }
         out.peer_updates += 1;
         match out.peer_updates_by.iter_mut().find(|(u, _)| *u == summary.user) {
             Some((_, n)) => *n += 1,

@@ -479,6 +479,32 @@ impl JointFilter {
         self.sum_w = sum_after.filter(|_| recoveries.len() == reseeds);
     }
 
+    /// Adds to every particle's log-weight what `ln_each(positions of user u, out)` writes: one
+    /// call for every particle, so that the likelihood's loop vectorizes.
+    pub fn weight_each(
+        &mut self,
+        u: usize,
+        ln_each: impl FnOnce(&[P2], &mut [f64]),
+        stamp_ns: u64,
+        recoveries: &mut Vec<Recovery>,
+    ) {
+        self.sum_w = None;
+        let Some(set) = self.set.as_mut() else { return };
+        let scratch = &mut self.scratch;
+        scratch.ln.resize(set.len(), 0.0);
+        if set.users == 1 {
+            ln_each(&set.pos_m, &mut scratch.ln);
+        } else {
+            scratch.pos.clear();
+            scratch.pos.extend(set.pos_m.iter().skip(u).step_by(set.users));
+            ln_each(&scratch.pos, &mut scratch.ln);
+        }
+        for (w, l) in set.log_w.iter_mut().zip(&scratch.ln) {
+            *w += l;
+        }
+        self.ensure_alive(stamp_ns, recoveries);
+    }
+
     /// Adds `ln_likelihood(particle index, position of user u)`: for a likelihood that also
     /// depends on something paired with each particle (another filter's particle, say).
     pub fn weight_indexed(

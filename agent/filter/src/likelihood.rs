@@ -226,14 +226,8 @@ impl RssLikelihood {
                 .at(self.ln_inlier_over_outlier - 0.5 * z * z - ln_detection)
     }
 
-    /// Log-likelihood, at `reader_m`, of `rss_dbm` heard from a peer's tag, the peer being known
-    /// through `summary` issued `age_s` before the reading.
-    ///
-    /// Linearized marginalization over each cluster (mean μ, covariance Σ): the peer's position
-    /// uncertainty along the line of sight becomes extra dB variance,
-    /// `σ² + (10·n / ln 10)² · uᵀ Σ' u / d²`, with `Σ' = Σ + drift²·age·I`. It costs one
-    /// exp per cluster and particle; sigma points ([`RssLikelihood::ln_peer_sigma_points`]) cost
-    /// four. The linearization is poor when the peer's spread is comparable to the distance.
+    /// [`RssLikelihood::ln_peer_each`] at one reader, written plainly: the tests' reference.
+    #[cfg(test)]
     pub fn ln_peer(&self, rss_dbm: f64, reader_m: P2, summary: &BeliefSummary, spread: PeerSpread) -> f64 {
         let k = (10.0 * self.model.exponent / LN_10).powi(2);
         let sigma2 = self.model.sigma_db * self.model.sigma_db;
@@ -255,7 +249,67 @@ impl RssLikelihood {
         fast_math::ln((1.0 - self.outlier_prob) * p + self.outlier_density)
     }
 
-    /// As [`RssLikelihood::ln_peer`], each cluster marginalized over its four sigma points
+    /// The log-likelihood of `rss_dbm` heard from a peer's tag, the peer known through `summary`
+    /// (its spread grown by `spread`), at each of `readers`, times `scale`, into `out` (as long).
+    ///
+    /// Linearized marginalization over each cluster (mean μ, covariance Σ): the peer's position
+    /// uncertainty along the line of sight becomes extra dB variance,
+    /// `σ² + (10·n / ln 10)² · uᵀ Σ' u / d²`, with `Σ' = Σ + drift²·age·I`: one exp per cluster
+    /// and particle (sigma points, [`RssLikelihood::ln_peer_sigma_points`], cost four). It is
+    /// poor when the peer's spread is comparable to the distance. Cluster by cluster over every
+    /// reader, so that the loops vectorize; `sums` is scratch space.
+    pub fn ln_peer_each(
+        &self,
+        rss_dbm: f64,
+        summary: &BeliefSummary,
+        spread: PeerSpread,
+        (readers, scale): (&[P2], f64),
+        sums: &mut Vec<f64>,
+        out: &mut [f64],
+    ) {
+        let k = (10.0 * self.model.exponent / LN_10).powi(2);
+        let sigma2 = self.model.sigma_db * self.model.sigma_db;
+        let grow = spread.drift_var_m2();
+        sums.clear();
+        sums.resize(readers.len(), 0.0);
+        for c in &summary.clusters {
+            let mu = [f64::from(c.mean_m[0]), f64::from(c.mean_m[1])];
+            let [sxx, sxy, syy] = c.cov_m2.map(f64::from);
+            let weight = f64::from(c.weight);
+            let term = |reader_m: &P2| {
+                let (dx, dy) = (reader_m[0] - mu[0], reader_m[1] - mu[1]);
+                let d2 = (dx * dx + dy * dy).max(MIN_DIST_M * MIN_DIST_M);
+                let u_sigma_u =
+                    spread.share * (dx * dx * (sxx + grow) + 2.0 * dx * dy * sxy + dy * dy * (syy + grow)) / d2;
+                let var = sigma2 + k * u_sigma_u.max(0.0) / d2;
+                let mean = self.model.expected_rss_from_dist2_dbm(d2);
+                let r = rss_dbm - mean;
+                (
+                    weight * fast_math::exp(-0.5 * r * r / var) / (TAU * var).sqrt(),
+                    mean,
+                    var,
+                )
+            };
+            match self.floor_dbm {
+                None => {
+                    for (p, reader_m) in sums.iter_mut().zip(readers) {
+                        *p += term(reader_m).0;
+                    }
+                }
+                Some(floor_dbm) => {
+                    for (p, reader_m) in sums.iter_mut().zip(readers) {
+                        let (t, mean, var) = term(reader_m);
+                        *p += t / detection_above(floor_dbm, mean, var.sqrt());
+                    }
+                }
+            }
+        }
+        for (o, p) in out.iter_mut().zip(sums.iter()) {
+            *o = scale * fast_math::ln((1.0 - self.outlier_prob) * p + self.outlier_density);
+        }
+    }
+
+    /// As [`RssLikelihood::ln_peer_each`] at one reader, each cluster marginalized over its four sigma points
     /// ([`PeerSigmaPoints`], made once per reading) instead of linearized: four exps per cluster
     /// and particle instead of one. It is no closer to the exact integral than the linearization
     /// on the shapes tested below; what it does to the cooperative filter is measured in the
@@ -465,6 +519,38 @@ mod tests {
                 approx_err < 0.5 * point_err,
                 "mean {mean:?}: the spread must matter: {approx_err} vs point {point_err}"
             );
+        }
+    }
+
+    /// The loop over every reader is the one-reader likelihood, to the bit, with and without a
+    /// floor.
+    #[test]
+    fn the_peer_likelihood_over_many_readers_is_the_one_reader_one() {
+        let mut peer = gaussian_peer([6.0, 3.0], [3.0, 1.0, 1.5]);
+        peer.clusters.push(SummaryCluster {
+            weight: 0.3,
+            mean_m: [-4.0, 8.0],
+            cov_m2: [0.5, 0.0, 2.0],
+        });
+        peer.clusters[0].weight = 0.7;
+        let spread = PeerSpread {
+            share: 2.0,
+            drift_sigma_m_per_sqrt_s: 1.0,
+            age_s: 0.7,
+        };
+        let readers: Vec<P2> = (0..37)
+            .map(|i| [f64::from(i) * 0.7 - 9.0, 12.0 - f64::from(i) * 0.45])
+            .collect();
+        for l in [
+            RssLikelihood::new(MODEL, 0.05),
+            RssLikelihood::new(MODEL, 0.05).truncated(Some(-80.0)),
+        ] {
+            let rss = -68.0;
+            let mut out = vec![0.0; readers.len()];
+            l.ln_peer_each(rss, &peer, spread, (&readers, 0.8), &mut Vec::new(), &mut out);
+            for (o, r) in out.iter().zip(&readers) {
+                assert_eq!(o.to_bits(), (0.8 * l.ln_peer(rss, *r, &peer, spread)).to_bits());
+            }
         }
     }
 
