@@ -1,11 +1,12 @@
-//! `exp`, `ln` and `Σ` in plain arithmetic, for the loops over every particle.
+//! `exp`, `ln`, `Σ` and the normal upper tail in plain arithmetic, for loops over every particle.
 //!
 //! The standard library's calls go to libm one value at a time, and they were most of a filter
 //! tick. These are branch-free (selects, not jumps) and use only additions, multiplications, one
 //! division and bit moves, so a loop over particles that calls them is vectorized by the compiler
-//! on any x86-64 or AArch64. Both stay within 2 ulp of the correctly rounded result over their
-//! whole range (tested below against the standard library), so the filter's arithmetic is that
-//! of libm up to the last bits, not an approximation of it.
+//! on any x86-64 or AArch64. `exp` and `ln` stay within 2 ulp of the correctly rounded result
+//! over their whole range (tested below against the standard library), so the filter's
+//! arithmetic is that of libm up to the last bits, not an approximation of it. The upper tail is
+//! Numerical Recipes' fit (relative error below 1.2·10⁻⁷).
 
 #![allow(
     clippy::excessive_precision,
@@ -97,6 +98,23 @@ fn ln_scaled(xs: f64, scale_log2: f64) -> f64 {
     e * LN2_HI - ((hfsq - (s * (hfsq + r) + e * LN2_LO)) - f)
 }
 
+/// `P(X ≥ x)` for a standard normal X (`erfc` by the Chebyshev fit of Numerical Recipes,
+/// relative error below 1.2e-7).
+#[inline(always)]
+pub fn upper_tail(x: f64) -> f64 {
+    let z = x.abs() / std::f64::consts::SQRT_2;
+    let t = 1.0 / (1.0 + 0.5 * z);
+    let poly = -z * z - 1.265_512_23
+        + t * (1.000_023_68
+            + t * (0.374_091_96
+                + t * (0.096_784_18
+                    + t * (-0.186_288_06
+                        + t * (0.278_868_07
+                            + t * (-1.135_203_98 + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
+    let erfc = t * exp(poly);
+    if x >= 0.0 { 0.5 * erfc } else { 1.0 - 0.5 * erfc }
+}
+
 /// `Σ xs` in eight interleaved partial sums: independent additions that pipeline and vectorize
 /// (one running sum waits on every addition), in a fixed order, so the result is deterministic.
 #[inline]
@@ -171,5 +189,13 @@ mod tests {
             assert_eq!(ln_normal(x).to_bits(), ln(x).to_bits(), "{x}");
         }
         assert_eq!(ln_normal(f64::MIN_POSITIVE), ln(f64::MIN_POSITIVE));
+    }
+
+    #[test]
+    fn the_upper_tail_is_the_normal_one() {
+        assert!((upper_tail(0.0) - 0.5).abs() < 1e-7);
+        assert!((upper_tail(1.959_964) - 0.025).abs() < 1e-6);
+        assert!((upper_tail(-1.0) - 0.841_344_7).abs() < 1e-6);
+        assert!(upper_tail(40.0) >= 0.0 && upper_tail(-40.0) <= 1.0);
     }
 }

@@ -86,6 +86,9 @@ pub struct FloorMap {
     rows: usize,
     /// For each grid cell, the walls whose bounding box overlaps it.
     cells: Vec<Vec<u32>>,
+    /// Each wall's bounding box `[x_min, y_min, x_max, y_max]`: a segment whose box misses it
+    /// cannot touch the wall, which four comparisons tell before the intersection test.
+    boxes_m: Vec<[f64; 4]>,
 }
 
 impl FloorMap {
@@ -117,7 +120,12 @@ impl FloorMap {
             });
         }
         let (cols, rows) = (cols_f as usize, rows_f as usize);
+        let boxes_m = walls_m
+            .iter()
+            .map(|[a, b]| [a[0].min(b[0]), a[1].min(b[1]), a[0].max(b[0]), a[1].max(b[1])])
+            .collect();
         let mut map = FloorMap {
+            boxes_m,
             walls_m,
             bounds_m,
             cell_m,
@@ -179,9 +187,14 @@ impl FloorMap {
         if (c1 - c0 + 1) * (r1 - r0 + 1) > 16 {
             return self.walls_m.iter().any(|w| segments_intersect(a, b, w[0], w[1]));
         }
+        let [x0, y0, x1, y1] = [a[0].min(b[0]), a[1].min(b[1]), a[0].max(b[0]), a[1].max(b[1])];
         for r in r0..=r1 {
             for c in c0..=c1 {
                 for &i in &self.cells[r * self.cols + c] {
+                    let [wx0, wy0, wx1, wy1] = self.boxes_m[i as usize];
+                    if wx0 > x1 || wx1 < x0 || wy0 > y1 || wy1 < y0 {
+                        continue;
+                    }
                     let w = &self.walls_m[i as usize];
                     if segments_intersect(a, b, w[0], w[1]) {
                         return true;

@@ -51,12 +51,13 @@ pub use clustering::{Cluster, ClusterSeed};
 pub use config::{
     AgentConfig, ConfigError, Cooperation, DoubleCounting, FilterConfig, MAX_PARTICLES, Variant, validate_filter,
 };
+pub use fast_math::upper_tail;
 pub use floor_map::{FLOOR_CELL_M, FloorMap, FloorSpec, MapError};
 pub use geometry::{dist_m, segments_intersect};
 pub use group::Group;
 pub use inbox::{Delivery, DeliveryError, Inbox};
 pub use joint::UserBelief;
-pub use likelihood::{RangeModel, upper_tail};
+pub use likelihood::RangeModel;
 pub use link_memory::Coherence;
 pub use motion::{StepEvent, replay_steps};
 pub use output::{AgentOutput, Recovery, RecoveryKind};

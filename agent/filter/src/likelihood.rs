@@ -5,7 +5,7 @@
 //! All are robust: a Gaussian in the residual mixed with a small uniform floor, so one reading
 //! through an unmodelled wall (or one multipath range) cannot kill every particle.
 
-use crate::fast_math;
+use crate::fast_math::{self, upper_tail};
 use crate::lookup;
 use crate::path_loss::{MIN_DIST_M, PathLossModel};
 use coloc_types::{BeliefSummary, P2};
@@ -114,23 +114,6 @@ pub struct RssLikelihood {
     /// Readings below this are never reported: the reading's model is then the Gaussian
     /// truncated there (`None`: untruncated).
     floor_dbm: Option<f64>,
-}
-
-/// `P(X ≥ x)` for a standard normal X (`erfc` by the Chebyshev fit of Numerical Recipes,
-/// relative error below 1.2e-7).
-#[inline(always)]
-pub fn upper_tail(x: f64) -> f64 {
-    let z = x.abs() / std::f64::consts::SQRT_2;
-    let t = 1.0 / (1.0 + 0.5 * z);
-    let poly = -z * z - 1.265_512_23
-        + t * (1.000_023_68
-            + t * (0.374_091_96
-                + t * (0.096_784_18
-                    + t * (-0.186_288_06
-                        + t * (0.278_868_07
-                            + t * (-1.135_203_98 + t * (1.488_515_87 + t * (-0.822_152_23 + t * 0.170_872_77))))))));
-    let erfc = t * fast_math::exp(poly);
-    if x >= 0.0 { 0.5 * erfc } else { 1.0 - 0.5 * erfc }
 }
 
 /// The smallest detection probability a truncated reading is divided by: a particle so far that
@@ -587,14 +570,6 @@ mod tests {
         // particle.
         assert_eq!(at(30.0), at(40.0));
         assert!(at(30.0).is_finite());
-    }
-
-    #[test]
-    fn the_upper_tail_is_the_normal_one() {
-        assert!((upper_tail(0.0) - 0.5).abs() < 1e-7);
-        assert!((upper_tail(1.959_964) - 0.025).abs() < 1e-6);
-        assert!((upper_tail(-1.0) - 0.841_344_7).abs() < 1e-6);
-        assert!(upper_tail(40.0) >= 0.0 && upper_tail(-40.0) <= 1.0);
     }
 
     /// A reading just above the floor is what a far tag gives when it is heard at all: the

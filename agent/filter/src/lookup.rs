@@ -7,8 +7,7 @@
 //! both tables here; tested below), and the pieces join without a step. The tables are built
 //! from this crate's own `exp` and `ln`, so they are the same bits on every machine.
 
-use crate::fast_math;
-use crate::likelihood::upper_tail;
+use crate::fast_math::{self, upper_tail};
 use std::sync::LazyLock;
 
 /// A power of two: an index masked by `CELLS − 1` needs no bounds check, so the loops that read
