@@ -86,8 +86,7 @@ pub struct FloorMap {
     rows: usize,
     /// For each grid cell, the walls whose bounding box overlaps it.
     cells: Vec<Vec<u32>>,
-    /// Each wall's bounding box `[x_min, y_min, x_max, y_max]`: a segment whose box misses it
-    /// cannot touch the wall, which four comparisons tell before the intersection test.
+    /// Each wall's bounding box `[x_min, y_min, x_max, y_max]`.
     boxes_m: Vec<[f64; 4]>,
 }
 
@@ -185,24 +184,31 @@ impl FloorMap {
         let (c0, r0, c1, r1) = self.cell_range(a, b);
         // Long segments cover many cells and would test the same wall repeatedly; a scan is cheaper.
         if (c1 - c0 + 1) * (r1 - r0 + 1) > 16 {
-            return self.walls_m.iter().any(|w| segments_intersect(a, b, w[0], w[1]));
+            return (0..self.walls_m.len()).any(|i| self.touches(i, a, b));
         }
-        let [x0, y0, x1, y1] = [a[0].min(b[0]), a[1].min(b[1]), a[0].max(b[0]), a[1].max(b[1])];
         for r in r0..=r1 {
             for c in c0..=c1 {
-                for &i in &self.cells[r * self.cols + c] {
-                    let [wx0, wy0, wx1, wy1] = self.boxes_m[i as usize];
-                    if wx0 > x1 || wx1 < x0 || wy0 > y1 || wy1 < y0 {
-                        continue;
-                    }
-                    let w = &self.walls_m[i as usize];
-                    if segments_intersect(a, b, w[0], w[1]) {
-                        return true;
-                    }
+                if self.cells[r * self.cols + c]
+                    .iter()
+                    .any(|&i| self.touches(i as usize, a, b))
+                {
+                    return true;
                 }
             }
         }
         false
+    }
+
+    /// Whether wall `i` touches the segment `a`–`b`; a segment whose bounding box misses the
+    /// wall's cannot, which four comparisons tell before the intersection test.
+    #[inline]
+    fn touches(&self, i: usize, a: P2, b: P2) -> bool {
+        let [wx0, wy0, wx1, wy1] = self.boxes_m[i];
+        if wx0 > a[0].max(b[0]) || wx1 < a[0].min(b[0]) || wy0 > a[1].max(b[1]) || wy1 < a[1].min(b[1]) {
+            return false;
+        }
+        let w = &self.walls_m[i];
+        segments_intersect(a, b, w[0], w[1])
     }
 
     /// Whether no wall lies between `a` and `b`.
@@ -212,10 +218,7 @@ impl FloorMap {
 
     /// How many walls the segment `a`–`b` crosses (for the simulated radio world).
     pub fn walls_crossed(&self, a: P2, b: P2) -> usize {
-        self.walls_m
-            .iter()
-            .filter(|w| segments_intersect(a, b, w[0], w[1]))
-            .count()
+        (0..self.walls_m.len()).filter(|&i| self.touches(i, a, b)).count()
     }
 }
 
