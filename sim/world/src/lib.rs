@@ -9,6 +9,7 @@
 //! It produces the vocabulary's samples (`coloc-types`) and knows nothing of agents,
 //! transports or runs.
 
+mod cosine;
 mod scenario;
 mod world;
 

@@ -4,6 +4,7 @@
 //! antennas fade independently on top of a shared shadowing, weak beacons are lost below the
 //! reader's sensitivity, tags differ in transmit level, and the phone sways and lags in turns.
 
+use crate::cosine;
 use crate::scenario::{GaitModel, RadioSection, Scenario, UserSection};
 use coloc_filter::{FloorMap, GRAVITY_MPS2, Stream, dist_m, stream};
 use coloc_types::{AccelSample, MagSample, P2, RfidReading, TagId, UserId};
@@ -292,6 +293,8 @@ fn phone_signals(sc: &Scenario, i: usize, walk: &Walk, seed: u64, end_s: f64) ->
 struct RandomField {
     /// (frequency, phase) per feature; a time field uses only the first frequency component.
     features: Vec<([f64; 2], f64)>,
+    /// The largest |frequency| per axis: how large an argument of the cosines can be.
+    max_k: [f64; 2],
 }
 
 impl RandomField {
@@ -307,16 +310,26 @@ impl RandomField {
                 ];
                 (k, rng.random::<f64>() * TAU)
             })
-            .collect();
-        RandomField { features }
+            .collect::<Vec<_>>();
+        let max_k = [0, 1].map(|a| features.iter().map(|(k, _)| k[a].abs()).fold(0.0, f64::max));
+        RandomField { features, max_k }
     }
 
     fn at(&self, x: [f64; 2]) -> f64 {
-        let sum: f64 = self
-            .features
-            .iter()
-            .map(|(k, ph)| (k[0] * x[0] + k[1] * x[1] + ph).cos())
-            .sum();
+        let arg = |(k, ph): &([f64; 2], f64)| k[0] * x[0] + k[1] * x[1] + ph;
+        // A feature of a very high frequency (rare: its draw divides by a near-zero normal) puts
+        // the argument beyond what the vectorized cosine reduces accurately.
+        let largest = self.max_k[0] * x[0].abs() + self.max_k[1] * x[1].abs() + TAU;
+        let sum: f64 = if largest <= cosine::MAX_ARG {
+            // The cosines first (a loop that vectorizes), then their sum in order.
+            let mut c = [0.0; Self::FEATURES];
+            for (c, f) in c.iter_mut().zip(&self.features) {
+                *c = cosine::cos(arg(f));
+            }
+            c.iter().sum()
+        } else {
+            self.features.iter().map(|f| arg(f).cos()).sum()
+        };
         sum * (2.0 / Self::FEATURES as f64).sqrt()
     }
 }
