@@ -15,7 +15,6 @@ pub const MAX_ARG: f64 = 1e6;
 /// 1.5 · 2⁵²: adding it rounds a double of magnitude below 2⁵¹ to an integer, kept in the low
 /// bits of the sum's mantissa.
 const ROUND_MAGIC: f64 = 6_755_399_441_055_744.0;
-const TWO_OVER_PI: f64 = 6.366_197_723_675_813_824_33e-1;
 /// π/2 in two parts: the first 33 bits (so that n · PIO2_1 is exact for n < 2²⁰), the rest.
 const PIO2_1: f64 = 1.570_796_326_734_125_614_17;
 const PIO2_1T: f64 = 6.077_100_506_506_192_249_32e-11;
@@ -24,7 +23,7 @@ const PIO2_1T: f64 = 6.077_100_506_506_192_249_32e-11;
 #[inline(always)]
 pub fn cos(x: f64) -> f64 {
     // x = n·π/2 + r, |r| ≤ π/4.
-    let shifted = x * TWO_OVER_PI + ROUND_MAGIC;
+    let shifted = x * std::f64::consts::FRAC_2_PI + ROUND_MAGIC;
     let n = shifted - ROUND_MAGIC;
     let r = (x - n * PIO2_1) - n * PIO2_1T;
     let quadrant = shifted.to_bits() & 3;
