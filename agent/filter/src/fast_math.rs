@@ -131,7 +131,7 @@ pub(crate) fn sum(xs: &[f64]) -> f64 {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
 
     /// The distance in units in the last place between two finite doubles of one sign.
@@ -140,7 +140,7 @@ mod tests {
     }
 
     /// Values spread evenly in bit pattern (so in magnitude) and uniformly in [lo, hi].
-    fn samples(lo: f64, hi: f64) -> impl Iterator<Item = f64> {
+    pub(crate) fn samples(lo: f64, hi: f64) -> impl Iterator<Item = f64> {
         let mut state = 0x2545_F491_4F6C_DD1Du64;
         (0..400_000).map(move |_| {
             state ^= state << 13;

@@ -118,20 +118,10 @@ pub(crate) fn ln_upper_tail() -> &'static CubicTable {
 mod tests {
     use super::*;
 
-    /// Points spread over `[lo, hi]`, cell ends and middles included.
+    /// Points spread over `[lo, hi]`, and an even grid over it that lands on cell ends.
     fn points(lo: f64, hi: f64) -> impl Iterator<Item = f64> {
-        let mut state = 0x9E37_79B9_7F4A_7C15u64;
-        (0..200_000).map(move |i| {
-            state ^= state << 13;
-            state ^= state >> 7;
-            state ^= state << 17;
-            let u = (state >> 11) as f64 / (1u64 << 53) as f64;
-            if i % 4 == 0 {
-                lo + (hi - lo) * (i as f64 / 200_000.0)
-            } else {
-                lo + (hi - lo) * u
-            }
-        })
+        let grid = (0..=50_000).map(move |i| lo + (hi - lo) * f64::from(i) / 50_000.0);
+        crate::fast_math::tests::samples(lo, hi).chain(grid)
     }
 
     #[test]
