@@ -8,7 +8,9 @@
 //! vertical bounce, i.e. one step) and one RFID reading per anchor.
 //!
 //! Run with `cargo bench -p coloc-filter --bench filter_step`; criterion's `thrpt` is particle·reading
-//! evaluations per second (particles × 7 readings per tick), on one core.
+//! evaluations per second (particles × 7 readings per tick), on one core. `benches/compare.sh
+//! OLD_REV` runs it beside an older revision's and beside the plain numpy filter of
+//! `benches/numpy_filter.py`, alternated, on a machine whose speed drifts.
 
 #![allow(clippy::disallowed_methods, reason = "a benchmark measures wall time")]
 
