@@ -43,6 +43,7 @@ pub enum ClusterSeed {
 /// only at the cells around it instead of rescanning every particle several times per cluster.
 /// Sums run in the grid's order (cell by cell), not in particle order: the result equals the
 /// plain scan's up to rounding.
+#[cfg(test)]
 pub(crate) fn cluster_from(
     positions: &[P2],
     weights: &[f64],
@@ -51,9 +52,29 @@ pub(crate) fn cluster_from(
     map: Option<&FloorMap>,
     seed_at: ClusterSeed,
 ) -> Vec<Cluster> {
-    let Some(mut grid) = Grid::new(positions, weights, radius_m) else {
+    cluster_with(
+        &mut Grid::default(),
+        positions,
+        weights,
+        (radius_m, max_clusters),
+        map,
+        seed_at,
+    )
+}
+
+/// [`cluster_from`] on `grid`'s buffers (a filter keeps one from tick to tick, so that clustering
+/// allocates nothing once they have grown); `limits` is (radius, most clusters).
+pub(crate) fn cluster_with(
+    grid: &mut Grid,
+    positions: &[P2],
+    weights: &[f64],
+    (radius_m, max_clusters): (f64, usize),
+    map: Option<&FloorMap>,
+    seed_at: ClusterSeed,
+) -> Vec<Cluster> {
+    if !grid.fill(positions, weights, radius_m) {
         return Vec::new();
-    };
+    }
     let r2 = radius_m * radius_m;
     let mut clusters = Vec::new();
     while clusters.len() < max_clusters && grid.remaining > 0 {
@@ -87,17 +108,20 @@ pub(crate) fn cluster_from(
             syy += wi * dy * dy;
             n += u32::from(joins);
         };
-        take(&mut grid, anchor, true);
-        let ranges: Vec<_> = grid.ranges(c, radius_m).collect();
-        for range in ranges {
+        take(grid, anchor, true);
+        let mut ranges = std::mem::take(&mut grid.query);
+        ranges.clear();
+        ranges.extend(grid.ranges(c, radius_m));
+        for range in ranges.drain(..) {
             for j in range {
                 let p = grid.pos(j);
                 let (dx, dy) = (p[0] - c[0], p[1] - c[1]);
                 let joins = !grid.taken[j] & (dx * dx + dy * dy <= r2);
                 let joins = joins && map.is_none_or(|m| m.line_of_sight(c, p));
-                take(&mut grid, j, joins);
+                take(grid, j, joins);
             }
         }
+        grid.query = ranges;
         let (mx, my) = (sx / w, sy / w);
         clusters.push(Cluster {
             weight: w,
@@ -117,7 +141,8 @@ pub(crate) fn cluster_from(
 /// `(⌊x / r⌋, ⌊y / r⌋)`), stored cell by cell (row-major over the particles' bounding box, in
 /// particle order within a cell). Taken particles are moved out of their cell's live range
 /// before each cluster, so later clusters do not wade through earlier ones.
-struct Grid {
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Grid {
     cell_m: f64,
     ix0: i64,
     iy0: i64,
@@ -137,6 +162,10 @@ struct Grid {
     sum: Vec<f64>,
     dirty: Vec<bool>,
     remaining: usize,
+    /// Scratch: the live particles' indices and cells while filling, a cluster's cell ranges.
+    alive: Vec<usize>,
+    cells: Vec<(i64, i64)>,
+    query: Vec<std::ops::Range<usize>>,
 }
 
 /// Grid queries widen their box by this fraction of the cell, so that rounding at a cell's edge
@@ -144,58 +173,65 @@ struct Grid {
 const QUERY_SLACK: f64 = 1e-9;
 
 impl Grid {
-    /// `None` when no particle has a positive weight.
-    fn new(positions: &[P2], weights: &[f64], cell_m: f64) -> Option<Self> {
+    /// Buckets `positions` anew, reusing the buffers; `false` when no particle has a positive
+    /// weight.
+    fn fill(&mut self, positions: &[P2], weights: &[f64], cell_m: f64) -> bool {
         // Dead particles never join a cluster.
-        let alive: Vec<usize> = (0..positions.len())
-            .filter(|&i| weights[i] > 0.0 && positions[i].iter().all(|v| v.is_finite()))
-            .collect();
+        self.alive.clear();
+        self.alive
+            .extend((0..positions.len()).filter(|&i| weights[i] > 0.0 && positions[i].iter().all(|v| v.is_finite())));
         let cell = |v: f64| (v / cell_m).floor() as i64;
-        let cells: Vec<(i64, i64)> = alive
-            .iter()
-            .map(|&i| (cell(positions[i][0]), cell(positions[i][1])))
-            .collect();
-        let (ix0, ix1) = (cells.iter().map(|c| c.0).min()?, cells.iter().map(|c| c.0).max()?);
-        let (iy0, iy1) = (cells.iter().map(|c| c.1).min()?, cells.iter().map(|c| c.1).max()?);
+        self.cells.clear();
+        self.cells.extend(
+            self.alive
+                .iter()
+                .map(|&i| (cell(positions[i][0]), cell(positions[i][1]))),
+        );
+        let cells = &self.cells;
+        let (Some(ix0), Some(ix1)) = (cells.iter().map(|c| c.0).min(), cells.iter().map(|c| c.0).max()) else {
+            return false;
+        };
+        let (Some(iy0), Some(iy1)) = (cells.iter().map(|c| c.1).min(), cells.iter().map(|c| c.1).max()) else {
+            return false;
+        };
         let (nx, ny) = ((ix1 - ix0 + 1) as usize, (iy1 - iy0 + 1) as usize);
-        let ids: Vec<usize> = cells
-            .iter()
-            .map(|&(x, y)| (y - iy0) as usize * nx + (x - ix0) as usize)
-            .collect();
+        let id = |&(x, y): &(i64, i64)| (y - iy0) as usize * nx + (x - ix0) as usize;
         // A counting sort by cell keeps particle order within each cell.
-        let mut start = vec![0usize; nx * ny + 1];
-        for &k in &ids {
-            start[k + 1] += 1;
+        self.start.clear();
+        self.start.resize(nx * ny + 1, 0);
+        for c in cells {
+            self.start[id(c) + 1] += 1;
         }
         for k in 0..nx * ny {
-            start[k + 1] += start[k];
+            self.start[k + 1] += self.start[k];
         }
-        let mut end = start[..nx * ny].to_vec();
-        let mut index = vec![0; alive.len()];
-        let mut cell_of = vec![0; alive.len()];
-        for (&i, &k) in alive.iter().zip(&ids) {
-            index[end[k]] = i;
-            cell_of[end[k]] = k;
-            end[k] += 1;
+        self.end.clear();
+        self.end.extend_from_slice(&self.start[..nx * ny]);
+        let n = self.alive.len();
+        self.index.clear();
+        self.index.resize(n, 0);
+        self.cell_of.clear();
+        self.cell_of.resize(n, 0);
+        for (&i, c) in self.alive.iter().zip(cells) {
+            let k = id(c);
+            self.index[self.end[k]] = i;
+            self.cell_of[self.end[k]] = k;
+            self.end[k] += 1;
         }
-        Some(Grid {
-            cell_m,
-            ix0,
-            iy0,
-            nx,
-            ny,
-            x: index.iter().map(|&i| positions[i][0]).collect(),
-            y: index.iter().map(|&i| positions[i][1]).collect(),
-            w: index.iter().map(|&i| weights[i]).collect(),
-            taken: vec![false; alive.len()],
-            sum: vec![0.0; nx * ny],
-            dirty: vec![true; nx * ny],
-            remaining: alive.len(),
-            start,
-            end,
-            index,
-            cell_of,
-        })
+        self.x.clear();
+        self.x.extend(self.index.iter().map(|&i| positions[i][0]));
+        self.y.clear();
+        self.y.extend(self.index.iter().map(|&i| positions[i][1]));
+        self.w.clear();
+        self.w.extend(self.index.iter().map(|&i| weights[i]));
+        self.taken.clear();
+        self.taken.resize(n, false);
+        self.sum.clear();
+        self.sum.resize(nx * ny, 0.0);
+        self.dirty.clear();
+        self.dirty.resize(nx * ny, true);
+        (self.cell_m, self.ix0, self.iy0, self.nx, self.ny, self.remaining) = (cell_m, ix0, iy0, nx, ny, n);
+        true
     }
 
     fn pos(&self, j: usize) -> P2 {

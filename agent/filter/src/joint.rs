@@ -5,7 +5,7 @@
 //! positions, a reading between two users weights the tuple by their distance *within* it, and a
 //! step through a wall by any one user kills the whole tuple (§2.6).
 
-use crate::clustering::{Cluster, cluster_from};
+use crate::clustering::{Cluster, Grid, cluster_with};
 use crate::compass::wrap_angle;
 use crate::config::FilterConfig;
 use crate::evidence::EvidenceGrid;
@@ -130,7 +130,11 @@ pub struct JointFilter {
     scratch: Scratch,
 }
 
-/// Buffers reused from reading to reading, so that weighting allocates nothing.
+/// The credible radius's buffers: the live particles' (squared distance, weight), one bin's.
+type RadiusBuffers = (Vec<(f64, f64)>, Vec<(f64, f64)>);
+
+/// Buffers reused from reading to reading and tick to tick, so that weighting and the estimate
+/// allocate nothing once they have grown.
 #[derive(Debug, Clone, Default)]
 struct Scratch {
     /// A reading's log-likelihood per particle.
@@ -140,6 +144,10 @@ struct Scratch {
     /// Each particle's linear weight before and after the reading.
     before: Vec<f64>,
     after: Vec<f64>,
+    /// The normalized weights, the clustering grid and the credible radius's buffers.
+    weights: Vec<f64>,
+    grid: Grid,
+    radius: RadiusBuffers,
 }
 
 impl JointFilter {
@@ -571,7 +579,9 @@ impl JointFilter {
         let Some(set) = self.set.as_mut() else {
             return (Vec::new(), false);
         };
-        let weights = set.weights();
+        let scratch = &mut self.scratch;
+        set.weights_into(&mut scratch.weights);
+        let weights = &scratch.weights;
         let mut beliefs = Vec::with_capacity(self.users);
         for u in 0..self.users {
             let own;
@@ -581,21 +591,21 @@ impl JointFilter {
                 own = set.user_positions(u);
                 &own
             };
-            let clusters = cluster_from(
+            let clusters = cluster_with(
+                &mut scratch.grid,
                 positions,
-                &weights,
-                f.cluster_radius_m,
-                f.max_clusters,
+                weights,
+                (f.cluster_radius_m, f.max_clusters),
                 map,
                 f.cluster_seed,
             );
             let credible90_m = clusters.first().map_or(f64::INFINITY, |best| {
-                credible_radius_m(positions, &weights, best.mean_m, 0.9)
+                credible_radius_m(positions, weights, best.mean_m, 0.9, &mut scratch.radius)
             });
             if let Some(best) = clusters.first() {
                 self.last_estimate_m[u] = Some(best.mean_m);
             }
-            let (mean_m, cov_m2) = moments(positions, &weights);
+            let (mean_m, cov_m2) = moments(positions, weights);
             beliefs.push(UserBelief {
                 clusters,
                 credible90_m,
@@ -603,7 +613,7 @@ impl JointFilter {
                 cov_m2,
             });
         }
-        let ess = ParticleSet::ess(&weights);
+        let ess = ParticleSet::ess(weights);
         // Equal weights give 1 + a few ulps.
         self.ess_fraction = if ess.is_finite() {
             (ess / set.len() as f64).min(1.0)
@@ -620,9 +630,9 @@ impl JointFilter {
                     min: f.particles,
                     max: f.kld_max_particles,
                 };
-                set.resample_kld(&weights, kld, &mut self.rng);
+                set.resample_kld(weights, kld, &mut self.rng);
             } else {
-                set.resample_systematic(&weights, &mut self.rng);
+                set.resample_systematic(weights, &mut self.rng);
             }
             self.draw_afresh();
         }
@@ -680,15 +690,19 @@ fn moments(positions: &[P2], weights: &[f64]) -> (P2, [[f64; 2]; 2]) {
 /// Not by sorting every particle by distance: their weights are binned by squared distance, and
 /// only the bin where the cumulative weight crosses `mass` is sorted. The same radius as a full
 /// sort, up to the rounding of sums taken in another order.
-fn credible_radius_m(positions: &[P2], weights: &[f64], centre_m: P2, mass: f64) -> f64 {
+/// `buffers` are scratch space: the live particles' (squared distance, weight), and one bin's.
+fn credible_radius_m(positions: &[P2], weights: &[f64], centre_m: P2, mass: f64, buffers: &mut RadiusBuffers) -> f64 {
     const BINS: usize = 1024;
-    let live: Vec<(f64, f64)> = positions
-        .iter()
-        .zip(weights)
-        .filter(|(_, w)| **w > 0.0)
-        .map(|(p, w)| ((p[0] - centre_m[0]).powi(2) + (p[1] - centre_m[1]).powi(2), *w))
-        .filter(|(d2, _)| d2.is_finite())
-        .collect();
+    let (live, members) = (&mut buffers.0, &mut buffers.1);
+    live.clear();
+    live.extend(
+        positions
+            .iter()
+            .zip(weights)
+            .filter(|(_, w)| **w > 0.0)
+            .map(|(p, w)| ((p[0] - centre_m[0]).powi(2) + (p[1] - centre_m[1]).powi(2), *w))
+            .filter(|(d2, _)| d2.is_finite()),
+    );
     let Some(max_d2) = live.iter().map(|(d2, _)| *d2).reduce(f64::max) else {
         return f64::INFINITY;
     };
@@ -697,7 +711,7 @@ fn credible_radius_m(positions: &[P2], weights: &[f64], centre_m: P2, mass: f64)
     let per_bin = if max_d2 > 0.0 { BINS as f64 / max_d2 } else { 0.0 };
     let bin = |d2: f64| ((d2 * per_bin) as usize).min(BINS - 1);
     let mut mass_in = [0.0; BINS];
-    for &(d2, w) in &live {
+    for &(d2, w) in live.iter() {
         mass_in[bin(d2)] += w;
     }
     let mut acc = 0.0;
@@ -706,9 +720,10 @@ fn credible_radius_m(positions: &[P2], weights: &[f64], centre_m: P2, mass: f64)
             acc += m;
             continue;
         }
-        let mut members: Vec<(f64, f64)> = live.iter().copied().filter(|(d2, _)| bin(*d2) == b).collect();
+        members.clear();
+        members.extend(live.iter().copied().filter(|(d2, _)| bin(*d2) == b));
         members.sort_by(|a, b| a.0.total_cmp(&b.0));
-        for (d2, w) in members {
+        for &(d2, w) in members.iter() {
             acc += w;
             if acc >= target {
                 return d2.sqrt();
@@ -754,7 +769,7 @@ mod tests {
                     })
                     .or(by_dist.last())
                     .map_or(f64::INFINITY, |l| l.0);
-                let got = credible_radius_m(&positions, &weights, centre, mass);
+                let got = credible_radius_m(&positions, &weights, centre, mass, &mut Default::default());
                 assert!(
                     (got - want).abs() <= 1e-12 * want.max(1.0),
                     "case {case} mass {mass}: {got} vs {want}"
@@ -767,8 +782,15 @@ mod tests {
     fn credible_radius_holds_the_requested_mass() {
         let positions: Vec<P2> = (0..10).map(|i| [f64::from(i), 0.0]).collect();
         let weights = vec![0.1; 10];
-        assert_eq!(credible_radius_m(&positions, &weights, [0.0, 0.0], 0.9), 8.0);
-        assert_eq!(credible_radius_m(&positions, &weights, [0.0, 0.0], 0.05), 0.0);
+        let mut buffers = RadiusBuffers::default();
+        assert_eq!(
+            credible_radius_m(&positions, &weights, [0.0, 0.0], 0.9, &mut buffers),
+            8.0
+        );
+        assert_eq!(
+            credible_radius_m(&positions, &weights, [0.0, 0.0], 0.05, &mut buffers),
+            0.0
+        );
     }
 
     #[test]

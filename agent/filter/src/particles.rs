@@ -114,12 +114,19 @@ impl ParticleSet {
 
     /// Normalized linear weights (sum 1). Call after a successful [`ParticleSet::normalize`].
     pub fn weights(&self) -> Vec<f64> {
-        let mut w: Vec<f64> = self.log_w.iter().map(|l| fast_math::exp(*l)).collect();
-        let s = fast_math::sum(&w);
-        for v in &mut w {
+        let mut w = Vec::with_capacity(self.len());
+        self.weights_into(&mut w);
+        w
+    }
+
+    /// [`ParticleSet::weights`] into `w`'s buffer.
+    pub fn weights_into(&self, w: &mut Vec<f64>) {
+        w.clear();
+        w.extend(self.log_w.iter().map(|l| fast_math::exp(*l)));
+        let s = fast_math::sum(w);
+        for v in w.iter_mut() {
             *v /= s;
         }
-        w
     }
 
     pub fn ess(weights: &[f64]) -> f64 {
