@@ -15,7 +15,7 @@ use crate::geometry::dist_m;
 use crate::known::KnownReading;
 use crate::motion::StepEvent;
 use crate::output::{Recovery, RecoveryKind};
-use crate::particles::{Kld, ParticleSet};
+use crate::particles::{Kld, ParticleSet, Spare};
 use crate::rng::Stream;
 use coloc_types::P2;
 use rand::Rng;
@@ -144,10 +144,12 @@ struct Scratch {
     /// Each particle's linear weight before and after the reading.
     before: Vec<f64>,
     after: Vec<f64>,
-    /// The normalized weights, the clustering grid and the credible radius's buffers.
+    /// The normalized weights, the clustering grid, the credible radius's and resampling's
+    /// buffers.
     weights: Vec<f64>,
     grid: Grid,
     radius: RadiusBuffers,
+    spare: Spare,
 }
 
 impl JointFilter {
@@ -632,7 +634,7 @@ impl JointFilter {
                 };
                 set.resample_kld(weights, kld, &mut self.rng);
             } else {
-                set.resample_systematic(weights, &mut self.rng);
+                set.resample_systematic_with(weights, &mut self.rng, &mut scratch.spare);
             }
             self.draw_afresh();
         }

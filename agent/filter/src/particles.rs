@@ -133,15 +133,27 @@ impl ParticleSet {
         1.0 / weights.iter().map(|w| w * w).sum::<f64>()
     }
 
+    /// [`ParticleSet::resample_systematic_with`] on buffers of its own.
+    #[cfg(test)]
+    pub fn resample_systematic<R: Rng>(&mut self, weights: &[f64], rng: &mut R) {
+        self.resample_systematic_with(weights, rng, &mut Spare::default());
+    }
+
     /// Systematic resampling: one uniform draw, N evenly spaced pointers; low variance and O(N).
     /// Whole tuples are copied, so the users' positions stay correlated as the weights made them.
-    pub fn resample_systematic<R: Rng>(&mut self, weights: &[f64], rng: &mut R) {
-        let ancestors = systematic_ancestors(weights, rng);
-        let users = self.users;
-        self.pos_m = gather_tuples(&self.pos_m, &ancestors, users);
-        self.heading_bias_rad = gather_tuples(&self.heading_bias_rad, &ancestors, users);
-        self.step_scale_ln = gather_tuples(&self.step_scale_ln, &ancestors, users);
-        self.vel_mps = gather_tuples(&self.vel_mps, &ancestors, users);
+    /// They are gathered into `spare`'s buffers, which then trade places with the set's: a filter
+    /// that keeps `spare` allocates nothing to resample.
+    pub(crate) fn resample_systematic_with<R: Rng>(&mut self, weights: &[f64], rng: &mut R, spare: &mut Spare) {
+        systematic_ancestors_into(weights, weights.len(), rng, &mut spare.ancestors);
+        let (ancestors, users) = (&spare.ancestors, self.users);
+        gather_into(&self.pos_m, ancestors, users, &mut spare.pos_m);
+        std::mem::swap(&mut self.pos_m, &mut spare.pos_m);
+        gather_into(&self.vel_mps, ancestors, users, &mut spare.vel_mps);
+        std::mem::swap(&mut self.vel_mps, &mut spare.vel_mps);
+        for v in [&mut self.heading_bias_rad, &mut self.step_scale_ln] {
+            gather_into(v, ancestors, users, &mut spare.scalar);
+            std::mem::swap(v, &mut spare.scalar);
+        }
         self.log_w.iter_mut().for_each(|w| *w = 0.0);
     }
 
@@ -185,15 +197,34 @@ impl ParticleSet {
 }
 
 fn gather_tuples<T: Copy>(v: &[T], ancestors: &[usize], users: usize) -> Vec<T> {
+    let mut out = Vec::with_capacity(ancestors.len() * users);
+    gather_into(v, ancestors, users, &mut out);
+    out
+}
+
+/// The tuples of `v` (of `users` each) at `ancestors`, in order, into `out`.
+fn gather_into<T: Copy>(v: &[T], ancestors: &[usize], users: usize, out: &mut Vec<T>) {
+    out.clear();
     if users == 1 {
         // One user's sets (every agent's): a plain gather, which a flat map of one-element
         // slices does not compile to.
-        return ancestors.iter().map(|&j| v[j]).collect();
+        out.extend(ancestors.iter().map(|&j| v[j]));
+    } else {
+        out.extend(
+            ancestors
+                .iter()
+                .flat_map(|&j| v[j * users..(j + 1) * users].iter().copied()),
+        );
     }
-    ancestors
-        .iter()
-        .flat_map(|&j| v[j * users..(j + 1) * users].iter().copied())
-        .collect()
+}
+
+/// Buffers a filter keeps for resampling (see [`ParticleSet::resample_systematic_with`]).
+#[derive(Debug, Clone, Default)]
+pub(crate) struct Spare {
+    ancestors: Vec<usize>,
+    pos_m: Vec<P2>,
+    vel_mps: Vec<P2>,
+    scalar: Vec<f64>,
 }
 
 /// KLD-sampling's settings (see [`ParticleSet::resample_kld`]).
@@ -223,12 +254,19 @@ fn systematic_ancestors<R: Rng>(weights: &[f64], rng: &mut R) -> Vec<usize> {
 
 /// `count` systematic draws from `weights` (sorted by ancestor).
 fn systematic_ancestors_n<R: Rng>(weights: &[f64], count: usize, rng: &mut R) -> Vec<usize> {
+    let mut out = Vec::with_capacity(count);
+    systematic_ancestors_into(weights, count, rng, &mut out);
+    out
+}
+
+/// [`systematic_ancestors_n`] into `out`.
+fn systematic_ancestors_into<R: Rng>(weights: &[f64], count: usize, rng: &mut R, out: &mut Vec<usize>) {
     let n = weights.len();
     let step = 1.0 / count as f64;
     let mut u = rng.random::<f64>() * step;
     let mut cum = weights.first().copied().unwrap_or(0.0);
     let mut j = 0;
-    let mut out = Vec::with_capacity(count);
+    out.clear();
     for _ in 0..count {
         while u > cum && j + 1 < n {
             j += 1;
@@ -237,7 +275,6 @@ fn systematic_ancestors_n<R: Rng>(weights: &[f64], count: usize, rng: &mut R) ->
         out.push(j);
         u += step;
     }
-    out
 }
 
 #[cfg(test)]
