@@ -152,6 +152,20 @@ struct Scratch {
     spare: Spare,
 }
 
+impl Scratch {
+    /// `ln_each(positions of user u, out)` into `ln`, one entry per particle.
+    fn ln_at_user(&mut self, set: &ParticleSet, u: usize, ln_each: impl FnOnce(&[P2], &mut [f64])) {
+        self.ln.resize(set.len(), 0.0);
+        if set.users == 1 {
+            ln_each(&set.pos_m, &mut self.ln);
+        } else {
+            self.pos.clear();
+            self.pos.extend(set.pos_m.iter().skip(u).step_by(set.users));
+            ln_each(&self.pos, &mut self.ln);
+        }
+    }
+}
+
 impl JointFilter {
     pub fn new(users: usize, filter: FilterConfig, map: Arc<FloorMap>, use_map: bool, rng: Stream) -> Self {
         let evidence = (users == 1 && filter.lost_track_slow_rate > 0.0).then(|| EvidenceGrid::new(map.bounds_m()));
@@ -432,16 +446,8 @@ impl JointFilter {
     ) {
         let (slow, fast) = (self.filter.lost_track_slow_rate, self.filter.lost_track_fast_rate);
         let Some(set) = self.set.as_mut() else { return };
-        let n = set.len();
         let scratch = &mut self.scratch;
-        scratch.ln.resize(n, 0.0);
-        if set.users == 1 {
-            reading.ln_each(&set.pos_m, &mut scratch.ln);
-        } else {
-            scratch.pos.clear();
-            scratch.pos.extend(set.pos_m.iter().skip(u).step_by(set.users));
-            reading.ln_each(&scratch.pos, &mut scratch.ln);
-        }
+        scratch.ln_at_user(set, u, |ps, ln| reading.ln_each(ps, ln));
         let compare = self.filter.fused_fallback_ln_bf > 0.0;
         let cached_sum = self.sum_w.take();
         let watch = (slow > 0.0 || compare) && set.users == 1;
@@ -501,14 +507,7 @@ impl JointFilter {
         self.sum_w = None;
         let Some(set) = self.set.as_mut() else { return };
         let scratch = &mut self.scratch;
-        scratch.ln.resize(set.len(), 0.0);
-        if set.users == 1 {
-            ln_each(&set.pos_m, &mut scratch.ln);
-        } else {
-            scratch.pos.clear();
-            scratch.pos.extend(set.pos_m.iter().skip(u).step_by(set.users));
-            ln_each(&scratch.pos, &mut scratch.ln);
-        }
+        scratch.ln_at_user(set, u, ln_each);
         for (w, l) in set.log_w.iter_mut().zip(&scratch.ln) {
             *w += l;
         }
