@@ -5,6 +5,7 @@
 use crate::belief::summarize;
 use crate::config::{AgentConfig, ConfigError, DoubleCounting, heard_within, validate_filter, validate_models};
 use crate::events::{Event, merge, usable_rss_dbm};
+use crate::hearing::Hearing;
 use crate::joint::JointFilter;
 use crate::known::KnownReading;
 use crate::likelihood::{PeerSigmaPoints, PeerSpread, RangeLikelihood, RssLikelihood};
@@ -14,7 +15,7 @@ use crate::output::{AgentOutput, Recovery, RecoveryKind};
 #[cfg(test)]
 use crate::particles::ParticleSet;
 use crate::rng::stream;
-use coloc_types::{BeliefSummary, P2, RangeReading, RfidReading, SensorBatch};
+use coloc_types::{BeliefSummary, P2, RangeReading, RfidReading, SensorBatch, TagId, UserId};
 use std::sync::Arc;
 
 /// One user's filter. See the crate docs for what a step does.
@@ -43,6 +44,10 @@ pub struct Agent {
     heading_rad: Option<f64>,
     /// Scratch for the peer likelihood's per-particle sums.
     peer_sums: Vec<f64>,
+    /// The peers heard lately, for local cooperation.
+    hearing: Hearing,
+    /// Scratch: the summaries a local step fuses.
+    local_peers: Vec<BeliefSummary>,
 }
 
 impl Agent {
@@ -99,6 +104,8 @@ impl Agent {
             range_links: LinkMemory::default(),
             heading_rad: None,
             peer_sums: Vec::new(),
+            hearing: Hearing::default(),
+            local_peers: Vec::new(),
         })
     }
 
@@ -152,10 +159,51 @@ impl Agent {
         self.filter.particles()
     }
 
+    /// The user this agent localizes.
+    pub fn user(&self) -> UserId {
+        self.cfg.user
+    }
+
+    /// With local cooperation (`filter.peer_max_fused` > 0), the tags of the peers whose
+    /// summaries the step over `batch` fuses (`hearing`: heard lately, the strongest first);
+    /// `None`: every peer's. A transport subscribes to these peers; [`Agent::step`] ignores the
+    /// summaries of any other.
+    pub fn wanted_peer_tags(&mut self, batch: &SensorBatch) -> Option<&[TagId]> {
+        let c = self.cfg.cooperation.as_ref()?;
+        let f = &self.cfg.filter;
+        if f.peer_max_fused == 0 {
+            return None;
+        }
+        let anchors = &self.cfg.anchors;
+        let known = |t: TagId| c.tags.contains(&t) || anchors.iter().any(|a| a.0 == t);
+        let max_age_ns = (f.peer_max_age_s * 1e9) as u64;
+        Some(self.hearing.wanted(batch, known, max_age_ns, f.peer_max_fused))
+    }
+
     /// One step over `batch` (everything the phone delivered since the previous step), fusing
     /// readings of the peers' tags against `peers`, the latest summary received from each peer
-    /// (stale ones are ignored).
+    /// (stale ones are ignored, and with local cooperation those of peers not wanted).
     pub fn step(&mut self, batch: &SensorBatch, peers: &[BeliefSummary]) -> AgentOutput {
+        let mut local = std::mem::take(&mut self.local_peers);
+        let peers = match self.wanted_peer_tags(batch) {
+            Some(wanted) => {
+                local.clear();
+                local.extend(
+                    peers
+                        .iter()
+                        .filter(|s| s.tags.iter().any(|t| wanted.contains(t)))
+                        .cloned(),
+                );
+                &local[..]
+            }
+            None => peers,
+        };
+        let out = self.step_with(batch, peers);
+        self.local_peers = local;
+        out
+    }
+
+    fn step_with(&mut self, batch: &SensorBatch, peers: &[BeliefSummary]) -> AgentOutput {
         let mut out = AgentOutput::empty(self.cfg.user, self.seq, batch.stamp_ns);
         self.filter.init();
         if let Some(own) = self.own.as_mut() {

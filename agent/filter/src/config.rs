@@ -179,6 +179,9 @@ pub struct FilterConfig {
     pub peer_drift_sigma_m_per_sqrt_s: f64,
     /// Summaries older than this are ignored (the peer is considered gone).
     pub peer_max_age_s: f64,
+    /// Local cooperation: take the summaries of at most this many peers, those whose tags were
+    /// read strongest within `peer_max_age_s` (`hearing`); 0: every peer's.
+    pub peer_max_fused: usize,
     /// Marginalize a peer reading over each summary cluster by sigma points rather than by
     /// linearization (`RssLikelihood::ln_peer_sigma_points`, `PeerSigmaPoints`).
     pub peer_sigma_points: bool,
@@ -306,6 +309,7 @@ impl Default for FilterConfig {
             fused_fallback_window_s: 20.0,
             peer_drift_sigma_m_per_sqrt_s: 1.0,
             peer_max_age_s: 5.0,
+            peer_max_fused: 0,
             peer_sigma_points: false,
             peer_correlation_length_m: 0.0,
         }

@@ -125,10 +125,11 @@ impl Inbox {
         }
     }
 
-    /// Takes summaries of `peer` from now on (a peer discovered in the field); no-op for a
-    /// known one.
-    pub fn add_peer(&mut self, peer: UserId) {
-        if peer != self.me && !self.slots.iter().any(|s| s.user == peer) {
+    /// Takes summaries of `peer` from now on (a peer discovered in the field); no-op (false)
+    /// for a known one or this inbox's own user.
+    pub fn add_peer(&mut self, peer: UserId) -> bool {
+        let new = peer != self.me && !self.takes(peer);
+        if new {
             self.slots.push(Slot {
                 user: peer,
                 pending: VecDeque::new(),
@@ -136,6 +137,17 @@ impl Inbox {
                 newest_stamp_ns: None,
             });
         }
+        new
+    }
+
+    /// Whether summaries of `peer` are taken.
+    pub fn takes(&self, peer: UserId) -> bool {
+        self.slots.iter().any(|s| s.user == peer)
+    }
+
+    /// The peers whose summaries are taken, in the order they were added.
+    pub fn peers(&self) -> impl Iterator<Item = UserId> + '_ {
+        self.slots.iter().map(|s| s.user)
     }
 
     /// Forgets `peer` and what it sent (a peer that left): its last summary is no longer

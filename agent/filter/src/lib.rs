@@ -31,6 +31,7 @@ mod fast_math;
 mod floor_map;
 mod geometry;
 mod group;
+mod hearing;
 mod inbox;
 mod joint;
 mod known;
@@ -54,7 +55,7 @@ pub use config::{
 pub use fast_math::upper_tail;
 pub use floor_map::{FLOOR_CELL_M, FloorMap, FloorSpec, MapError};
 pub use geometry::{dist_m, segments_intersect};
-pub use group::Group;
+pub use group::{AgentStep, Group};
 pub use inbox::{Delivery, DeliveryError, Inbox};
 pub use joint::UserBelief;
 pub use likelihood::RangeModel;

@@ -154,6 +154,11 @@ impl Pcrb {
         }
     }
 
+    /// User u's position block of the covariance bound.
+    pub fn position_cov(&self, u: usize) -> Matrix2<f64> {
+        self.cov.fixed_view::<2, 2>(DIM * u, DIM * u).into_owned()
+    }
+
     /// Every user's `sqrt(tr)` of the position block, metres.
     pub fn bounds_m(&self) -> Vec<f64> {
         (0..self.users())

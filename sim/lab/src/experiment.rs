@@ -57,6 +57,7 @@ pub fn run_with(
     let exec = &exec;
     let map = Arc::new(sc.floor_map().map_err(LabError::Map)?);
     let radio = calibrate(sc, &map).map_err(LabError::Calibration)?;
+    let jobs = opts.jobs.clamp(1, opts.runs.max(1) as usize);
     let setup = RunSetup {
         sc,
         map,
@@ -64,8 +65,9 @@ pub fn run_with(
         variants: &opts.variants,
         modes: &opts.modes,
         exec,
+        // Threads the seeds leave idle step a seed's in-process agents.
+        agent_threads: (opts.jobs / jobs).max(1),
     };
-    let jobs = opts.jobs.clamp(1, opts.runs.max(1) as usize);
     let mut outcomes: Vec<SeedOutcome> = std::thread::scope(|s| {
         let workers: Vec<_> = (0..jobs)
             .map(|w| {
@@ -118,7 +120,7 @@ pub fn run_with(
             wall_s,
             simulated_s,
             realtime_factor: simulated_s / wall_s,
-            threads: jobs,
+            threads: jobs * setup.agent_threads,
         },
     };
     let json = out.join("summary.json");

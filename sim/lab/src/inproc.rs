@@ -6,7 +6,10 @@ use crate::mode::Mode;
 use crate::outcome::ModeOutcome;
 use crate::setup::{agent_configs, delivery};
 use coloc_agent::estimate_report;
-use coloc_filter::{CentralConfig, CentralFilter, CentralResampling, ConfigError, FilterConfig, Group, stream};
+use coloc_filter::AgentOutput;
+use coloc_filter::{
+    AgentStep, CentralConfig, CentralFilter, CentralResampling, ConfigError, FilterConfig, Group, stream,
+};
 use coloc_proto::{Message, encoded_len};
 use coloc_types::{BeliefSummary, SensorBatch};
 use std::sync::Arc;
@@ -31,9 +34,11 @@ pub(crate) fn run_agents(job: &Job<'_>) -> Result<ModeOutcome, ConfigError> {
         let now_ns = tick.now_ns();
         let batches = job.grid.batches(world, tick);
         let refs: Vec<Option<&SensorBatch>> = batches.iter().map(Option::as_ref).collect();
-        let started = Instant::now();
-        let outputs = group.step(now_ns, &refs);
-        out.filter_s += started.elapsed().as_secs_f64();
+        let mut busy_s = 0.0;
+        let outputs = group.step_with(now_ns, &refs, |steps| {
+            on_threads(steps, job.setup.agent_threads, &mut busy_s)
+        });
+        out.filter_s += busy_s;
         for (i, o) in outputs.iter().enumerate() {
             let Some(o) = o else { continue };
             let rec = &world.users[i];
@@ -51,6 +56,43 @@ pub(crate) fn run_agents(job: &Job<'_>) -> Result<ModeOutcome, ConfigError> {
     }
     out.summaries_lost = group.summaries_lost();
     Ok(out)
+}
+
+/// Runs the agents' `steps` on up to `threads` threads, in contiguous shares, the outputs in
+/// order; `busy_s` gets the seconds each thread spent, summed (the CPU the filters took).
+fn on_threads(steps: Vec<AgentStep<'_>>, threads: usize, busy_s: &mut f64) -> Vec<AgentOutput> {
+    let timed = |steps: Vec<AgentStep<'_>>| {
+        let started = Instant::now();
+        let outs: Vec<AgentOutput> = steps.into_iter().map(AgentStep::run).collect();
+        (outs, started.elapsed().as_secs_f64())
+    };
+    let share = steps.len().div_ceil(threads.max(1)).max(1);
+    if share >= steps.len() {
+        let (outs, s) = timed(steps);
+        *busy_s += s;
+        return outs;
+    }
+    let mut shares: Vec<Vec<AgentStep<'_>>> = Vec::new();
+    let mut rest = steps.into_iter();
+    loop {
+        let next: Vec<AgentStep<'_>> = rest.by_ref().take(share).collect();
+        if next.is_empty() {
+            break;
+        }
+        shares.push(next);
+    }
+    std::thread::scope(|s| {
+        let handles: Vec<_> = shares.into_iter().map(|share| s.spawn(move || timed(share))).collect();
+        let mut outs = Vec::new();
+        for h in handles {
+            // A filter step does not panic on any input (its tests and the fuzzed codec say so);
+            // if one did, the run has no result to give: pass the panic on.
+            let (o, secs) = h.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
+            outs.extend(o);
+            *busy_s += secs;
+        }
+        outs
+    })
 }
 
 /// The paper's centralized filter over every user, in this process.

@@ -180,6 +180,8 @@ pub struct RunSetup<'a> {
     /// Where the agents of the individual and decentralized modes run (the centralized filter
     /// always runs in-process), and how summaries are perturbed.
     pub exec: &'a Exec,
+    /// Threads stepping the in-process agents of one seed (their results do not depend on it).
+    pub agent_threads: usize,
 }
 
 /// The configuration of every user's agent in `mode` (cooperating with all the other users in

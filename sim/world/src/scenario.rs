@@ -175,6 +175,10 @@ pub struct CalibrationSection {
     /// default): the users' own routes, i.e. the calibration walks the test routes.
     #[serde(default)]
     pub routes_m: Vec<Vec<P2>>,
+    /// How many users walk the calibration (the first ones); default every user. A survey is
+    /// walked by a few people, not by a crowd: with a crowd of N the walk's readings grow as N².
+    #[serde(default)]
+    pub walkers: Option<usize>,
 }
 
 /// How a walker's steps move the phone.
@@ -586,6 +590,10 @@ impl Scenario {
             }
         }
         c.positive(&[Key("calibration"), Key("duration_s")], self.calibration.duration_s)?;
+        if self.calibration.walkers.is_some_and(|n| n < 2) {
+            // Two walkers at least: the peer model is fitted on their readings of each other.
+            return Err(c.err(&[Key("calibration"), Key("walkers")], "expected at least 2"));
+        }
         let radio = |k| [Key("radio"), Key(k)];
         for (k, v) in [
             ("loss_at_1m_db", self.radio.loss_at_1m_db),
@@ -812,9 +820,13 @@ impl Scenario {
     }
 
     /// The scenario the calibration walk simulates: the users on `[calibration] routes_m` when
-    /// it has any (looping), else on their own routes.
+    /// it has any (looping), else on their own routes; only the first `[calibration] walkers`
+    /// of them when given.
     pub fn for_calibration(&self) -> Scenario {
         let mut sc = self.clone();
+        if let Some(n) = self.calibration.walkers {
+            sc.users.truncate(n);
+        }
         let routes = &self.calibration.routes_m;
         if !routes.is_empty() {
             for (i, u) in sc.users.iter_mut().enumerate() {
@@ -930,6 +942,11 @@ soft_iron = [[1.1, 0.05, 0.0], [0.05, 0.9, 0.0], [0.0, 0.0, 1.0]]
         let e = parse_err(&MINIMAL.replace("[[2.0, 9.0], [18.0, 9.0]]", "[[2.0, 5.0], [18.0, 5.0]]"));
         assert_eq!(e.line, Some(42), "{e}");
         assert!(e.message.contains("goes through wall 0"), "{e}");
+        let e = parse_err(&MINIMAL.replace("[calibration]\n", "[calibration]\nwalkers = 1\n"));
+        assert!(
+            e.to_string().contains("key `calibration.walkers`: expected at least 2"),
+            "{e}"
+        );
     }
 
     fn with_crowd(crowd: &str) -> String {

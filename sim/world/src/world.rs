@@ -343,7 +343,41 @@ struct Shadowing {
     sigma_db: f64,
     decorrelation_m: f64,
     coherence_s: f64,
-    fields: std::collections::HashMap<(&'static str, u64), RandomField>,
+    /// Per anchor tag: its field over the reader's position.
+    anchors: KeyMap<RandomField>,
+    /// Per link (see [`Shadowing::db`]): its own fields, made on first use.
+    links: KeyMap<LinkFields>,
+}
+
+/// A link's fields: over each end's position (links between users) and over time.
+#[derive(Debug, Default)]
+struct LinkFields {
+    lo: Option<RandomField>,
+    hi: Option<RandomField>,
+    time: Option<RandomField>,
+}
+
+/// A map keyed by integers the world makes itself (tags, links): a multiply-shift hash, not a
+/// DoS-resistant one; a run touches up to millions of links, each several times per second.
+type KeyMap<V> = std::collections::HashMap<u64, V, std::hash::BuildHasherDefault<KeyHasher>>;
+
+#[derive(Debug, Default)]
+struct KeyHasher(u64);
+
+impl std::hash::Hasher for KeyHasher {
+    fn finish(&self) -> u64 {
+        self.0
+    }
+
+    fn write(&mut self, bytes: &[u8]) {
+        for &b in bytes {
+            self.write_u64(u64::from(b));
+        }
+    }
+
+    fn write_u64(&mut self, v: u64) {
+        self.0 = (self.0 ^ v).wrapping_mul(0x9e37_79b9_7f4a_7c15).rotate_left(29);
+    }
 }
 
 impl Shadowing {
@@ -353,7 +387,8 @@ impl Shadowing {
             sigma_db: sc.radio.shadowing_sigma_db,
             decorrelation_m: sc.radio.shadowing_decorrelation_m,
             coherence_s: sc.radio.shadowing_coherence_s,
-            fields: std::collections::HashMap::new(),
+            anchors: KeyMap::default(),
+            links: KeyMap::default(),
         }
     }
 
@@ -361,11 +396,16 @@ impl Shadowing {
         self.decorrelation_m > 0.0 || self.coherence_s > 0.0
     }
 
-    fn field(&mut self, purpose: &'static str, key: u64, scale: f64, dims: usize) -> &RandomField {
-        let seed = self.seed;
-        self.fields
-            .entry((purpose, key))
-            .or_insert_with(|| RandomField::new(scale, dims, &mut stream(seed, purpose, key)))
+    /// The field of `purpose` and `key`, made from its own stream on first use.
+    fn field<'a>(
+        slot: &'a mut Option<RandomField>,
+        seed: u64,
+        purpose: &str,
+        key: u64,
+        scale: f64,
+        dims: usize,
+    ) -> &'a RandomField {
+        slot.get_or_insert_with(|| RandomField::new(scale, dims, &mut stream(seed, purpose, key)))
     }
 
     /// The shadowing (dB) at `t_s` of the link from `tag` (an anchor, or worn by the user of
@@ -383,9 +423,17 @@ impl Shadowing {
                 1 << 63 | u64::from(a) << 32 | u64::from(b)
             }
         };
-        let (d, tau) = (self.decorrelation_m, self.coherence_s);
+        let (seed, d, tau) = (self.seed, self.decorrelation_m, self.coherence_s);
+        let fields = self.links.entry(link).or_default();
         let spatial = (d > 0.0).then(|| match wearer {
-            None => self.field("shadow-anchor", u64::from(tag.0), d, 2).at(reader.1),
+            None => {
+                let key = u64::from(tag.0);
+                let f = self
+                    .anchors
+                    .entry(key)
+                    .or_insert_with(|| RandomField::new(d, 2, &mut stream(seed, "shadow-anchor", key)));
+                f.at(reader.1)
+            }
             Some((w, w_m)) => {
                 // One field per end of the pair, each over that end's position.
                 let (lo, hi) = if w.0 < reader.0.0 {
@@ -393,12 +441,13 @@ impl Shadowing {
                 } else {
                     (reader.1, w_m)
                 };
-                let a = self.field("shadow-pair-lo", link, d, 2).at(lo);
-                let b = self.field("shadow-pair-hi", link, d, 2).at(hi);
+                let a = Self::field(&mut fields.lo, seed, "shadow-pair-lo", link, d, 2).at(lo);
+                let b = Self::field(&mut fields.hi, seed, "shadow-pair-hi", link, d, 2).at(hi);
                 (a + b) / std::f64::consts::SQRT_2
             }
         });
-        let temporal = (tau > 0.0).then(|| self.field("shadow-time", link, tau, 1).at([t_s, 0.0]));
+        let temporal =
+            (tau > 0.0).then(|| Self::field(&mut fields.time, seed, "shadow-time", link, tau, 1).at([t_s, 0.0]));
         let unit = match (spatial, temporal) {
             (Some(s), Some(t)) => (s + t) / std::f64::consts::SQRT_2,
             (Some(v), None) | (None, Some(v)) => v,
