@@ -16,14 +16,23 @@ pub struct Group {
     agents: Vec<Agent>,
     /// `None` for an agent without cooperation: it is handed no summaries.
     inboxes: Vec<Option<Inbox>>,
-    /// The index of each agent by user, and of the agent wearing each tag.
+    /// The index of each agent by user.
     index: HashMap<UserId, usize>,
-    wearer: HashMap<TagId, usize>,
-    /// Local cooperation: each agent's last `delay_ticks + 1` summaries, handed to an inbox
-    /// that takes the agent up (a subscriber joining gets the publisher's recent samples);
-    /// none kept (`keep` 0) when every inbox takes every peer.
-    history: Vec<VecDeque<BeliefSummary>>,
+    peers: Peers,
+    /// How many summaries per agent `peers.history` keeps: `delay_ticks + 1`, or none when
+    /// every inbox takes every peer.
     keep: usize,
+}
+
+/// What an agent's step needs to know of the others to take up the peers it wants.
+#[derive(Debug)]
+struct Peers {
+    users: Vec<UserId>,
+    /// The index of the agent wearing each tag.
+    wearer: HashMap<TagId, usize>,
+    /// Local cooperation: each agent's last `keep` summaries, handed to an inbox that takes
+    /// the agent up (a subscriber joining gets the publisher's recent samples).
+    history: Vec<VecDeque<BeliefSummary>>,
 }
 
 impl Group {
@@ -60,8 +69,7 @@ impl Group {
             agents,
             inboxes,
             index,
-            wearer,
-            history,
+            peers: Peers { users, wearer, history },
             keep: if local { delivery.delay_ticks as usize + 1 } else { 0 },
         })
     }
@@ -88,26 +96,21 @@ impl Group {
         batches: &[Option<&SensorBatch>],
         run: impl FnOnce(Vec<AgentStep<'_>>) -> Vec<AgentOutput>,
     ) -> Vec<Option<AgentOutput>> {
-        let mut delivered = Vec::with_capacity(self.agents.len());
-        for (i, batch) in batches.iter().enumerate().take(self.agents.len()) {
-            let Some(batch) = *batch else {
-                delivered.push(None);
-                continue;
-            };
-            if let Some(wanted) = self.agents[i].wanted_peer_tags(batch) {
-                let wanted: Vec<usize> = wanted.iter().filter_map(|t| self.wearer.get(t).copied()).collect();
-                if let Some(inbox) = self.inboxes[i].as_mut() {
-                    take_up(inbox, &wanted, &self.agents, &self.history);
-                }
-            }
-            let peers = self.inboxes[i].as_mut().map(|b| b.deliver(now_ns)).unwrap_or_default();
-            delivered.push(Some((batch, peers)));
-        }
+        let peers = &self.peers;
         let steps: Vec<AgentStep<'_>> = self
             .agents
             .iter_mut()
-            .zip(delivered)
-            .filter_map(|(agent, d)| d.map(|(batch, peers)| AgentStep { agent, batch, peers }))
+            .zip(self.inboxes.iter_mut())
+            .zip(batches)
+            .filter_map(|((agent, inbox), batch)| {
+                batch.map(|batch| AgentStep {
+                    agent,
+                    inbox: inbox.as_mut(),
+                    batch,
+                    now_ns,
+                    peers,
+                })
+            })
             .collect();
         let present = steps.len();
         let mut stepped = run(steps).into_iter();
@@ -132,7 +135,7 @@ impl Group {
             }
         }
         if self.keep > 0 {
-            for (h, o) in self.history.iter_mut().zip(&outputs) {
+            for (h, o) in self.peers.history.iter_mut().zip(&outputs) {
                 if let Some(o) = o {
                     h.push_back(o.summary.clone());
                     if h.len() > self.keep {
@@ -150,32 +153,49 @@ impl Group {
     }
 }
 
-/// One agent's step of a tick: the agent, its batch and the summaries delivered to it.
+/// One agent's step of a tick: the agent, its inbox, its batch.
 #[derive(Debug)]
 pub struct AgentStep<'a> {
     agent: &'a mut Agent,
+    inbox: Option<&'a mut Inbox>,
     batch: &'a SensorBatch,
-    peers: Vec<BeliefSummary>,
+    now_ns: u64,
+    peers: &'a Peers,
 }
 
 impl AgentStep<'_> {
-    /// Steps the agent.
+    /// Takes up the peers the agent wants (local cooperation), delivers what its inbox holds
+    /// for this tick and steps the agent.
     pub fn run(self) -> AgentOutput {
-        self.agent.step(self.batch, &self.peers)
+        let AgentStep {
+            agent,
+            mut inbox,
+            batch,
+            now_ns,
+            peers,
+        } = self;
+        if let Some(wanted) = agent.wanted_peer_tags(batch)
+            && let Some(inbox) = inbox.as_deref_mut()
+        {
+            let wanted: Vec<usize> = wanted.iter().filter_map(|t| peers.wearer.get(t).copied()).collect();
+            take_up(inbox, &wanted, peers);
+        }
+        let delivered = inbox.map(|b| b.deliver(now_ns)).unwrap_or_default();
+        agent.step(batch, &delivered)
     }
 }
 
 /// Makes `inbox` take exactly the agents `wanted`: a peer no longer wanted is forgotten, a new
 /// one is taken up with what it published lately.
-fn take_up(inbox: &mut Inbox, wanted: &[usize], agents: &[Agent], history: &[VecDeque<BeliefSummary>]) {
-    let users: Vec<UserId> = wanted.iter().map(|&j| agents[j].user()).collect();
+fn take_up(inbox: &mut Inbox, wanted: &[usize], peers: &Peers) {
+    let users: Vec<UserId> = wanted.iter().map(|&j| peers.users[j]).collect();
     let gone: Vec<UserId> = inbox.peers().filter(|p| !users.contains(p)).collect();
     for p in gone {
         inbox.remove_peer(p);
     }
     for (&j, &u) in wanted.iter().zip(&users) {
-        if !inbox.takes(u) && inbox.add_peer(u) {
-            for s in &history[j] {
+        if inbox.add_peer(u) {
+            for s in &peers.history[j] {
                 inbox.receive(s.clone());
             }
         }

@@ -19,6 +19,9 @@ pub(crate) struct Hearing {
     /// Per tag: the stamp and RSS (dBm, the antennas' strongest) of its latest reading.
     latest: HashMap<TagId, (u64, f64)>,
     wanted: Vec<TagId>,
+    /// The batch `wanted` was last taken for (its stamp and readings): a transport asks before
+    /// the step, and the step asks again.
+    taken_for: Option<(u64, usize)>,
 }
 
 impl Hearing {
@@ -32,6 +35,11 @@ impl Hearing {
         max_age_ns: u64,
         max_peers: usize,
     ) -> &[TagId] {
+        let key = Some((batch.stamp_ns, batch.rfid.len()));
+        if self.taken_for == key {
+            return &self.wanted;
+        }
+        self.taken_for = key;
         for r in &batch.rfid {
             let strongest = r
                 .rss_dbm

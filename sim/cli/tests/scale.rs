@@ -3,10 +3,17 @@
 mod common;
 use common::{coloc_sim, run_ok, scratch_dir};
 
-/// `tests/scenarios/small.toml` with a crowd of one group of four added.
+/// `tests/scenarios/small.toml` with a crowd of one group of four added, and local cooperation:
+/// each agent fuses the 3 peers it reads strongest.
 fn crowd_scenario(dir: &std::path::Path) -> std::path::PathBuf {
     let root = concat!(env!("CARGO_MANIFEST_DIR"), "/../..");
-    let small = std::fs::read_to_string(format!("{root}/tests/scenarios/small.toml")).expect("small.toml");
+    let small = std::fs::read_to_string(format!("{root}/tests/scenarios/small.toml"))
+        .expect("small.toml")
+        .replacen("[filter]\n", "[filter]\npeer_max_fused = 3\n", 1);
+    assert!(
+        small.contains("peer_max_fused = 3"),
+        "small.toml has a [filter] section"
+    );
     let path = dir.join("crowd.toml");
     let crowd = "\n[crowd]\nusers = 4\ngroup_size = 4\nlegs = 4\nmin_leg_m = 3.0\nseed = 7\n";
     std::fs::write(&path, small + crowd).expect("written");
@@ -59,14 +66,17 @@ fn a_sweep_writes_a_row_per_point_and_a_plot_per_figure() {
                 assert!(get(users, transport, mode, "cpu_ms_per_agent_per_tick") > 0.0);
                 assert!(get(users, transport, mode, "resident_mb_per_agent") > 0.0);
             }
-            // Lockstep: the transport does not change the result.
+            // Lockstep: the transport does not change the result, local cooperation included
+            // (in-process, the group hands an agent only the peers it wants; an agent process
+            // receives every peer's summaries and fuses those of the peers it wants).
             assert_eq!(
                 get(users, "in-process", "decentralized", "p90_m"),
                 get(users, "iceoryx2", "decentralized", "p90_m")
             );
         }
-        // Every agent takes every peer's summaries at 2 Hz (no locality yet), measured by the
-        // agents themselves; an individual agent takes none.
+        // An agent process takes every peer's summaries at 2 Hz (it subscribes to every listed
+        // peer: locality is in what it fuses), measured by the agents themselves; an
+        // individual agent takes none.
         let n: f64 = users.parse().expect("a number");
         let received = get(users, "iceoryx2", "decentralized", "summaries_received_per_agent_per_s");
         assert!(

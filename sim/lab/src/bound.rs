@@ -157,6 +157,7 @@ struct Recursion<'a> {
     groups: Vec<Vec<usize>>,
     pcrbs: Vec<Pcrb>,
     link: Link<'a>,
+    threads: usize,
 }
 
 impl<'a> Recursion<'a> {
@@ -193,6 +194,7 @@ impl<'a> Recursion<'a> {
             groups,
             pcrbs,
             link,
+            threads: setup.agent_threads.max(1),
         }
     }
 
@@ -207,7 +209,7 @@ impl<'a> Recursion<'a> {
                 .users
                 .iter()
                 .zip(&tick.starts_ns)
-                .map(|(rec, w)| w.map(|_| (rec.walk.position_m(tick.t_s), rec.walk.direction_rad(tick.t_s))))
+                .map(|(rec, w)| w.map(|_| rec.walk.pose(tick.t_s)))
                 .collect();
             for (g, pcrb) in self.groups.iter().zip(&mut self.pcrbs) {
                 let transitions: Vec<_> = g
@@ -224,7 +226,7 @@ impl<'a> Recursion<'a> {
                 Peers::Neighbourhood => self.pcrbs.iter().map(position_information).collect(),
                 Peers::InGroup => Vec::new(),
             };
-            for (g, pcrb) in self.groups.iter().zip(&mut self.pcrbs) {
+            let update = |g: &[usize], pcrb: &mut Pcrb| {
                 let mut anchor: Vec<Matrix2<f64>> = g
                     .iter()
                     .map(|&u| {
@@ -245,7 +247,7 @@ impl<'a> Recursion<'a> {
                         }
                     }
                 }
-                if let (Peers::Neighbourhood, &[u]) = (peers, g.as_slice())
+                if let (Peers::Neighbourhood, &[u]) = (peers, g)
                     && let Some(me) = state[u]
                 {
                     for v in nearest(&state, u, NEIGHBOURS) {
@@ -257,6 +259,21 @@ impl<'a> Recursion<'a> {
                     }
                 }
                 pcrb.update(&anchor, &pairs);
+            };
+            // The groups are independent within a tick: shared among the threads.
+            let share = self.groups.len().div_ceil(self.threads).max(1);
+            let shares = self.groups.chunks(share).zip(self.pcrbs.chunks_mut(share));
+            if self.groups.len() <= share {
+                shares.for_each(|(gs, ps)| gs.iter().zip(ps).for_each(|(g, p)| update(g, p)));
+            } else {
+                std::thread::scope(|s| {
+                    for (gs, ps) in shares {
+                        let update = &update;
+                        s.spawn(move || gs.iter().zip(ps).for_each(|(g, p)| update(g, p)));
+                    }
+                });
+            }
+            for (g, pcrb) in self.groups.iter().zip(&self.pcrbs) {
                 for (&u, b) in g.iter().zip(pcrb.bounds_m()) {
                     bound[u].push(if state[u].is_some() { b } else { f64::INFINITY });
                 }

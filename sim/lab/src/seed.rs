@@ -9,7 +9,7 @@ use crate::job::Job;
 use crate::mode::Mode;
 use crate::outcome::SeedOutcome;
 use crate::setup::RunSetup;
-use coloc_world::simulate;
+use coloc_world::simulate_on;
 
 /// Runs every requested mode and variant on one simulated world. `progress` is called once per
 /// finished (mode, variant).
@@ -20,7 +20,7 @@ pub fn run_seed(
     progress: &(dyn Fn() + Sync),
 ) -> Result<SeedOutcome, LabError> {
     let sc = setup.sc;
-    let world = simulate(sc, &setup.map, seed, sc.run.duration_s);
+    let world = simulate_on(sc, &setup.map, seed, sc.run.duration_s, setup.agent_threads);
     let grid = TickGrid::new(sc, &world);
     let mut outcomes = Vec::new();
     for &variant in setup.variants {

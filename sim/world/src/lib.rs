@@ -17,4 +17,6 @@ pub use scenario::{
     AnchorSection, CalibrationSection, EarthFieldSection, MAX_RUNS, RadioSection, RunSection, Scenario, ScenarioError,
     SensorsSection, UserSection,
 };
-pub use world::{NEAR_FIELD_M, UserRecording, Walk, World, link_mean_dbm, reading_sigma_db, simulate, stamp_ns};
+pub use world::{
+    NEAR_FIELD_M, UserRecording, Walk, World, link_mean_dbm, reading_sigma_db, simulate, simulate_on, stamp_ns,
+};

@@ -133,6 +133,11 @@ impl Walk {
         self.on_route(self.arc_m(t_s)).1
     }
 
+    /// [`Walk::position_m`] and [`Walk::direction_rad`] at once.
+    pub fn pose(&self, t_s: f64) -> (P2, f64) {
+        self.on_route(self.arc_m(t_s))
+    }
+
     pub fn present(&self, t_s: f64) -> bool {
         t_s >= self.start_s
     }
@@ -396,6 +401,11 @@ impl Shadowing {
         self.decorrelation_m > 0.0 || self.coherence_s > 0.0
     }
 
+    /// Drops the links' own fields (kept: the anchors'): for links that are done with.
+    fn forget_links(&mut self) {
+        self.links.clear();
+    }
+
     /// The field of `purpose` and `key`, made from its own stream on first use.
     fn field<'a>(
         slot: &'a mut Option<RandomField>,
@@ -512,6 +522,11 @@ pub fn reading_sigma_db(r: &RadioSection) -> f64 {
 }
 
 pub fn simulate(sc: &Scenario, map: &FloorMap, seed: u64, end_s: f64) -> World {
+    simulate_on(sc, map, seed, end_s, 1)
+}
+
+/// As [`simulate`], the links shared among `threads` threads: the same world for any number.
+pub fn simulate_on(sc: &Scenario, map: &FloorMap, seed: u64, end_s: f64, threads: usize) -> World {
     let walks: Vec<Walk> = sc
         .users
         .iter()
@@ -533,69 +548,149 @@ pub fn simulate(sc: &Scenario, map: &FloorMap, seed: u64, end_s: f64) -> World {
             }
         })
         .collect();
-    // Every tag (anchors first, then worn tags) beacons with its own phase and period jitter.
     let r = &sc.radio;
-    let mut shadowing = Shadowing::new(sc, seed);
-    let users_ids: Vec<UserId> = users.iter().map(|u| u.user).collect();
-    let tags: Vec<(TagId, f64, Option<usize>)> = sc
+    let anchors: Vec<Beacons> = sc
         .anchors
         .iter()
-        .map(|a| (TagId(a.tag), a.tx_dbm, None))
-        .chain(
-            sc.users
-                .iter()
-                .enumerate()
-                .map(|(i, u)| (TagId(u.tag), r.user_tag_tx_dbm, Some(i))),
-        )
+        .map(|a| Beacons::new(TagId(a.tag), a.tx_dbm, Err(a.position_m), r, seed, end_s))
         .collect();
-    for (tag, tx_dbm, wearer) in tags {
-        let mut beacon_rng = stream(seed, "beacon", u64::from(tag.0));
-        let mut t = beacon_rng.random::<f64>() * r.beacon_period_s;
-        let mut beacon: u64 = 0;
-        while t < end_s {
-            beacon += 1;
-            let tag_pos = match wearer {
-                None => sc.anchors.iter().find(|a| a.tag == tag.0).map(|a| a.position_m),
-                Some(w) => walks[w].present(t).then(|| walks[w].position_m(t)),
-            };
-            if let Some(tag_pos) = tag_pos {
-                for (i, rec) in users.iter_mut().enumerate() {
-                    if wearer == Some(i) || !walks[i].present(t) {
-                        continue;
+    let worn: Vec<Beacons> = sc
+        .users
+        .iter()
+        .enumerate()
+        .map(|(i, u)| Beacons::new(TagId(u.tag), r.user_tag_tx_dbm, Ok((i, &walks[i])), r, seed, end_s))
+        .collect();
+    let links = Links {
+        sc,
+        map,
+        seed,
+        walks: &walks,
+        users: users.iter().map(|u| u.user).collect(),
+    };
+    // Reader a's anchor links, and every pair (a, b > a) in both directions, on the thread
+    // a mod threads: a pair's shadowing fields serve both directions and are dropped after.
+    let n = walks.len();
+    let threads = threads.clamp(1, n.max(1));
+    let heard: Vec<Vec<Vec<RfidReading>>> = std::thread::scope(|s| {
+        let handles: Vec<_> = (0..threads)
+            .map(|k| {
+                let (links, anchors, worn) = (&links, &anchors, &worn);
+                s.spawn(move || {
+                    let mut heard = vec![Vec::new(); n];
+                    let mut shadowing = Shadowing::new(sc, seed);
+                    for a in (k..n).step_by(threads) {
+                        for tag in anchors {
+                            links.readings(&mut shadowing, tag, a, &mut heard[a]);
+                            shadowing.forget_links();
+                        }
+                        for b in a + 1..n {
+                            links.readings(&mut shadowing, &worn[b], a, &mut heard[a]);
+                            links.readings(&mut shadowing, &worn[a], b, &mut heard[b]);
+                            shadowing.forget_links();
+                        }
                     }
-                    // One stream per link and beacon: links stay independent of each other.
-                    let link = u64::from(tag.0) << 40 | u64::from(rec.user.0) << 24 | beacon;
-                    let mut rng = stream(seed, "radio", link);
-                    let p = walks[i].position_m(t);
-                    let mean_dbm = link_mean_dbm(
-                        r,
-                        map,
-                        (p, walks[i].direction_rad(t)),
-                        (tag_pos, tx_dbm),
-                        wearer.map(|w| walks[w].direction_rad(t)),
-                    );
-                    let wearer_at = wearer.map(|w| (users_ids[w], tag_pos));
-                    let shared = shadowing.db(tag, wearer_at, (rec.user, p), t, normal(&mut rng));
-                    let rss_dbm: [Option<f64>; 2] = std::array::from_fn(|_| {
-                        let v = (mean_dbm + shared + r.antenna_sigma_db * normal(&mut rng)).round();
-                        (v >= r.sensitivity_dbm).then_some(v)
-                    });
-                    if rss_dbm.iter().any(Option::is_some) {
-                        rec.rfid.push(RfidReading {
-                            stamp_ns: stamp_ns(t),
-                            tag,
-                            rss_dbm,
-                        });
-                    }
-                }
-            }
-            t += r.beacon_period_s * (1.0 + 0.02 * normal(&mut beacon_rng)).clamp(0.9, 1.1);
-        }
-    }
-    for rec in &mut users {
-        rec.rfid.sort_by_key(|r| (r.stamp_ns, r.tag));
+                    heard
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .map(|h| h.join().unwrap_or_else(|p| std::panic::resume_unwind(p)))
+            .collect()
+    });
+    for (i, rec) in users.iter_mut().enumerate() {
+        rec.rfid = heard.iter().flat_map(|h| h[i].iter().copied()).collect();
+        // (stamp, tag) is unique to a reading: the order does not depend on the threads.
+        rec.rfid.sort_unstable_by_key(|r| (r.stamp_ns, r.tag));
     }
     World { users }
+}
+
+/// When a tag beacons (the times of beacons 1, 2, …, with its own phase and period jitter),
+/// and from where: an anchor's place, or the index of the user wearing it and, per beacon,
+/// where that user is and faces (`None`: absent).
+struct Beacons {
+    tag: TagId,
+    tx_dbm: f64,
+    wearer: Option<usize>,
+    times_s: Vec<f64>,
+    from: Vec<Option<(P2, Option<f64>)>>,
+}
+
+impl Beacons {
+    fn new(tag: TagId, tx_dbm: f64, at: Result<(usize, &Walk), P2>, r: &RadioSection, seed: u64, end_s: f64) -> Self {
+        let mut rng = stream(seed, "beacon", u64::from(tag.0));
+        let mut t = rng.random::<f64>() * r.beacon_period_s;
+        let mut times_s = Vec::new();
+        while t < end_s {
+            times_s.push(t);
+            t += r.beacon_period_s * (1.0 + 0.02 * normal(&mut rng)).clamp(0.9, 1.1);
+        }
+        let from = times_s
+            .iter()
+            .map(|&t| match at {
+                Err(anchor_m) => Some((anchor_m, None)),
+                Ok((_, walk)) => walk.present(t).then(|| {
+                    let (p, facing) = walk.pose(t);
+                    (p, Some(facing))
+                }),
+            })
+            .collect();
+        Beacons {
+            tag,
+            tx_dbm,
+            wearer: at.ok().map(|(w, _)| w),
+            times_s,
+            from,
+        }
+    }
+}
+
+/// What every link of a run shares.
+struct Links<'a> {
+    sc: &'a Scenario,
+    map: &'a FloorMap,
+    seed: u64,
+    walks: &'a [Walk],
+    users: Vec<UserId>,
+}
+
+impl Links<'_> {
+    /// The readings, by the reader of user index `reader`, of every beacon of `tag`.
+    fn readings(&self, shadowing: &mut Shadowing, tag: &Beacons, reader: usize, out: &mut Vec<RfidReading>) {
+        let (r, walks) = (&self.sc.radio, self.walks);
+        if tag.wearer == Some(reader) {
+            return;
+        }
+        let user = self.users[reader];
+        for (k, (&t, from)) in tag.times_s.iter().zip(&tag.from).enumerate() {
+            let Some((tag_pos, wearer_facing_rad)) = *from else {
+                continue;
+            };
+            if !walks[reader].present(t) {
+                continue;
+            }
+            // One stream per link and beacon: links stay independent of each other.
+            let beacon = k as u64 + 1;
+            let link = u64::from(tag.tag.0) << 40 | u64::from(user.0) << 24 | beacon;
+            let mut rng = stream(self.seed, "radio", link);
+            let (p, facing) = walks[reader].pose(t);
+            let mean_dbm = link_mean_dbm(r, self.map, (p, facing), (tag_pos, tag.tx_dbm), wearer_facing_rad);
+            let wearer_at = tag.wearer.map(|w| (self.users[w], tag_pos));
+            let shared = shadowing.db(tag.tag, wearer_at, (user, p), t, normal(&mut rng));
+            let rss_dbm: [Option<f64>; 2] = std::array::from_fn(|_| {
+                let v = (mean_dbm + shared + r.antenna_sigma_db * normal(&mut rng)).round();
+                (v >= r.sensitivity_dbm).then_some(v)
+            });
+            if rss_dbm.iter().any(Option::is_some) {
+                out.push(RfidReading {
+                    stamp_ns: stamp_ns(t),
+                    tag: tag.tag,
+                    rss_dbm,
+                });
+            }
+        }
+    }
 }
 
 #[cfg(test)]
@@ -678,6 +773,25 @@ mod tests {
         assert_eq!(a.users[0].accel, c.users[0].accel);
         assert_eq!(a.users[0].rfid, c.users[0].rfid);
         assert_ne!(a.users[0].mag, c.users[0].mag);
+    }
+
+    #[test]
+    fn the_links_shared_among_threads_make_the_same_world() {
+        let (mut sc, map) = small();
+        // Correlated shadowing: the fields are made per thread and per pair.
+        sc.radio.shadowing_decorrelation_m = 2.0;
+        sc.radio.shadowing_coherence_s = 3.0;
+        let one = simulate(&sc, &map, 4, 30.0);
+        assert!(
+            one.users.iter().all(|u| u.rfid.iter().any(|r| r.tag.0 > 100)),
+            "peers heard"
+        );
+        for threads in [2, 3, 64] {
+            let many = simulate_on(&sc, &map, 4, 30.0, threads);
+            for (a, b) in one.users.iter().zip(&many.users) {
+                assert_eq!(a.rfid, b.rfid, "{threads} threads");
+            }
+        }
     }
 
     #[test]
