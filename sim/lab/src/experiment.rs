@@ -121,6 +121,9 @@ pub fn run_with(
             simulated_s,
             realtime_factor: simulated_s / wall_s,
             threads: jobs * setup.agent_threads,
+            world_s: outcomes.iter().map(|o| o.world_s).sum(),
+            bound_s: outcomes.iter().map(|o| o.bound_s).sum(),
+            modes_s: outcomes.iter().map(|o| o.modes_s).sum(),
         },
     };
     let json = out.join("summary.json");

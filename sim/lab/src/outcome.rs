@@ -122,6 +122,10 @@ pub struct SeedOutcome {
     pub seed: u64,
     pub outcomes: Vec<ModeOutcome>,
     pub steps_true: usize,
+    /// Wall seconds simulating the world, computing the bounds and running the modes.
+    pub world_s: f64,
+    pub bound_s: f64,
+    pub modes_s: f64,
 }
 
 /// An agent's outage.

@@ -309,6 +309,11 @@ pub struct Timing {
     pub simulated_s: f64,
     pub realtime_factor: f64,
     pub threads: usize,
+    /// Of `wall_s`, summed over the seeds: simulating the worlds, computing the bounds, and
+    /// running the modes (the rest: calibration and writing the outputs).
+    pub world_s: f64,
+    pub bound_s: f64,
+    pub modes_s: f64,
 }
 
 pub fn results(outcomes: &[SeedOutcome], modes: &[Mode], variants: &[Variant], sc: &Scenario) -> Vec<ResultEntry> {

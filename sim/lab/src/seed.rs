@@ -20,14 +20,19 @@ pub fn run_seed(
     progress: &(dyn Fn() + Sync),
 ) -> Result<SeedOutcome, LabError> {
     let sc = setup.sc;
+    let started = std::time::Instant::now();
     let world = simulate_on(sc, &setup.map, seed, sc.run.duration_s, setup.agent_threads);
+    let world_s = started.elapsed().as_secs_f64();
+    let (mut bound_s, mut modes_s) = (0.0, 0.0);
     let grid = TickGrid::new(sc, &world);
     let mut outcomes = Vec::new();
     for &variant in setup.variants {
+        let started = std::time::Instant::now();
         let individual_bound =
             (setup.modes.contains(&Mode::Individual)).then(|| bound_per_tick(setup, &world, &grid, variant, false));
         let cooperative_bound = (setup.modes.iter().any(|m| *m != Mode::Individual))
             .then(|| bound_per_tick(setup, &world, &grid, variant, true));
+        bound_s += started.elapsed().as_secs_f64();
         for &mode in setup.modes {
             let bound = match mode {
                 Mode::Individual => individual_bound.as_deref(),
@@ -44,11 +49,13 @@ pub fn run_seed(
                 run,
                 seed,
             };
+            let started = std::time::Instant::now();
             let out = match mode {
                 Mode::Centralized | Mode::Reference => run_centralized(&job)?,
                 _ if setup.exec.transport.is_in_process() => run_agents(&job)?,
                 _ => fleet::run_over_transport(&job)?,
             };
+            modes_s += started.elapsed().as_secs_f64();
             outcomes.push(out);
             progress();
         }
@@ -58,5 +65,8 @@ pub fn run_seed(
         seed,
         outcomes,
         steps_true: world.users.iter().map(|u| u.walk.steps()).sum(),
+        world_s,
+        bound_s,
+        modes_s,
     })
 }
