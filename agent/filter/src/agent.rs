@@ -15,7 +15,7 @@ use crate::output::{AgentOutput, Recovery, RecoveryKind};
 #[cfg(test)]
 use crate::particles::ParticleSet;
 use crate::rng::stream;
-use coloc_types::{BeliefSummary, P2, RangeReading, RfidReading, SensorBatch, TagId, UserId};
+use coloc_types::{BeliefSummary, P2, RangeReading, RfidReading, SensorBatch, TagId};
 use std::sync::Arc;
 
 /// One user's filter. See the crate docs for what a step does.
@@ -159,15 +159,10 @@ impl Agent {
         self.filter.particles()
     }
 
-    /// The user this agent localizes.
-    pub fn user(&self) -> UserId {
-        self.cfg.user
-    }
-
     /// With local cooperation (`filter.peer_max_fused` > 0), the tags of the peers whose
     /// summaries the step over `batch` fuses (`hearing`: heard lately, the strongest first);
-    /// `None`: every peer's. A transport subscribes to these peers; [`Agent::step`] ignores the
-    /// summaries of any other.
+    /// `None`: every peer's. [`Agent::step`] ignores the summaries of any other peer, so a
+    /// transport may deliver just these (the in-process `Group` does) or every peer's.
     pub fn wanted_peer_tags(&mut self, batch: &SensorBatch) -> Option<&[TagId]> {
         let c = self.cfg.cooperation.as_ref()?;
         let f = &self.cfg.filter;

@@ -44,8 +44,12 @@ impl Group {
             .iter()
             .map(|c| {
                 c.cooperation.as_ref().map(|_| {
-                    let local = c.filter.peer_max_fused > 0;
-                    let peers: Vec<UserId> = users.iter().copied().filter(|u| *u != c.user && !local).collect();
+                    // A local agent's inbox takes its peers up as it hears them.
+                    let peers: Vec<UserId> = if c.filter.peer_max_fused > 0 {
+                        Vec::new()
+                    } else {
+                        users.iter().copied().filter(|u| *u != c.user).collect()
+                    };
                     Inbox::new(c.user, &peers, delivery)
                 })
             })
@@ -129,7 +133,7 @@ impl Group {
             takes.clear();
             takes.extend(inbox.peers());
             for &peer in &takes {
-                if let Some(o) = self.index.get(&peer).and_then(|&j| outputs[j].as_ref()) {
+                if let Some(o) = self.index.get(&peer).and_then(|&j| outputs.get(j)?.as_ref()) {
                     inbox.receive(o.summary.clone());
                 }
             }

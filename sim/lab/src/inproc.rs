@@ -6,9 +6,8 @@ use crate::mode::Mode;
 use crate::outcome::ModeOutcome;
 use crate::setup::{agent_configs, delivery};
 use coloc_agent::estimate_report;
-use coloc_filter::AgentOutput;
 use coloc_filter::{
-    AgentStep, CentralConfig, CentralFilter, CentralResampling, ConfigError, FilterConfig, Group, stream,
+    AgentOutput, AgentStep, CentralConfig, CentralFilter, CentralResampling, ConfigError, FilterConfig, Group, stream,
 };
 use coloc_proto::{Message, encoded_len};
 use coloc_types::{BeliefSummary, SensorBatch};
@@ -85,8 +84,7 @@ fn on_threads(steps: Vec<AgentStep<'_>>, threads: usize, busy_s: &mut f64) -> Ve
         let handles: Vec<_> = shares.into_iter().map(|share| s.spawn(move || timed(share))).collect();
         let mut outs = Vec::new();
         for h in handles {
-            // A filter step does not panic on any input (its tests and the fuzzed codec say so);
-            // if one did, the run has no result to give: pass the panic on.
+            // A panic in a filter step is a bug: passed on, never a tick with agents missing.
             let (o, secs) = h.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
             outs.extend(o);
             *busy_s += secs;
