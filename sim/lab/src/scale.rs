@@ -31,13 +31,17 @@ pub struct ScaleRow {
     pub p50_m: f64,
     pub p90_m: f64,
     pub coverage90: f64,
+    /// Of `wall_s_per_sim_s`: simulating the world, computing the bounds, running the mode.
+    pub phases_s_per_sim_s: [f64; 3],
 }
 
 /// The rows of one run over `users` users: one per (mode, variant) result. `process_peak_kb` is
 /// the lab process's peak resident memory over the run, for the agents that ran in it.
 pub fn rows(users: usize, transport: &str, report: &RunReport, process_peak_kb: Option<u64>) -> Vec<ScaleRow> {
     let s = &report.summary;
-    let wall_s_per_sim_s = s.timing.wall_s / s.timing.simulated_s;
+    let t = &s.timing;
+    let wall_s_per_sim_s = t.wall_s / t.simulated_s;
+    let phases_s_per_sim_s = [t.world_s, t.bound_s, t.modes_s].map(|v| v / t.simulated_s);
     let n = users.max(1) as f64;
     s.results
         .iter()
@@ -68,6 +72,7 @@ pub fn rows(users: usize, transport: &str, report: &RunReport, process_peak_kb: 
                 p50_m: r.p50_m,
                 p90_m: r.p90_m,
                 coverage90: r.coverage90,
+                phases_s_per_sim_s,
             }
         })
         .collect()
@@ -78,12 +83,12 @@ pub fn csv(rows: &[ScaleRow]) -> String {
     let mut out = String::from(
         "users,transport,mode,variant,wall_s_per_sim_s,cpu_ms_per_agent_per_tick,resident_mb_per_agent,\
          sent_bytes_per_agent_per_s,summaries_received_per_agent_per_s,summary_bytes_received_per_agent_per_s,\
-         p50_m,p90_m,coverage90\n",
+         p50_m,p90_m,coverage90,world_s_per_sim_s,bound_s_per_sim_s,modes_s_per_sim_s\n",
     );
     let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.6}"));
     for r in rows {
         out += &format!(
-            "{},{},{},{},{:.6},{:.6},{},{},{},{},{:.4},{:.4},{:.4}\n",
+            "{},{},{},{},{:.6},{:.6},{},{},{},{},{:.4},{:.4},{:.4},{:.6},{:.6},{:.6}\n",
             r.users,
             r.transport,
             r.mode,
@@ -96,7 +101,10 @@ pub fn csv(rows: &[ScaleRow]) -> String {
             opt(r.summary_bytes_received_per_agent_per_s),
             r.p50_m,
             r.p90_m,
-            r.coverage90
+            r.coverage90,
+            r.phases_s_per_sim_s[0],
+            r.phases_s_per_sim_s[1],
+            r.phases_s_per_sim_s[2]
         );
     }
     out
@@ -170,6 +178,7 @@ mod tests {
             p50_m: 1.5,
             p90_m: 3.25,
             coverage90: 0.9,
+            phases_s_per_sim_s: [0.125, 0.0625, 0.25],
         }
     }
 
@@ -184,6 +193,7 @@ mod tests {
             lines[1].starts_with("4,iceoryx2,decentralized,pdr-map,0.500000,1.250000,12.500000,300.000000,6.000000,,")
         );
         assert!(lines[2].contains(",1.250000,,300.000000,30.000000,,"), "{}", lines[2]);
+        assert!(lines[1].ends_with(",0.9000,0.125000,0.062500,0.250000"), "{}", lines[1]);
     }
 
     #[test]
