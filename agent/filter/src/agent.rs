@@ -182,14 +182,16 @@ impl Agent {
         let mut local = std::mem::take(&mut self.local_peers);
         let peers = match self.wanted_peer_tags(batch) {
             Some(wanted) => {
-                local.clear();
-                local.extend(
+                let is_wanted = |s: &BeliefSummary| s.tags.iter().any(|t| wanted.contains(t));
+                // A transport that delivered only the wanted peers (the in-process group) needs
+                // no copy.
+                if peers.iter().all(is_wanted) {
                     peers
-                        .iter()
-                        .filter(|s| s.tags.iter().any(|t| wanted.contains(t)))
-                        .cloned(),
-                );
-                &local[..]
+                } else {
+                    local.clear();
+                    local.extend(peers.iter().filter(|s| is_wanted(s)).cloned());
+                    &local[..]
+                }
             }
             None => peers,
         };

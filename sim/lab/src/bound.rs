@@ -6,6 +6,7 @@
 use crate::crlb::{Pcrb, StepErrors, beacon_information, censored_information_factor, random_walk, then};
 use crate::grid::TickGrid;
 use crate::setup::RunSetup;
+use crate::shares::in_shares;
 use crate::step_errors::{MeasuredSteps, measure};
 use coloc_filter::{StepEvent, Variant};
 use coloc_types::P2;
@@ -261,18 +262,10 @@ impl<'a> Recursion<'a> {
                 pcrb.update(&anchor, &pairs);
             };
             // The groups are independent within a tick: shared among the threads.
-            let share = self.groups.len().div_ceil(self.threads).max(1);
-            let shares = self.groups.chunks(share).zip(self.pcrbs.chunks_mut(share));
-            if self.groups.len() <= share {
-                shares.for_each(|(gs, ps)| gs.iter().zip(ps).for_each(|(g, p)| update(g, p)));
-            } else {
-                std::thread::scope(|s| {
-                    for (gs, ps) in shares {
-                        let update = &update;
-                        s.spawn(move || gs.iter().zip(ps).for_each(|(g, p)| update(g, p)));
-                    }
-                });
-            }
+            let work: Vec<(&Vec<usize>, &mut Pcrb)> = self.groups.iter().zip(&mut self.pcrbs).collect();
+            in_shares(work, self.threads, |share| {
+                share.into_iter().for_each(|(g, p)| update(g, p))
+            });
             for (g, pcrb) in self.groups.iter().zip(&self.pcrbs) {
                 for (&u, b) in g.iter().zip(pcrb.bounds_m()) {
                     bound[u].push(if state[u].is_some() { b } else { f64::INFINITY });

@@ -5,6 +5,7 @@ use crate::job::Job;
 use crate::mode::Mode;
 use crate::outcome::ModeOutcome;
 use crate::setup::{agent_configs, delivery};
+use crate::shares::in_shares;
 use coloc_agent::estimate_report;
 use coloc_filter::{
     AgentOutput, AgentStep, CentralConfig, CentralFilter, CentralResampling, ConfigError, FilterConfig, Group, stream,
@@ -57,40 +58,20 @@ pub(crate) fn run_agents(job: &Job<'_>) -> Result<ModeOutcome, ConfigError> {
     Ok(out)
 }
 
-/// Runs the agents' `steps` on up to `threads` threads, in contiguous shares, the outputs in
-/// order; `busy_s` gets the seconds each thread spent, summed (the CPU the filters took).
+/// Runs the agents' `steps` on up to `threads` threads, the outputs in order; `busy_s` gets the
+/// seconds each thread spent, summed (the CPU the filters took).
 fn on_threads(steps: Vec<AgentStep<'_>>, threads: usize, busy_s: &mut f64) -> Vec<AgentOutput> {
-    let timed = |steps: Vec<AgentStep<'_>>| {
+    let timed = in_shares(steps, threads, |steps| {
         let started = Instant::now();
         let outs: Vec<AgentOutput> = steps.into_iter().map(AgentStep::run).collect();
         (outs, started.elapsed().as_secs_f64())
-    };
-    let share = steps.len().div_ceil(threads.max(1)).max(1);
-    if share >= steps.len() {
-        let (outs, s) = timed(steps);
-        *busy_s += s;
-        return outs;
+    });
+    let mut outs = Vec::new();
+    for (o, secs) in timed {
+        outs.extend(o);
+        *busy_s += secs;
     }
-    let mut shares: Vec<Vec<AgentStep<'_>>> = Vec::new();
-    let mut rest = steps.into_iter();
-    loop {
-        let next: Vec<AgentStep<'_>> = rest.by_ref().take(share).collect();
-        if next.is_empty() {
-            break;
-        }
-        shares.push(next);
-    }
-    std::thread::scope(|s| {
-        let handles: Vec<_> = shares.into_iter().map(|share| s.spawn(move || timed(share))).collect();
-        let mut outs = Vec::new();
-        for h in handles {
-            // A panic in a filter step is a bug: passed on, never a tick with agents missing.
-            let (o, secs) = h.join().unwrap_or_else(|p| std::panic::resume_unwind(p));
-            outs.extend(o);
-            *busy_s += secs;
-        }
-        outs
-    })
+    outs
 }
 
 /// The paper's centralized filter over every user, in this process.

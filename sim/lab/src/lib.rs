@@ -25,6 +25,7 @@ pub mod plots;
 pub mod scale;
 mod seed;
 mod setup;
+mod shares;
 mod step_errors;
 
 pub use error::LabError;

@@ -10,6 +10,7 @@ use coloc_filter::{FloorMap, GRAVITY_MPS2, Stream, dist_m, stream};
 use coloc_types::{AccelSample, MagSample, P2, RfidReading, TagId, UserId};
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
+use std::collections::HashMap;
 use std::f64::consts::TAU;
 
 pub fn stamp_ns(t_s: f64) -> u64 {
@@ -349,9 +350,9 @@ struct Shadowing {
     decorrelation_m: f64,
     coherence_s: f64,
     /// Per anchor tag: its field over the reader's position.
-    anchors: KeyMap<RandomField>,
-    /// Per link (see [`Shadowing::db`]): its own fields, made on first use.
-    links: KeyMap<LinkFields>,
+    anchors: HashMap<u64, Option<RandomField>>,
+    /// Per link (see [`Shadowing::db`]) in use: its own fields, made on first use.
+    links: HashMap<u64, LinkFields>,
 }
 
 /// A link's fields: over each end's position (links between users) and over time.
@@ -362,29 +363,6 @@ struct LinkFields {
     time: Option<RandomField>,
 }
 
-/// A map keyed by integers the world makes itself (tags, links): a multiply-shift hash, not a
-/// DoS-resistant one; a run touches up to millions of links, each several times per second.
-type KeyMap<V> = std::collections::HashMap<u64, V, std::hash::BuildHasherDefault<KeyHasher>>;
-
-#[derive(Debug, Default)]
-struct KeyHasher(u64);
-
-impl std::hash::Hasher for KeyHasher {
-    fn finish(&self) -> u64 {
-        self.0
-    }
-
-    fn write(&mut self, bytes: &[u8]) {
-        for &b in bytes {
-            self.write_u64(u64::from(b));
-        }
-    }
-
-    fn write_u64(&mut self, v: u64) {
-        self.0 = (self.0 ^ v).wrapping_mul(0x9e37_79b9_7f4a_7c15).rotate_left(29);
-    }
-}
-
 impl Shadowing {
     fn new(sc: &Scenario, seed: u64) -> Self {
         Shadowing {
@@ -392,8 +370,8 @@ impl Shadowing {
             sigma_db: sc.radio.shadowing_sigma_db,
             decorrelation_m: sc.radio.shadowing_decorrelation_m,
             coherence_s: sc.radio.shadowing_coherence_s,
-            anchors: KeyMap::default(),
-            links: KeyMap::default(),
+            anchors: HashMap::new(),
+            links: HashMap::new(),
         }
     }
 
@@ -438,11 +416,7 @@ impl Shadowing {
         let spatial = (d > 0.0).then(|| match wearer {
             None => {
                 let key = u64::from(tag.0);
-                let f = self
-                    .anchors
-                    .entry(key)
-                    .or_insert_with(|| RandomField::new(d, 2, &mut stream(seed, "shadow-anchor", key)));
-                f.at(reader.1)
+                Self::field(self.anchors.entry(key).or_default(), seed, "shadow-anchor", key, d, 2).at(reader.1)
             }
             Some((w, w_m)) => {
                 // One field per end of the pair, each over that end's position.
