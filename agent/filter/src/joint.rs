@@ -141,9 +141,8 @@ struct Scratch {
     ln: Vec<f64>,
     /// One user's positions out of whole tuples.
     pos: Vec<P2>,
-    /// Each particle's linear weight before and after the reading.
+    /// Each particle's linear weight before the reading.
     before: Vec<f64>,
-    after: Vec<f64>,
     /// The normalized weights, the clustering grid, the credible radius's and resampling's
     /// buffers.
     weights: Vec<f64>,
@@ -452,6 +451,7 @@ impl JointFilter {
         let cached_sum = self.sum_w.take();
         let watch = (slow > 0.0 || compare) && set.users == 1;
         let mut sum_after = None;
+        let max_log_w;
         if watch {
             // The belief's predictive likelihood of the reading: Σ w·L over normalized weights.
             let before_sum = |before: &mut Vec<f64>| {
@@ -467,11 +467,8 @@ impl JointFilter {
                 }
                 None => before_sum(&mut scratch.before),
             };
-            scratch.after.clear();
-            scratch
-                .after
-                .extend(set.log_w.iter().zip(&scratch.ln).map(|(w, l)| fast_math::exp(*w + l)));
-            let swl = fast_math::sum(&scratch.after);
+            let (swl, top, max) = set.add_ln_summing_exp(&scratch.ln);
+            max_log_w = max;
             if sw > 0.0 && slow > 0.0 {
                 self.health
                     .observe(swl / sw, slow, fast, stamp_ns, self.filter.lost_track_warmup_s);
@@ -484,14 +481,12 @@ impl JointFilter {
                 e.add(*reading, stamp_ns);
             }
             // Normalizing divides every e^w by the largest.
-            let top = scratch.after.iter().copied().fold(0.0, f64::max);
             sum_after = (top > 0.0 && top.is_finite()).then(|| swl / top);
-        }
-        for (w, l) in set.log_w.iter_mut().zip(&scratch.ln) {
-            *w += l;
+        } else {
+            max_log_w = set.add_ln(&scratch.ln);
         }
         let reseeds = recoveries.len();
-        self.ensure_alive(stamp_ns, recoveries);
+        self.ensure_alive_by(max_log_w, stamp_ns, recoveries);
         self.sum_w = sum_after.filter(|_| recoveries.len() == reseeds);
     }
 
@@ -553,10 +548,21 @@ impl JointFilter {
     /// Normalizes the weights; when no particle is left alive (or NaN crept in), re-seeds every
     /// user and records why.
     fn ensure_alive(&mut self, stamp_ns: u64, recoveries: &mut Vec<Recovery>) {
-        let Some(set) = self.set.as_mut() else { return };
-        if set.normalize() {
-            return;
+        if !self.set.as_mut().is_none_or(ParticleSet::normalize) {
+            self.reseed(stamp_ns, recoveries);
         }
+    }
+
+    /// [`JointFilter::ensure_alive`] when the largest log-weight, `max_log_w`, is known.
+    fn ensure_alive_by(&mut self, max_log_w: f64, stamp_ns: u64, recoveries: &mut Vec<Recovery>) {
+        if !self.set.as_mut().is_none_or(|s| s.normalize_by(max_log_w)) {
+            self.reseed(stamp_ns, recoveries);
+        }
+    }
+
+    /// Every particle is dead: a new set around the last estimates (or over the floor).
+    fn reseed(&mut self, stamp_ns: u64, recoveries: &mut Vec<Recovery>) {
+        let Some(set) = self.set.as_ref() else { return };
         self.sum_w = None;
         let n = set.len();
         let bounds = self.map.bounds_m();

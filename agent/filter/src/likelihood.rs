@@ -172,8 +172,22 @@ impl RssLikelihood {
         let dist2 = |p: &P2| (p[0] - tag_m[0]) * (p[0] - tag_m[0]) + (p[1] - tag_m[1]) * (p[1] - tag_m[1]);
         match self.floor_dbm {
             None => {
+                // The table's argument first (a loop that vectorizes), then the table four
+                // particles at a time: each one's row is one wide load.
                 for (o, p) in out.iter_mut().zip(positions) {
-                    *o = scale * self.ln_untruncated(rss_dbm, dist2(p));
+                    let mean = self.model.expected_rss_from_dist2_dbm(dist2(p));
+                    let z = (rss_dbm - mean) * self.inv_sigma_db;
+                    *o = self.ln_inlier_over_outlier - 0.5 * z * z;
+                }
+                let mut outs = out.chunks_exact_mut(4);
+                for o4 in &mut outs {
+                    let sp = self.softplus.at4([o4[0], o4[1], o4[2], o4[3]]);
+                    for i in 0..4 {
+                        o4[i] = scale * (self.ln_outlier_density + sp[i]);
+                    }
+                }
+                for o in outs.into_remainder() {
+                    *o = scale * (self.ln_outlier_density + self.softplus.at(*o));
                 }
             }
             Some(floor_dbm) => {
@@ -418,6 +432,29 @@ mod tests {
     fn surface_distance(a: &[f64], b: &[f64]) -> f64 {
         let (sa, sb): (f64, f64) = (a.iter().sum(), b.iter().sum());
         0.5 * a.iter().zip(b).map(|(x, y)| (x / sa - y / sb).abs()).sum::<f64>()
+    }
+
+    /// The loop over particles (four at a time, and the rest one by one) gives each particle
+    /// the bits `ln_known` gives it alone, truncated or not.
+    #[test]
+    fn the_anchor_likelihood_over_many_particles_is_the_one_particle_one() {
+        for floor in [None, Some(-85.0)] {
+            let m = RssLikelihood::new(MODEL, 0.05).truncated(floor);
+            for n in [1, 3, 4, 9, 1001] {
+                let ps: Vec<P2> = (0..n).map(|i| [0.37 * i as f64, 40.0 - 0.11 * i as f64]).collect();
+                let mut out = vec![0.0; n];
+                m.ln_known_each(-70.0, [3.0, 4.0], 0.8, &ps, &mut out);
+                for (o, p) in out.iter().zip(&ps) {
+                    let d2 = (p[0] - 3.0) * (p[0] - 3.0) + (p[1] - 4.0) * (p[1] - 4.0);
+                    let exact = 0.8
+                        * match floor {
+                            None => m.ln_untruncated(-70.0, d2),
+                            Some(f) => m.ln_truncated(-70.0, d2, f),
+                        };
+                    assert_eq!(o.to_bits(), exact.to_bits(), "n = {n}, floor {floor:?}");
+                }
+            }
+        }
     }
 
     #[test]

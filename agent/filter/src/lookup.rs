@@ -63,6 +63,23 @@ impl CubicTable {
     }
 }
 
+impl CubicTable {
+    /// [`CubicTable::at`] at four values: the same bits.
+    #[inline(always)]
+    pub(crate) fn at4(&self, v: [f64; 4]) -> [f64; 4] {
+        let x = v.map(|v| ((v - self.lo) * self.cells_per_unit).clamp(0.0, (CELLS - 1) as f64));
+        let shifted = x.map(|x| (x - 0.5) + ROUND_MAGIC);
+        let rows: [[f64; 4]; 4] = std::array::from_fn(|i| {
+            self.coef[(shifted[i].to_bits().wrapping_sub(ROUND_MAGIC.to_bits()) as usize) & (CELLS - 1)]
+        });
+        std::array::from_fn(|i| {
+            let s = x[i] - (shifted[i] - ROUND_MAGIC);
+            let [c0, c1, c2, c3] = rows[i];
+            c0 + s * (c1 + s * (c2 + s * c3))
+        })
+    }
+}
+
 /// Where `softplus(v) = ln(1 + eᵛ)` is tabulated; below, it is under 5·10⁻¹⁸ (0 to a double
 /// added to a log-likelihood); above, it is `v` to the last bit.
 const SOFTPLUS_LO: f64 = -40.0;
@@ -92,6 +109,13 @@ impl Softplus {
     pub(crate) fn at(self, v: f64) -> f64 {
         let t = self.0.at(v);
         if v > SOFTPLUS_HI { v } else { t }
+    }
+
+    /// [`Softplus::at`] at four values.
+    #[inline(always)]
+    pub(crate) fn at4(self, v: [f64; 4]) -> [f64; 4] {
+        let t = self.0.at4(v);
+        std::array::from_fn(|i| if v[i] > SOFTPLUS_HI { v[i] } else { t[i] })
     }
 }
 

@@ -102,7 +102,11 @@ impl ParticleSet {
                 *m = m.max(*w);
             }
         }
-        let max = lanes.into_iter().fold(rest, f64::max);
+        self.normalize_by(lanes.into_iter().fold(rest, f64::max))
+    }
+
+    /// [`ParticleSet::normalize`] when the largest log-weight, `max`, is known.
+    pub fn normalize_by(&mut self, max: f64) -> bool {
         if !max.is_finite() {
             return false;
         }
@@ -110,6 +114,53 @@ impl ParticleSet {
             *w = if w.is_nan() { f64::NEG_INFINITY } else { *w - max };
         }
         true
+    }
+
+    /// Adds `ln` to the log-weights, in one pass that also returns Σ e^w of the new weights
+    /// (in [`fast_math::sum`]'s order, so the same bits), the largest e^w (at least 0) and the
+    /// largest new log-weight (for [`ParticleSet::normalize_by`]).
+    pub fn add_ln_summing_exp(&mut self, ln: &[f64]) -> (f64, f64, f64) {
+        let (mut sum, mut top, mut max) = ([0.0; 8], [0.0f64; 8], [f64::NEG_INFINITY; 8]);
+        let mut ws = self.log_w.chunks_exact_mut(8);
+        let mut ls = ln.chunks_exact(8);
+        for (w8, l8) in (&mut ws).zip(&mut ls) {
+            for i in 0..8 {
+                let w = w8[i] + l8[i];
+                w8[i] = w;
+                let e = fast_math::exp(w);
+                sum[i] += e;
+                top[i] = top[i].max(e);
+                max[i] = max[i].max(w);
+            }
+        }
+        let mut rest = [0.0; 8];
+        let (ws, ls) = (ws.into_remainder(), ls.remainder());
+        for ((w, l), r) in ws.iter_mut().zip(ls).zip(&mut rest) {
+            *w += l;
+            *r = fast_math::exp(*w);
+        }
+        let rest = &rest[..ws.len()];
+        let top = rest.iter().chain(&top).copied().fold(0.0, f64::max);
+        let max = ws.iter().chain(&max).copied().fold(f64::NEG_INFINITY, f64::max);
+        (sum.iter().sum::<f64>() + rest.iter().sum::<f64>(), top, max)
+    }
+
+    /// Adds `ln` to the log-weights; returns the largest new one.
+    pub fn add_ln(&mut self, ln: &[f64]) -> f64 {
+        let mut max = [f64::NEG_INFINITY; 4];
+        let mut ws = self.log_w.chunks_exact_mut(4);
+        let mut ls = ln.chunks_exact(4);
+        for (w4, l4) in (&mut ws).zip(&mut ls) {
+            for i in 0..4 {
+                w4[i] += l4[i];
+                max[i] = max[i].max(w4[i]);
+            }
+        }
+        let ws = ws.into_remainder();
+        for (w, l) in ws.iter_mut().zip(ls.remainder()) {
+            *w += l;
+        }
+        ws.iter().chain(&max).copied().fold(f64::NEG_INFINITY, f64::max)
     }
 
     /// Normalized linear weights (sum 1). Call after a successful [`ParticleSet::normalize`].
@@ -280,6 +331,58 @@ fn systematic_ancestors_into<R: Rng>(weights: &[f64], count: usize, rng: &mut R,
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The one-pass forms give the separate passes' bits: Σ e^w in `fast_math::sum`'s order,
+    /// the largest e^w, the largest log-weight (NaN passed over), for lengths with and without
+    /// a remainder of the 8 and 4 lanes.
+    #[test]
+    fn adding_in_one_pass_is_adding_in_several() {
+        for n in [0, 1, 7, 8, 13, 1003, 2000] {
+            let set = ParticleSet::around(
+                n,
+                &[None],
+                1.0,
+                [0.0, 0.0, 1.0, 1.0],
+                &mut crate::rng::stream(7, "test", 0),
+            );
+            let mut state = 0x9E37_79B9_7F4A_7C15u64;
+            let mut next = || {
+                state ^= state << 13;
+                state ^= state >> 7;
+                state ^= state << 17;
+                (state >> 11) as f64 / (1u64 << 53) as f64
+            };
+            let mut w0: Vec<f64> = (0..n).map(|_| -30.0 * next()).collect();
+            let ln: Vec<f64> = (0..n).map(|_| -8.0 * next()).collect();
+            if n > 3 {
+                (w0[1], w0[2]) = (f64::NAN, f64::NEG_INFINITY);
+            }
+            let plain: Vec<f64> = w0.iter().zip(&ln).map(|(w, l)| w + l).collect();
+            let exps: Vec<f64> = plain.iter().map(|w| fast_math::exp(*w)).collect();
+            let max = plain.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+            let top = exps.iter().copied().fold(0.0, f64::max);
+
+            let mut a = ParticleSet {
+                log_w: w0.clone(),
+                ..set.clone()
+            };
+            let (sum, top_a, max_a) = a.add_ln_summing_exp(&ln);
+            assert_eq!(sum.to_bits(), fast_math::sum(&exps).to_bits(), "n = {n}");
+            assert_eq!(
+                (top_a.to_bits(), max_a.to_bits()),
+                (top.to_bits(), max.to_bits()),
+                "n = {n}"
+            );
+            let mut b = ParticleSet { log_w: w0, ..set };
+            assert_eq!(b.add_ln(&ln).to_bits(), max.to_bits(), "n = {n}");
+            for s in [&a, &b] {
+                assert!(
+                    s.log_w.iter().zip(&plain).all(|(x, y)| x.to_bits() == y.to_bits()),
+                    "n = {n}"
+                );
+            }
+        }
+    }
 
     #[test]
     fn systematic_resampling_keeps_proportions() {
