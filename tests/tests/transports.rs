@@ -152,6 +152,38 @@ fn loss_and_delay_are_the_same_in_process_and_over_a_transport() {
     );
 }
 
+/// `--zenoh-clients`: the agents are zenoh clients of the world's session, which routes every
+/// message between them; the results are the in-process runner's.
+#[test]
+fn zenoh_clients_through_the_worlds_router_give_the_in_process_errors() {
+    let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
+    let mut csvs = Vec::new();
+    for (transport, clients) in [(TransportChoice::InProcess, false), (TransportChoice::Zenoh, true)] {
+        let dir = out_dir(&format!("clients-{transport}"));
+        let opts = RunOptions {
+            runs: 1,
+            seed: 13,
+            out: dir.clone(),
+            jobs: 1,
+            variants: vec![Variant::PdrMap],
+            modes: vec![Mode::Decentralized],
+        };
+        let exec = Exec {
+            program: Some(program()),
+            zenoh_clients: clients,
+            ..Exec::with_transport(transport)
+        };
+        let report = run_with(&sc, &opts, &exec, &|| {}).unwrap_or_else(|e| panic!("{transport}: {e:#}"));
+        assert_eq!(report.summary.results.len(), 1);
+        csvs.push(std::fs::read(dir.join("errors.csv")).expect("written"));
+        let _ = std::fs::remove_dir_all(dir);
+    }
+    assert!(
+        csvs[0] == csvs[1],
+        "errors.csv over zenoh clients differs from in-process"
+    );
+}
+
 /// `--realtime`: free-running agent processes paced by the wall clock, no barrier. The run
 /// must complete with (almost) every estimate back, report its latencies, and stay as accurate
 /// as the lockstep run of the same seed (the agents fuse slightly older summaries).

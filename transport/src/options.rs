@@ -47,6 +47,16 @@ impl ZenohMode {
     }
 }
 
+impl std::str::FromStr for ZenohMode {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        [Self::Peer, Self::Client, Self::Router]
+            .into_iter()
+            .find(|m| m.as_str() == s)
+            .ok_or_else(|| format!("unknown zenoh mode `{s}` (expected peer, client or router)"))
+    }
+}
+
 /// Options of the zenoh backend.
 #[derive(Debug, Clone, Default, PartialEq, Eq)]
 pub struct ZenohOptions {

@@ -4,6 +4,7 @@
 //! ```text
 //! coloc-agent --spec FILE --transport iceoryx2|zenoh --run RUN [--lockstep] [--rejoin]
 //!             [--zenoh-connect tcp/127.0.0.1:P]... [--zenoh-listen EP]... [--zenoh-config FILE]
+//!             [--zenoh-mode peer|client]
 //!             [--max-agents N] [--peer-timeout-s S] [--world-timeout-s S] [--startup-timeout-s S]
 //!             [--key-file FILE]
 //! coloc-agent --site SITE.toml --id ID --transport zenoh|iceoryx2 [--run RUN] [--variant V]
@@ -28,7 +29,9 @@ use std::sync::atomic::AtomicBool;
 use std::time::Duration;
 
 use coloc_proto::{KeyError, MessageKey, check_run};
-use coloc_transport::{BackendConfig, BackendKind, IceoryxOptions, TopicError, TransportError, ZenohOptions, open};
+use coloc_transport::{
+    BackendConfig, BackendKind, IceoryxOptions, TopicError, TransportError, ZenohMode, ZenohOptions, open,
+};
 use thiserror::Error;
 
 use crate::clock::SystemClock;
@@ -79,6 +82,10 @@ pub struct AgentArgs {
     /// zenoh: a JSON5 config file (field use); keys it sets win over the defaults.
     #[arg(long)]
     pub zenoh_config: Option<PathBuf>,
+    /// zenoh: the session's mode, peer or client (a client reaches everything through the
+    /// routers it connects to); default: the site's `[zenoh] mode`, else peer.
+    #[arg(long)]
+    pub zenoh_mode: Option<ZenohMode>,
     /// iceoryx2: the run's agent count, sizing every service; every process of a run must pass
     /// the same value (default: this agent and its peers).
     #[arg(long)]
@@ -233,7 +240,7 @@ pub fn run(args: &AgentArgs) -> Result<NodeReport, CliError> {
             let z = site.as_ref().map(|s| s.zenoh.clone()).unwrap_or_default();
             let or = |cli: &Vec<String>, site: Vec<String>| if cli.is_empty() { site } else { cli.clone() };
             BackendConfig::Zenoh(ZenohOptions {
-                mode: z.mode,
+                mode: args.zenoh_mode.or(z.mode),
                 multicast_scouting: z.multicast_scouting,
                 listen: or(&args.zenoh_listen, z.listen),
                 connect: or(&args.zenoh_connect, z.connect),

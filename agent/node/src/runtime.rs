@@ -75,7 +75,8 @@ use coloc_proto::{
     add_counts, agent_of_key,
 };
 use coloc_transport::{MAX_DEPTH, Qos, Subscriber, Transport, wait_any};
-use coloc_types::{BeliefSummary, UserId};
+use coloc_types::{BeliefSummary, TagId, UserId};
+use std::collections::HashMap;
 use thiserror::Error;
 
 use crate::clock::Clock;
@@ -241,10 +242,23 @@ struct PeerPort {
     lost: bool,
 }
 
+/// A free-running agent with local cooperation that knows its peers' tags subscribes to a
+/// peer's summaries when it starts wanting them and drops the subscription once it has not
+/// wanted them for `linger` (`filter.peer_max_age_s`: an older summary is not fused anyway), so
+/// what it receives grows with the peers it fuses, not with the crowd.
+#[derive(Debug)]
+struct Follow {
+    wearer: HashMap<TagId, UserId>,
+    wanted_at: HashMap<UserId, Duration>,
+    linger: Duration,
+}
+
 #[derive(Debug)]
 struct Node<'a> {
     me: UserId,
     opts: &'a NodeOptions,
+    transport: &'a dyn Transport,
+    follow: Option<Follow>,
     clock: &'a dyn Clock,
     delay: Duration,
     agent: Agent,
@@ -315,7 +329,7 @@ pub fn run_node(
 impl<'a> Node<'a> {
     fn open(
         spec: &AgentSpec,
-        t: &dyn Transport,
+        t: &'a dyn Transport,
         opts: &'a NodeOptions,
         clock: &'a dyn Clock,
     ) -> Result<Self, NodeError> {
@@ -327,8 +341,25 @@ impl<'a> Node<'a> {
         // our sensors topic then implies its control topic reaches us too.
         let world = MessageSubscriber::open(t, run, Origin::World, Stream::Control, MAX_DEPTH, key)?;
         let sensors = MessageSubscriber::open(t, run, mine, Stream::Sensors, MAX_DEPTH, key)?;
-        // A field agent discovers its peers (below); a listed one is not subscribed twice.
-        let peer_ids = if opts.field { Vec::new() } else { spec.peer_ids() };
+        let follow = spec.cooperation.as_ref().and_then(|c| {
+            let every_peer_known = c.peers.iter().all(|u| c.peer_tags.contains_key(u));
+            (!opts.lockstep && !opts.field && spec.filter.peer_max_fused > 0 && every_peer_known).then(|| Follow {
+                wearer: c
+                    .peer_tags
+                    .iter()
+                    .flat_map(|(&u, tags)| tags.iter().map(move |&t| (t, u)))
+                    .collect(),
+                wanted_at: HashMap::new(),
+                linger: Duration::from_secs_f64(spec.filter.peer_max_age_s.max(0.0)),
+            })
+        });
+        // A field agent discovers its peers (below), a following one subscribes as it wants
+        // them; a listed one is not subscribed twice.
+        let peer_ids = if opts.field || follow.is_some() {
+            Vec::new()
+        } else {
+            spec.peer_ids()
+        };
         let mut peers = Vec::with_capacity(peer_ids.len());
         for &user in &peer_ids {
             peers.push(PeerPort {
@@ -374,6 +405,8 @@ impl<'a> Node<'a> {
         Ok(Node {
             me,
             opts,
+            transport: t,
+            follow,
             clock,
             delay: Duration::from_secs_f64(spec.delivery.delay_ms * 1e-3),
             agent,
@@ -810,6 +843,9 @@ impl<'a> Node<'a> {
                 return Ok(());
             }
         }
+        if b.active {
+            self.follow_wanted(&b.batch)?;
+        }
         let stamp_ns = b.batch.stamp_ns;
         let peers = if self.opts.lockstep {
             self.inbox.deliver(stamp_ns)
@@ -847,6 +883,51 @@ impl<'a> Node<'a> {
             self.send_done(b.tick)?;
         }
         self.prev = Some((b.tick, stamp_ns));
+        Ok(())
+    }
+
+    /// A following agent ([`Follow`]): subscribes to the peers the step over `batch` wants
+    /// that it does not hear yet (their summaries reach the steps after this one), and drops
+    /// those it has not wanted for the linger time.
+    fn follow_wanted(&mut self, batch: &coloc_types::SensorBatch) -> Result<(), NodeError> {
+        let Some(f) = self.follow.as_mut() else {
+            return Ok(());
+        };
+        let now = self.clock.now();
+        for t in self.agent.wanted_peer_tags(batch).unwrap_or_default() {
+            if let Some(&u) = f.wearer.get(t) {
+                f.wanted_at.insert(u, now);
+            }
+        }
+        let (run, key) = (self.opts.run.as_str(), &self.opts.key);
+        for (&user, _) in f.wanted_at.iter().filter(|&(_, &at)| at == now) {
+            if self.inbox.add_peer(user) {
+                self.peers.push(PeerPort {
+                    user,
+                    sub: MessageSubscriber::open(
+                        self.transport,
+                        run,
+                        Origin::Agent(user),
+                        Stream::Belief,
+                        MAX_DEPTH,
+                        key,
+                    )?,
+                    heard: false,
+                    incarnation: None,
+                    lost: false,
+                });
+            }
+        }
+        let linger = f.linger;
+        f.wanted_at.retain(|_, at| now.saturating_sub(*at) <= linger);
+        let inbox = &mut self.inbox;
+        self.peers.retain(|p| {
+            let keep = f.wanted_at.contains_key(&p.user);
+            if !keep {
+                inbox.remove_peer(p.user);
+            }
+            keep
+        });
         Ok(())
     }
 

@@ -10,7 +10,7 @@ use coloc_proto::{
     Control, Message, MessageKey, MessagePublisher, MessageSubscriber, NodeStats, Origin, Sensors, Stream,
 };
 use coloc_transport::mem::MemTransport;
-use coloc_types::{BeliefSummary, SensorBatch, SummaryCluster, TagId, UserId};
+use coloc_types::{BeliefSummary, RfidReading, SensorBatch, SummaryCluster, TagId, UserId};
 
 use super::*;
 use crate::clock::ManualClock;
@@ -58,6 +58,7 @@ fn spec() -> AgentSpec {
             },
             tags: vec![TagId(101)],
             peers: vec![PEER],
+            peer_tags: Default::default(),
         }),
         delivery: Default::default(),
         ranging: None,
@@ -226,6 +227,104 @@ impl Stage {
 
 const SOON: Duration = Duration::from_secs(5);
 const NOT_YET: Duration = Duration::from_millis(200);
+
+/// Polls `cond` for up to [`SOON`] (real time).
+fn eventually(mut cond: impl FnMut() -> bool) -> bool {
+    let deadline = Instant::now() + SOON;
+    while Instant::now() < deadline {
+        if cond() {
+            return true;
+        }
+        std::thread::sleep(Duration::from_millis(2));
+    }
+    false
+}
+
+/// Free-running with local cooperation (one peer fused) and its peers' tags known: the agent
+/// subscribes to the peer it starts wanting, keeps a peer it stopped wanting for the linger
+/// time (`peer_max_age_s`) and then drops it, and never subscribes to a peer it does not want.
+#[test]
+fn a_free_running_agent_subscribes_to_the_peers_it_wants_only_while_it_wants_them() {
+    let bus = MemTransport::new();
+    let clock = Arc::new(ManualClock::new());
+    let me = Origin::Agent(ME);
+    let (two, three, four) = (UserId(2), UserId(3), UserId(4));
+    let mut world = MessagePublisher::open(&bus, RUN, Origin::World, Stream::Control, Origin::World, &key()).unwrap();
+    let mut sensors = MessagePublisher::open(&bus, RUN, me, Stream::Sensors, Origin::World, &key()).unwrap();
+    let mut control = MessageSubscriber::open(&bus, RUN, me, Stream::Control, 32, &key()).unwrap();
+    let belief = |u| MessagePublisher::open(&bus, RUN, Origin::Agent(u), Stream::Belief, Origin::Agent(u), &key());
+    let beliefs = [belief(two).unwrap(), belief(three).unwrap(), belief(four).unwrap()];
+    let subscribed = |i: usize| beliefs[i].inner().has_subscribers().unwrap();
+    let mut s = spec();
+    s.filter.peer_max_fused = 1;
+    if let Some(c) = s.cooperation.as_mut() {
+        c.peers = vec![two, three, four];
+        c.peer_tags = [
+            (two, vec![TagId(102)]),
+            (three, vec![TagId(103)]),
+            (four, vec![TagId(104)]),
+        ]
+        .into();
+    }
+    let opts = NodeOptions {
+        key: key(),
+        lockstep: false,
+        ..NodeOptions::lockstep(RUN)
+    };
+    let node = {
+        let (bus, clock) = (bus.clone(), Arc::clone(&clock));
+        std::thread::spawn(move || run_node(&s, &bus, &opts, clock.as_ref()))
+    };
+    assert!(eventually(|| matches!(
+        control.try_recv().unwrap(),
+        Some((_, Message::Control(Control::Hello { .. })))
+    )));
+    assert!(!subscribed(0) && !subscribed(1) && !subscribed(2));
+    let mut k = 0;
+    let mut batch = |heard: &[(u32, f64)]| {
+        let stamp_ns = (k + 1) * TICK_NS;
+        let rfid = heard
+            .iter()
+            .map(|&(tag, rss)| RfidReading {
+                stamp_ns,
+                tag: TagId(tag),
+                rss_dbm: [Some(rss), None],
+            })
+            .collect();
+        let batch = SensorBatch {
+            stamp_ns,
+            rfid,
+            ..SensorBatch::default()
+        };
+        let m = Message::Sensors(Sensors {
+            tick: k,
+            active: true,
+            batch,
+        });
+        sensors.send(&m, 0).unwrap();
+        k += 1;
+    };
+    batch(&[(102, -60.0), (104, -80.0)]);
+    assert!(eventually(|| subscribed(0)), "the wanted peer is not followed");
+    // 3 is heard stronger than 2: it is wanted instead; 2 lingers.
+    batch(&[(103, -55.0), (104, -80.0)]);
+    assert!(eventually(|| subscribed(1)));
+    assert!(subscribed(0), "dropped before its linger time");
+    // Past the linger time (5 s), hearing 3 only.
+    for _ in 0..12 {
+        clock.advance(Duration::from_millis(500));
+        batch(&[(103, -55.0)]);
+    }
+    assert!(
+        eventually(|| !subscribed(0)),
+        "a peer no longer wanted is still followed"
+    );
+    assert!(subscribed(1) && !subscribed(2), "4 was never wanted");
+    world.send(&Message::Control(Control::Shutdown), 0).unwrap();
+    drop(world);
+    let report = node.join().unwrap().unwrap();
+    assert_eq!(report.exit, ExitReason::Shutdown);
+}
 
 #[test]
 fn the_barrier_waits_for_a_late_summary_and_marks_a_silent_peer_lost_only_at_its_timeout() {

@@ -14,7 +14,8 @@
 //!   "cooperation": {
 //!     "path_loss": { "p0_dbm": -50.1, "exponent": 2.3, "sigma_db": 8.0 },
 //!     "tags": [101],
-//!     "peers": [2, 3]
+//!     "peers": [2, 3],
+//!     "peer_tags": { "2": [102], "3": [103] }
 //!   }
 //! }
 //! ```
@@ -23,11 +24,13 @@
 //! absent (or `null`) = the individual filter; `cooperation.tags` are the tags this agent's user
 //! wears (named in its summaries, which is how its peers know whose tag they hear);
 //! `cooperation.peers` are the agents a simulation's agent subscribes to and, in lockstep, waits
-//! for (a field agent has none: it discovers its peers); `delivery` (simulation only, see
+//! for (a field agent has none: it discovers its peers), `cooperation.peer_tags` (optional) the
+//! tags each of them wears; `delivery` (simulation only, see
 //! [`coloc_filter::Delivery`]) absent = summaries delivered as received. Unknown keys are errors.
 //! Floats survive the JSON round trip exactly (shortest round-trip formatting), so a simulated
 //! agent process builds bit-for-bit the configuration the in-process runner uses.
 
+use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;
 
@@ -81,6 +84,12 @@ pub struct CooperationSpec {
     /// waits for). Empty for a field agent, which discovers its peers.
     #[serde(default)]
     pub peers: Vec<UserId>,
+    /// A simulation's agent: the tags each of `peers` wears. With local cooperation
+    /// (`filter.peer_max_fused` > 0) a free-running agent that knows them subscribes to a
+    /// peer's summaries only while it wants them (see the runtime); empty: it subscribes to
+    /// every one of `peers`.
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub peer_tags: BTreeMap<UserId, Vec<TagId>>,
 }
 
 /// Everything an agent process needs. See the module docs for the JSON form.
@@ -173,12 +182,20 @@ pub enum SpecError {
         /// The user.
         user: u32,
     },
+    /// Tags of a user who is not a peer.
+    #[error("cooperation.peer_tags: user {user} is not in cooperation.peers")]
+    PeerTagsUnlisted {
+        /// The user.
+        user: u32,
+    },
 }
 
 impl AgentSpec {
     /// The spec of an existing configuration (`cell_m`: the wall grid cell its map was built
     /// with) that subscribes to `peers` (none: a field agent).
-    pub fn from_config(cfg: &AgentConfig, cell_m: f64, delivery: Delivery, peers: &[UserId]) -> Self {
+    /// The spec of `cfg`'s agent, cooperating (if it does) with `peers`, each with the tags it
+    /// wears (none: not told).
+    pub fn from_config(cfg: &AgentConfig, cell_m: f64, delivery: Delivery, peers: &[(UserId, Vec<TagId>)]) -> Self {
         AgentSpec {
             user: cfg.user,
             variant: cfg.variant,
@@ -199,7 +216,12 @@ impl AgentSpec {
             cooperation: cfg.cooperation.as_ref().map(|c| CooperationSpec {
                 path_loss: c.path_loss,
                 tags: c.tags.clone(),
-                peers: peers.to_vec(),
+                peers: peers.iter().map(|(u, _)| *u).collect(),
+                peer_tags: peers
+                    .iter()
+                    .filter(|(_, tags)| !tags.is_empty())
+                    .map(|(u, tags)| (*u, tags.clone()))
+                    .collect(),
             }),
             delivery,
             ranging: cfg.ranging,
@@ -266,6 +288,9 @@ impl AgentSpec {
                 if c.peers[..i].contains(&p) {
                     return Err(SpecError::PeerTwice { index: i, user: p.0 });
                 }
+            }
+            if let Some(u) = c.peer_tags.keys().find(|u| !c.peers.contains(u)) {
+                return Err(SpecError::PeerTagsUnlisted { user: u.0 });
             }
         }
         Ok(self.delivery.check()?)
@@ -351,6 +376,7 @@ mod tests {
                 },
                 tags: vec![TagId(101)],
                 peers: vec![UserId(2)],
+                peer_tags: BTreeMap::from([(UserId(2), vec![TagId(102)])]),
             }),
             delivery: Delivery::default(),
             ranging: Some(RangeModel::gaussian(0.75, 1.1)),
@@ -387,8 +413,27 @@ mod tests {
         assert_eq!(back, s);
         let cfg = back.to_config().expect("config");
         assert_eq!(cfg.path_loss, s.path_loss);
-        assert_eq!(AgentSpec::from_config(&cfg, 2.0, Delivery::default(), &[UserId(2)]), s);
+        let peers = [(UserId(2), vec![TagId(102)])];
+        assert_eq!(AgentSpec::from_config(&cfg, 2.0, Delivery::default(), &peers), s);
         assert!(back.build_agent().is_ok());
+        assert!(
+            s.to_json().contains("\"peer_tags\": {\n      \"2\": [\n        102"),
+            "{}",
+            s.to_json()
+        );
+    }
+
+    #[test]
+    fn the_tags_of_a_user_who_is_not_a_peer_are_refused() {
+        let mut s = spec();
+        if let Some(c) = s.cooperation.as_mut() {
+            c.peer_tags.insert(UserId(7), vec![TagId(107)]);
+        }
+        let e = AgentSpec::from_json("test", &s.to_json()).unwrap_err().to_string();
+        assert!(
+            e.contains("cooperation.peer_tags: user 7 is not in cooperation.peers"),
+            "{e}"
+        );
     }
 
     #[test]

@@ -295,6 +295,10 @@ struct AgentRunArgs {
     /// killed, lost, late) is incomplete: the run says so and exits 3.
     #[arg(long, default_value_t = 0.05)]
     max_missing: f64,
+    /// zenoh: the world's session routes and every agent is a client of it (one TCP link per
+    /// agent), instead of every agent a peer linked to every other.
+    #[arg(long)]
+    zenoh_clients: bool,
 }
 
 impl AgentRunArgs {
@@ -319,6 +323,7 @@ impl AgentRunArgs {
             barrier_timeout: secs("barrier-timeout-s", self.barrier_timeout_s)?,
             peer_timeout: secs("peer-timeout-s", self.peer_timeout_s)?,
             realtime: self.realtime,
+            zenoh_clients: self.zenoh_clients,
             max_missing_fraction: match self.max_missing {
                 f if (0.0..=1.0).contains(&f) => f,
                 f => anyhow::bail!("--max-missing must be a fraction in [0, 1], got {f}"),

@@ -100,6 +100,8 @@ pub fn scale(args: ScaleArgs) -> Result<()> {
     for &transport in &transports {
         let mut a = agents.clone();
         a.transport = transport;
+        // --zenoh-clients is about the zenoh points of the sweep.
+        a.zenoh_clients &= transport == TransportChoice::Zenoh;
         let exec = a.exec()?;
         for sc in &sized {
             let n = sc.users.len();
@@ -117,20 +119,14 @@ pub fn scale(args: ScaleArgs) -> Result<()> {
                 let report = coloc_lab::run_with(sc, &opts, &exec, &|| {})
                     .with_context(|| format!("{n} users, {transport}, {}", mode.name()))?;
                 let peak = measured.then(coloc_agent::peak_resident_kb).flatten();
-                let new = scale::rows(n, transport.name(), &report, peak);
+                let label = if exec.zenoh_clients {
+                    "zenoh-clients"
+                } else {
+                    transport.name()
+                };
+                let new = scale::rows(n, label, &report, peak);
                 for r in &new {
-                    println!(
-                        "[{done}/{points}] {n} users, {}, {} {}: {:.3} wall s per simulated s, {:.3} ms per agent per tick, p50 {:.2} m, p90 {:.2} m, coverage90 {:.2} ({:.0} s so far)",
-                        r.transport,
-                        r.mode,
-                        r.variant,
-                        r.wall_s_per_sim_s,
-                        r.cpu_ms_per_agent_per_tick,
-                        r.p50_m,
-                        r.p90_m,
-                        r.coverage90,
-                        started.elapsed().as_secs_f64()
-                    );
+                    print_row(done, points, n, r, started.elapsed().as_secs_f64());
                 }
                 if !report.summary.incomplete.is_empty() {
                     eprintln!(
@@ -155,4 +151,24 @@ pub fn scale(args: ScaleArgs) -> Result<()> {
         started.elapsed().as_secs_f64()
     );
     Ok(())
+}
+
+/// A point's progress line (and its free-running figures).
+fn print_row(done: usize, points: usize, n: usize, r: &ScaleRow, elapsed_s: f64) {
+    println!(
+        "[{done}/{points}] {n} users, {}, {} {}: {:.3} wall s per simulated s, {:.3} ms per agent per tick, p50 {:.2} m, p90 {:.2} m, coverage90 {:.2} ({elapsed_s:.0} s so far)",
+        r.transport, r.mode, r.variant, r.wall_s_per_sim_s, r.cpu_ms_per_agent_per_tick, r.p50_m, r.p90_m, r.coverage90,
+    );
+    if let Some(f) = &r.free_running {
+        let ms = |v: Option<f64>| v.map_or("-".to_string(), |v| format!("{v:.1} ms"));
+        println!(
+            "    free-running: {} of {} estimates missing, {} ticks behind; p99 estimate {}, batch to estimate {}, summary {}",
+            f.estimates_missing,
+            f.estimates_expected,
+            f.ticks_behind,
+            ms(f.estimate_p99_ms),
+            ms(f.sensor_to_estimate_p99_ms),
+            ms(f.summary_p99_ms)
+        );
+    }
 }

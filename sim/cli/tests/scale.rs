@@ -98,6 +98,59 @@ fn a_sweep_writes_a_row_per_point_and_a_plot_per_figure() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
+/// Free-running zenoh clients through the world's router (`--realtime --zenoh-clients`): every
+/// estimate back, latencies in the CSV and a plot of them, and an agent that knows its peers'
+/// tags subscribes only to the peers it fuses (3 of 15, plus those it stopped wanting within
+/// the last 5 s), not to all 15 (30 summaries a second).
+#[test]
+fn a_free_running_sweep_of_zenoh_clients_follows_only_the_peers_wanted() {
+    let dir = scratch_dir("coloc-cli-scale-clients");
+    let scenario = crowd_scenario(&dir);
+    let out = dir.join("out");
+    let (stdout, _) = run_ok(
+        coloc_sim()
+            .arg("scale")
+            .arg(&scenario)
+            .args([
+                "--users",
+                "16",
+                "--transports",
+                "zenoh",
+                "--modes",
+                "decentralized",
+                "--realtime",
+                "--zenoh-clients",
+                "--duration-s",
+                "20",
+                "--out",
+            ])
+            .arg(&out),
+    );
+    assert!(
+        stdout.contains("16 users, zenoh-clients, decentralized pdr-map:"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("free-running: "), "{stdout}");
+    let csv = std::fs::read_to_string(out.join("scale.csv")).expect("scale.csv");
+    let header: Vec<&str> = csv.lines().next().expect("header").split(',').collect();
+    let row: Vec<&str> = csv.lines().nth(1).expect("a row").split(',').collect();
+    let get = |name: &str| -> f64 {
+        let i = header.iter().position(|h| *h == name).expect(name);
+        row[i].parse().unwrap_or_else(|_| panic!("{name}: {csv}"))
+    };
+    assert!(get("estimates_expected") > 400.0, "{csv}");
+    assert!(get("estimates_missing") <= 0.05 * get("estimates_expected"), "{csv}");
+    assert!(get("sensor_to_estimate_p99_ms") > 0.0, "{csv}");
+    let received = get("summaries_received_per_agent_per_s");
+    assert!(
+        received > 0.5 && received < 15.0,
+        "{received} summaries a second: {csv}"
+    );
+    let svg = std::fs::read_to_string(out.join("scale-latency.svg")).expect("latency plot");
+    assert!(svg.contains("decentralized pdr-map (zenoh-clients)"), "{svg}");
+    let _ = std::fs::remove_dir_all(&dir);
+}
+
 #[test]
 fn a_scenario_without_a_crowd_is_one_line_and_exit_code_2() {
     let out = coloc_sim()

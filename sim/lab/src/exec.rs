@@ -246,6 +246,9 @@ pub struct Exec {
     pub run_prefix: String,
     /// Free-running at this many times real time instead of lockstep (`--realtime`).
     pub realtime: Option<f64>,
+    /// zenoh: the world's session is a router and every agent a client of it (one link per
+    /// agent) instead of a peer (zenoh's gossip links every peer to every other).
+    pub zenoh_clients: bool,
     /// A (seed, mode, variant) run missing more than this fraction of its estimates (agents
     /// killed, lost, late) is reported incomplete.
     pub max_missing_fraction: f64,
@@ -278,6 +281,9 @@ pub enum ExecError {
     /// `--realtime` in process.
     #[error("--realtime needs agents over a transport: use --transport iceoryx2, zenoh or mem")]
     RealtimeNeedsTransport,
+    /// `--zenoh-clients` over another transport.
+    #[error("--zenoh-clients needs --transport zenoh, not {0}")]
+    ZenohClientsNeedZenoh(TransportChoice),
     /// A non-positive `--restart-after`.
     #[error("--restart-after must be positive, got {0}")]
     RestartAfter(f64),
@@ -359,6 +365,7 @@ impl Default for Exec {
             startup_timeout: Duration::from_secs(60),
             run_prefix: format!("c{}", std::process::id()),
             realtime: None,
+            zenoh_clients: false,
             max_missing_fraction: 0.05,
             clock: Arc::new(SystemClock::new()),
             agent_thread: |spec, bus, opts, clock| coloc_agent::run_node(spec, bus, opts, clock),
@@ -393,6 +400,10 @@ impl Exec {
             check(x.is_finite() && x > 0.0, ExecError::Speedup(x))?;
             check(!self.transport.is_in_process(), ExecError::RealtimeNeedsTransport)?;
         }
+        check(
+            !self.zenoh_clients || self.transport == TransportChoice::Zenoh,
+            ExecError::ZenohClientsNeedZenoh(self.transport),
+        )?;
         if let Some(s) = self.restart_after_s {
             check(s.is_finite() && s > 0.0, ExecError::RestartAfter(s))?;
             check(!self.kills.is_empty(), ExecError::RestartNeedsKill)?;
@@ -520,6 +531,22 @@ fn remove_stale_spec_dirs() {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn zenoh_clients_are_refused_over_another_transport() {
+        let users = [UserId(1), UserId(2)];
+        for t in [
+            TransportChoice::InProcess,
+            TransportChoice::Mem,
+            TransportChoice::Iceoryx2,
+        ] {
+            let mut exec = Exec {
+                zenoh_clients: true,
+                ..Exec::with_transport(t)
+            };
+            assert_eq!(exec.prepare(&users), Err(ExecError::ZenohClientsNeedZenoh(t)));
+        }
+    }
 
     #[test]
     fn the_shared_memory_estimate_is_within_ten_percent_of_what_runs_mapped() {

@@ -33,6 +33,23 @@ pub struct ScaleRow {
     pub coverage90: f64,
     /// Of `wall_s_per_sim_s`: simulating the world, computing the bounds, running the mode.
     pub phases_s_per_sim_s: [f64; 3],
+    /// Free-running runs (`--realtime`) only.
+    pub free_running: Option<FreeRunFigures>,
+}
+
+/// What a free-running point measured, pooled over its runs.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct FreeRunFigures {
+    /// Active batches whose estimate never came back, of how many.
+    pub estimates_missing: usize,
+    pub estimates_expected: usize,
+    /// Ticks the world sent more than a tick period late.
+    pub ticks_behind: usize,
+    /// 99th percentiles, ms: agent → world (the estimate's one hop), world → agent → world
+    /// (a batch to its estimate: two hops and a filter step), agent → peer (summaries).
+    pub estimate_p99_ms: Option<f64>,
+    pub sensor_to_estimate_p99_ms: Option<f64>,
+    pub summary_p99_ms: Option<f64>,
 }
 
 /// The rows of one run over `users` users: one per (mode, variant) result. `process_peak_kb` is
@@ -73,6 +90,16 @@ pub fn rows(users: usize, transport: &str, report: &RunReport, process_peak_kb: 
                 p90_m: r.p90_m,
                 coverage90: r.coverage90,
                 phases_s_per_sim_s,
+                free_running: over_transport
+                    .and_then(|t| t.free_running.as_ref())
+                    .map(|f| FreeRunFigures {
+                        estimates_missing: f.estimates_missing,
+                        estimates_expected: f.estimates_expected,
+                        ticks_behind: f.ticks_behind,
+                        estimate_p99_ms: f.estimate_latency_ms.map(|p| p.p99),
+                        sensor_to_estimate_p99_ms: f.sensor_to_estimate_ms.map(|p| p.p99),
+                        summary_p99_ms: f.summary_latency_ms.map(|p| p.p99),
+                    }),
             }
         })
         .collect()
@@ -83,12 +110,27 @@ pub fn csv(rows: &[ScaleRow]) -> String {
     let mut out = String::from(
         "users,transport,mode,variant,wall_s_per_sim_s,cpu_ms_per_agent_per_tick,resident_mb_per_agent,\
          sent_bytes_per_agent_per_s,summaries_received_per_agent_per_s,summary_bytes_received_per_agent_per_s,\
-         p50_m,p90_m,coverage90,world_s_per_sim_s,bound_s_per_sim_s,modes_s_per_sim_s\n",
+         p50_m,p90_m,coverage90,world_s_per_sim_s,bound_s_per_sim_s,modes_s_per_sim_s,\
+         estimates_missing,estimates_expected,ticks_behind,estimate_p99_ms,sensor_to_estimate_p99_ms,summary_p99_ms\n",
     );
     let opt = |v: Option<f64>| v.map_or(String::new(), |v| format!("{v:.6}"));
     for r in rows {
+        let free = r.free_running.as_ref().map_or_else(
+            || ",,,,,".to_string(),
+            |f| {
+                format!(
+                    "{},{},{},{},{},{}",
+                    f.estimates_missing,
+                    f.estimates_expected,
+                    f.ticks_behind,
+                    opt(f.estimate_p99_ms),
+                    opt(f.sensor_to_estimate_p99_ms),
+                    opt(f.summary_p99_ms)
+                )
+            },
+        );
         out += &format!(
-            "{},{},{},{},{:.6},{:.6},{},{},{},{},{:.4},{:.4},{:.4},{:.6},{:.6},{:.6}\n",
+            "{},{},{},{},{:.6},{:.6},{},{},{},{},{:.4},{:.4},{:.4},{:.6},{:.6},{:.6},{free}\n",
             r.users,
             r.transport,
             r.mode,
@@ -114,7 +156,7 @@ pub fn csv(rows: &[ScaleRow]) -> String {
 /// returns the files written.
 pub fn write_plots(dir: &Path, scenario: &str, rows: &[ScaleRow]) -> Result<Vec<PathBuf>, PlotError> {
     type Figure = fn(&ScaleRow) -> Option<f64>;
-    let figures: [(&str, &str, Figure); 8] = [
+    let figures: [(&str, &str, Figure); 9] = [
         ("wall", "wall s per simulated s", |r| Some(r.wall_s_per_sim_s)),
         ("cpu", "filter ms per agent per tick", |r| {
             Some(r.cpu_ms_per_agent_per_tick)
@@ -127,6 +169,11 @@ pub fn write_plots(dir: &Path, scenario: &str, rows: &[ScaleRow]) -> Result<Vec<
         ("p50", "median error, m", |r| Some(r.p50_m)),
         ("p90", "90th percentile error, m", |r| Some(r.p90_m)),
         ("coverage90", "coverage of the 90 % disk", |r| Some(r.coverage90)),
+        (
+            "latency",
+            "batch to estimate, 99th percentile, ms (free-running)",
+            |r| r.free_running.as_ref()?.sensor_to_estimate_p99_ms,
+        ),
     ];
     let mut keys: Vec<(&str, &str, &str)> = Vec::new();
     for r in rows {
@@ -179,6 +226,14 @@ mod tests {
             p90_m: 3.25,
             coverage90: 0.9,
             phases_s_per_sim_s: [0.125, 0.0625, 0.25],
+            free_running: (users == 16).then_some(FreeRunFigures {
+                estimates_missing: 2,
+                estimates_expected: 1000,
+                ticks_behind: 0,
+                estimate_p99_ms: Some(1.5),
+                sensor_to_estimate_p99_ms: Some(4.0),
+                summary_p99_ms: None,
+            }),
         }
     }
 
@@ -193,7 +248,16 @@ mod tests {
             lines[1].starts_with("4,iceoryx2,decentralized,pdr-map,0.500000,1.250000,12.500000,300.000000,6.000000,,")
         );
         assert!(lines[2].contains(",1.250000,,300.000000,30.000000,,"), "{}", lines[2]);
-        assert!(lines[1].ends_with(",0.9000,0.125000,0.062500,0.250000"), "{}", lines[1]);
+        assert!(
+            lines[1].ends_with(",0.9000,0.125000,0.062500,0.250000,,,,,,"),
+            "{}",
+            lines[1]
+        );
+        assert!(
+            lines[2].ends_with(",0.250000,2,1000,0,1.500000,4.000000,"),
+            "{}",
+            lines[2]
+        );
     }
 
     #[test]
@@ -202,8 +266,9 @@ mod tests {
         std::fs::create_dir_all(&dir).expect("temp dir");
         let rows = [row(4, "decentralized", None), row(16, "decentralized", None)];
         let files = write_plots(&dir, "crowd", &rows).expect("plots");
-        // No memory figure: no row has one.
-        assert_eq!(files.len(), 7);
+        // No memory figure: no row has one; a latency figure from the free-running one.
+        assert_eq!(files.len(), 8);
+        assert!(files.iter().any(|f| f.ends_with("scale-latency.svg")));
         assert!(!files.iter().any(|f| f.ends_with("scale-memory.svg")));
         let svg = std::fs::read_to_string(dir.join("scale-p90.svg")).expect("written");
         assert!(

@@ -1,5 +1,5 @@
 //! Free-running (`--realtime`): each tick's batches leave at their wall-clock time (tick length
-//! / speedup) with no barrier; estimates are recorded as they arrive. `--kill` kills a process
+//! / speedup; agent i of n at i / n of a tick after the tick's time) with no barrier; estimates are recorded as they arrive. `--kill` kills a process
 //! before the first tick starting at or after its time; an agent whose process ended is marked
 //! lost; `--restart-after` starts a new process, which gets batches again once it subscribes to
 //! them and publishes estimates (a free-running agent needs no rejoin protocol: it starts a
@@ -45,18 +45,23 @@ impl FleetRun<'_> {
         let period = Duration::from_secs_f64(grid.tick_s / speedup);
         let t0 = self.clock.now();
         let mut behind = 0;
+        let n = self.slots.len();
         for (k, tick) in grid.ticks.iter().enumerate() {
             let due = t0 + period.mul_f64(k as f64);
-            loop {
-                self.pump_all(0)?;
-                let now = self.clock.now();
-                if now >= due {
-                    behind += usize::from(now > due + period);
-                    break;
+            for i in 0..n {
+                // Agent i's batches leave at its own phase, i / n of a period in: phones are not
+                // phase-locked, and a crowd's batches sent at one instant would make every
+                // agent on this machine step at once and queue behind each other.
+                let due_i = due + period.mul_f64(i as f64 / n as f64);
+                loop {
+                    self.pump_all(0)?;
+                    let now = self.clock.now();
+                    if now >= due_i {
+                        behind += usize::from(i == 0 && now > due + period);
+                        break;
+                    }
+                    wait_slots(&self.slots, due_i - now, self.clock)?;
                 }
-                wait_slots(&self.slots, due - now, self.clock)?;
-            }
-            for i in 0..self.slots.len() {
                 self.free_tick(i, k, tick)?;
             }
         }

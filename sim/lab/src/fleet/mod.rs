@@ -235,15 +235,24 @@ pub(crate) fn run_over_transport(job: &Job<'_>) -> Result<ModeOutcome, LabError>
     let specs: Vec<AgentSpec> = configs
         .iter()
         .map(|c| {
-            let peers: Vec<coloc_types::UserId> = match c.cooperation {
-                Some(_) => configs.iter().map(|p| p.user).filter(|&u| u != c.user).collect(),
+            let peers: Vec<_> = match c.cooperation {
+                Some(_) => configs
+                    .iter()
+                    .filter(|p| p.user != c.user)
+                    .map(|p| {
+                        (
+                            p.user,
+                            p.cooperation.as_ref().map(|co| co.tags.clone()).unwrap_or_default(),
+                        )
+                    })
+                    .collect(),
                 None => Vec::new(),
             };
             AgentSpec::from_config(c, MAP_CELL_M, delivery, &peers)
         })
         .collect();
     let n = specs.len();
-    let wt = WorldTransport::open(exec.transport, n)?;
+    let wt = WorldTransport::open(exec.transport, n, exec.zenoh_clients)?;
     let mut fleet = Fleet {
         handles: (0..n).map(|_| None).collect(),
         spec_dir: None,

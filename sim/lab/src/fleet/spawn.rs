@@ -12,7 +12,7 @@ use coloc_proto::MessageKey;
 use coloc_transport::iceoryx2::IceoryxTransport;
 use coloc_transport::mem::MemTransport;
 use coloc_transport::zenoh::ZenohTransport;
-use coloc_transport::{IceoryxOptions, Transport, ZenohOptions, loopback_endpoint};
+use coloc_transport::{IceoryxOptions, Transport, ZenohMode, ZenohOptions, loopback_endpoint};
 
 use crate::error::LabError;
 use crate::exec::{Exec, TransportChoice};
@@ -25,7 +25,9 @@ pub(super) enum WorldTransport {
 }
 
 impl WorldTransport {
-    pub(super) fn open(choice: TransportChoice, max_agents: usize) -> Result<Self, LabError> {
+    /// The world's transport for `max_agents` agents; over zenoh a router when the agents are
+    /// its clients (`zenoh_clients`), else a peer.
+    pub(super) fn open(choice: TransportChoice, max_agents: usize, zenoh_clients: bool) -> Result<Self, LabError> {
         let open = |source| LabError::Open { choice, source };
         Ok(match choice {
             TransportChoice::InProcess => return Err(LabError::NoTransport),
@@ -43,7 +45,11 @@ impl WorldTransport {
                     .map_err(LabError::FreePort)?
                     .port();
                 let ep = loopback_endpoint(port);
-                let z = ZenohTransport::new(&ZenohOptions::endpoints(&[&ep], &[])).map_err(open)?;
+                let z = ZenohTransport::new(&ZenohOptions {
+                    mode: zenoh_clients.then_some(ZenohMode::Router),
+                    ..ZenohOptions::endpoints(&[&ep], &[])
+                })
+                .map_err(open)?;
                 WorldTransport::Zenoh(z, ep)
             }
         })
@@ -185,6 +191,9 @@ impl Spawner<'_> {
             }
             WorldTransport::Zenoh(_, ep) => {
                 c.args(["--transport", "zenoh", "--zenoh-connect"]).arg(ep);
+                if self.exec.zenoh_clients {
+                    c.args(["--zenoh-mode", "client"]);
+                }
             }
             WorldTransport::Mem(_) => {}
         }
