@@ -8,7 +8,7 @@
 
 use coloc_filter::Variant;
 use coloc_lab::Mode;
-use coloc_lab::{AgentProgram, Exec, TransportChoice};
+use coloc_lab::{AgentProgram, Exec, TransportChoice, ZenohAgents};
 use coloc_lab::{RunOptions, run_with};
 use coloc_world::Scenario;
 use std::path::{Path, PathBuf};
@@ -152,13 +152,16 @@ fn loss_and_delay_are_the_same_in_process_and_over_a_transport() {
     );
 }
 
-/// `--zenoh-clients`: the agents are zenoh clients of the world's session, which routes every
+/// `--zenoh-agents clients`: the agents are zenoh clients of the world's session, which routes every
 /// message between them; the results are the in-process runner's.
 #[test]
 fn zenoh_clients_through_the_worlds_router_give_the_in_process_errors() {
     let sc = Scenario::load(Path::new("scenarios/small.toml")).expect("valid");
     let mut csvs = Vec::new();
-    for (transport, clients) in [(TransportChoice::InProcess, false), (TransportChoice::Zenoh, true)] {
+    for (transport, agents) in [
+        (TransportChoice::InProcess, ZenohAgents::Auto),
+        (TransportChoice::Zenoh, ZenohAgents::Clients),
+    ] {
         let dir = out_dir(&format!("clients-{transport}"));
         let opts = RunOptions {
             runs: 1,
@@ -170,7 +173,7 @@ fn zenoh_clients_through_the_worlds_router_give_the_in_process_errors() {
         };
         let exec = Exec {
             program: Some(program()),
-            zenoh_clients: clients,
+            zenoh_agents: agents,
             ..Exec::with_transport(transport)
         };
         let report = run_with(&sc, &opts, &exec, &|| {}).unwrap_or_else(|e| panic!("{transport}: {e:#}"));

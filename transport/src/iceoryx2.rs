@@ -5,10 +5,12 @@
 //!   whose notifier the publisher triggers after each send. Subscribers block on the event
 //!   listener (one subscriber) or a `WaitSet` of listeners (several): event-driven, no spinning.
 //! - Every service is opened or created by one private function (`open_services`), the single place holding the
-//!   limits, all sized from [`IceoryxOptions::max_agents`] (iceoryx2 requires an opener's
-//!   settings to be compatible with the creator's, so every process of a run must pass the
-//!   same `max_agents`).
-//! - Payloads are slices: a publisher starts with room for [`INITIAL_SLICE_BYTES`] and grows its
+//!   limits ([`Limits::for_agents`]): a topic every agent reads ([`crate::Audience::Every`]) is
+//!   sized by [`IceoryxOptions::max_agents`], one read by one process by [`FEW`] (iceoryx2
+//!   requires an opener's settings to be compatible with the creator's, so every process of a
+//!   run must pass the same `max_agents`).
+//! - Payloads are slices: a publisher starts with room for [`INITIAL_SLICE_BYTES`] (a belief
+//!   summary fits) and grows its
 //!   data segment by powers of two for larger messages (up to [`crate::MAX_PAYLOAD_BYTES`]).
 //!   Shared memory per publisher ≈ max_subscribers × (depth + 1) × largest slice.
 //! - The explicit default [`Config`] is used for every node and service, so no iceoryx2 config
@@ -45,8 +47,8 @@ use ::iceoryx2::service::port_factory::event::PortFactory as EventFactory;
 use ::iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
 
 use crate::{
-    BackendKind, Encoding, GapCounter, IceoryxOptions, MAX_DEPTH, Publisher, Qos, Subscriber, Topic, Transport,
-    TransportError, WaitHandle, WaitInner, check_depth, check_payload, check_publishable,
+    Audience, BackendKind, Encoding, GapCounter, IceoryxOptions, MAX_DEPTH, Publisher, Qos, Subscriber, Topic,
+    Transport, TransportError, WaitHandle, WaitInner, check_depth, check_payload, check_publishable,
 };
 
 /// The listener type [`crate::wait_any`] blocks on.
@@ -55,7 +57,7 @@ pub type IceListener = Listener<ipc::Service>;
 type PubId = ::iceoryx2::identifiers::UniquePublisherId;
 
 /// Initial slice capacity of a publisher, bytes (grows by powers of two beyond).
-pub const INITIAL_SLICE_BYTES: usize = 4096;
+pub const INITIAL_SLICE_BYTES: usize = 1024;
 
 const EVENT_DATA: usize = 0;
 const EVENT_PUBLISHER_DROPPED: usize = 1;
@@ -66,15 +68,16 @@ fn ice<E: Into<crate::BoxError>>(context: impl Into<String>) -> impl FnOnce(E) -
     TransportError::backend(BackendKind::Iceoryx2, context)
 }
 
-/// The limits of every service, derived from `max_agents`.
+/// The limits of a service, derived from `max_agents` and who reads the topic.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct Limits {
     /// Publishers per topic: the owner, a restarted owner whose dead predecessor is not yet
-    /// cleaned up, and tools — `max_agents + 2`.
+    /// cleaned up, and tools — [`FEW`].
     pub max_publishers: usize,
-    /// Subscribers per topic: every other agent, the world and a recorder — `max_agents + 2`.
+    /// Subscribers per topic: read by every agent, every agent, the world and a recorder —
+    /// `max_agents + 2`; read by one process, it, a restarted one and tools — [`FEW`].
     pub max_subscribers: usize,
-    /// Nodes (one per process) per topic: `2 * max_agents + 4` (world, agents, restarts, tools).
+    /// Nodes (one per process) per topic: the publishers' and the subscribers'.
     pub max_nodes: usize,
     /// Largest subscriber buffer: [`MAX_DEPTH`].
     pub max_buffer: usize,
@@ -82,14 +85,24 @@ pub struct Limits {
     pub history: usize,
 }
 
+/// The publishers, or the subscribers, a topic read by one process makes room for: the
+/// owner (or reader), a restarted one whose dead predecessor is not cleaned up yet, a recorder
+/// or monitor, and a tool.
+pub const FEW: usize = 4;
+
 impl Limits {
-    /// The limits for a run of up to `max_agents` agents.
-    pub fn for_agents(max_agents: usize) -> Self {
-        let n = max_agents.max(1);
+    /// The limits of a topic read by `audience` in a run of up to `max_agents` agents. A
+    /// publisher's shared memory grows with the subscribers its service allows, so only the
+    /// topics every agent reads are sized by the run.
+    pub fn for_agents(max_agents: usize, audience: Audience) -> Self {
+        let max_subscribers = match audience {
+            Audience::Few => FEW,
+            Audience::Every => max_agents.max(1) + 2,
+        };
         Self {
-            max_publishers: n + 2,
-            max_subscribers: n + 2,
-            max_nodes: 2 * n + 4,
+            max_publishers: FEW,
+            max_subscribers,
+            max_nodes: FEW + max_subscribers,
             max_buffer: MAX_DEPTH,
             history: 0,
         }
@@ -103,12 +116,13 @@ struct Services {
 
 /// Opens or creates the pub/sub and event services of `topic` — the only place services are
 /// built, so all processes agree on their settings.
-fn open_services(node: &Node<ipc::Service>, topic: &Topic, limits: &Limits) -> Result<Services, TransportError> {
+fn open_services(node: &Node<ipc::Service>, topic: &Topic, max_agents: usize) -> Result<Services, TransportError> {
     let name: ServiceName = topic
         .iceoryx2_service_name()
         .try_into()
         .map_err(ice(format!("service name {:?}", topic.key())))?;
     let hint = "all processes of a run must use the same iceoryx2 version and max_agents";
+    let limits = &Limits::for_agents(max_agents, topic.audience());
     let pubsub = node
         .service_builder(&name)
         .publish_subscribe::<[u8]>()
@@ -182,7 +196,7 @@ fn cleanup_dead_nodes(config: &Config) -> Result<usize, TransportError> {
 pub struct IceoryxTransport {
     node: Rc<Node<ipc::Service>>,
     config: Rc<Config>,
-    limits: Limits,
+    max_agents: usize,
     cleaned_at_start: usize,
 }
 
@@ -216,14 +230,14 @@ impl IceoryxTransport {
         Ok(Self {
             node: Rc::new(node),
             config: Rc::new(config),
-            limits: Limits::for_agents(options.max_agents),
+            max_agents: options.max_agents,
             cleaned_at_start,
         })
     }
 
-    /// The service limits in use.
-    pub fn limits(&self) -> Limits {
-        self.limits
+    /// The limits of `topic`'s services.
+    pub fn limits(&self, topic: &Topic) -> Limits {
+        Limits::for_agents(self.max_agents, topic.audience())
     }
 
     /// Dead nodes whose resources were removed when this transport started.
@@ -244,7 +258,7 @@ impl Transport for IceoryxTransport {
 
     fn publisher(&self, topic: &Topic, _qos: Qos) -> Result<Box<dyn Publisher>, TransportError> {
         check_publishable(topic)?;
-        let services = open_services(&self.node, topic, &self.limits)?;
+        let services = open_services(&self.node, topic, self.max_agents)?;
         let port = services
             .pubsub
             .publisher_builder()
@@ -276,7 +290,7 @@ impl Transport for IceoryxTransport {
                 topic.key().to_string(),
             ));
         }
-        let services = open_services(&self.node, topic, &self.limits)?;
+        let services = open_services(&self.node, topic, self.max_agents)?;
         let port = services
             .pubsub
             .subscriber_builder()

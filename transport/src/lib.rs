@@ -61,7 +61,7 @@ use std::sync::{Arc, Condvar, Mutex};
 use std::time::{Duration, Instant};
 
 pub use options::{IceoryxOptions, ZenohMode, ZenohOptions, loopback_endpoint};
-pub use topic::{MAX_CHUNK_LEN, MAX_KEY_LEN, Topic, TopicError, check_chunk};
+pub use topic::{Audience, MAX_CHUNK_LEN, MAX_KEY_LEN, Topic, TopicError, check_chunk};
 
 /// Largest message a publisher accepts, bytes.
 pub const MAX_PAYLOAD_BYTES: usize = 1 << 20;

@@ -71,11 +71,22 @@ pub fn check_chunk(key: &str, chunk: &str) -> Result<(), TopicError> {
     Ok(())
 }
 
+/// Who reads a topic: what a backend that sizes its queues ahead (iceoryx2) makes room for.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash)]
+pub enum Audience {
+    /// One reader (the world, an agent, a monitor) and a few tools.
+    Few,
+    /// Every agent of the run.
+    #[default]
+    Every,
+}
+
 /// A validated key (or pattern).
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct Topic {
     key: String,
     pattern: bool,
+    audience: Audience,
 }
 
 impl Topic {
@@ -88,7 +99,11 @@ impl Topic {
         for chunk in key.split('/') {
             check_chunk(&key, chunk)?;
         }
-        Ok(Self { key, pattern: false })
+        Ok(Self {
+            key,
+            pattern: false,
+            audience: Audience::Every,
+        })
     }
 
     /// Validates a pattern: a key whose chunks may also be `*` (any one chunk).
@@ -101,7 +116,22 @@ impl Topic {
             check_chunk(&key, chunk)?;
         }
         let pattern = key.split('/').any(|c| c == "*");
-        Ok(Self { key, pattern })
+        Ok(Self {
+            key,
+            pattern,
+            audience: Audience::Every,
+        })
+    }
+
+    /// The same topic, read by `audience` (default: every agent).
+    pub fn read_by(mut self, audience: Audience) -> Self {
+        self.audience = audience;
+        self
+    }
+
+    /// Who reads it.
+    pub fn audience(&self) -> Audience {
+        self.audience
     }
 
     /// Whether this is a pattern with at least one `*` (only subscribers take one).

@@ -16,8 +16,8 @@ use coloc_transport::iceoryx2::IceoryxTransport;
 use coloc_transport::mem::MemTransport;
 use coloc_transport::zenoh::ZenohTransport;
 use coloc_transport::{
-    BackendKind, IceoryxOptions, MAX_DEPTH, MAX_PAYLOAD_BYTES, Qos, Subscriber, Topic, Transport, TransportError,
-    ZenohOptions, loopback_endpoint, recv_timeout, wait_any, wait_for_publishers, wait_for_subscribers,
+    Audience, BackendKind, IceoryxOptions, MAX_DEPTH, MAX_PAYLOAD_BYTES, Qos, Subscriber, Topic, Transport,
+    TransportError, ZenohOptions, loopback_endpoint, recv_timeout, wait_any, wait_for_publishers, wait_for_subscribers,
 };
 
 const WAIT: Duration = Duration::from_secs(5);
@@ -534,7 +534,9 @@ fn iceoryx2_fresh_transport_after_a_crash_starts() {
     // Start-up cleanup runs (it may find nothing; another test may have cleaned already).
     let t = IceoryxTransport::new(&IceoryxOptions::new(4)).unwrap();
     let _ = t.cleaned_at_start();
-    assert_eq!(t.limits().max_subscribers, 6);
+    let every = Topic::new("coloc/r/1/belief").unwrap();
+    assert_eq!(t.limits(&every).max_subscribers, 6);
+    assert_eq!(t.limits(&every.read_by(Audience::Few)).max_subscribers, 4);
     assert!(IceoryxTransport::new(&IceoryxOptions::new(0)).is_err());
 }
 

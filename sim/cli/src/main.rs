@@ -11,7 +11,7 @@ mod scale;
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use coloc_filter::Variant;
-use coloc_lab::{AgentProgram, Exec, Kill, Perturb, TransportChoice};
+use coloc_lab::{AgentProgram, Exec, Kill, Perturb, TransportChoice, ZenohAgents};
 use coloc_lab::{Mode, calibrate};
 use coloc_lab::{RunOptions, work_units};
 use coloc_types::UserId;
@@ -295,10 +295,11 @@ struct AgentRunArgs {
     /// killed, lost, late) is incomplete: the run says so and exits 3.
     #[arg(long, default_value_t = 0.05)]
     max_missing: f64,
-    /// zenoh: the world's session routes and every agent is a client of it (one TCP link per
-    /// agent), instead of every agent a peer linked to every other.
-    #[arg(long)]
-    zenoh_clients: bool,
+    /// zenoh: the agents as peers (zenoh's gossip links each to every other) or as clients of
+    /// the world's session, which routes (one TCP link per agent); auto: clients from 16 agents
+    /// on.
+    #[arg(long, default_value = "auto")]
+    zenoh_agents: ZenohAgents,
 }
 
 impl AgentRunArgs {
@@ -323,7 +324,7 @@ impl AgentRunArgs {
             barrier_timeout: secs("barrier-timeout-s", self.barrier_timeout_s)?,
             peer_timeout: secs("peer-timeout-s", self.peer_timeout_s)?,
             realtime: self.realtime,
-            zenoh_clients: self.zenoh_clients,
+            zenoh_agents: self.zenoh_agents,
             max_missing_fraction: match self.max_missing {
                 f if (0.0..=1.0).contains(&f) => f,
                 f => anyhow::bail!("--max-missing must be a fraction in [0, 1], got {f}"),

@@ -5,7 +5,7 @@ use crate::AgentRunArgs;
 use anyhow::{Context, Result, bail};
 use coloc_filter::Variant;
 use coloc_lab::scale::{self, ScaleRow};
-use coloc_lab::{Mode, RunOptions, TransportChoice};
+use coloc_lab::{Mode, RunOptions, TransportChoice, ZenohAgents};
 use coloc_world::Scenario;
 use std::path::PathBuf;
 use std::time::Instant;
@@ -100,8 +100,10 @@ pub fn scale(args: ScaleArgs) -> Result<()> {
     for &transport in &transports {
         let mut a = agents.clone();
         a.transport = transport;
-        // --zenoh-clients is about the zenoh points of the sweep.
-        a.zenoh_clients &= transport == TransportChoice::Zenoh;
+        // --zenoh-agents is about the zenoh points of the sweep.
+        if transport != TransportChoice::Zenoh {
+            a.zenoh_agents = ZenohAgents::Auto;
+        }
         let exec = a.exec()?;
         for sc in &sized {
             let n = sc.users.len();
@@ -119,11 +121,8 @@ pub fn scale(args: ScaleArgs) -> Result<()> {
                 let report = coloc_lab::run_with(sc, &opts, &exec, &|| {})
                     .with_context(|| format!("{n} users, {transport}, {}", mode.name()))?;
                 let peak = measured.then(coloc_agent::peak_resident_kb).flatten();
-                let label = if exec.zenoh_clients {
-                    "zenoh-clients"
-                } else {
-                    transport.name()
-                };
+                let clients = transport == TransportChoice::Zenoh && exec.zenoh_agents.clients(n);
+                let label = if clients { "zenoh-clients" } else { transport.name() };
                 let new = scale::rows(n, label, &report, peak);
                 for r in &new {
                     print_row(done, points, n, r, started.elapsed().as_secs_f64());

@@ -98,7 +98,7 @@ fn a_sweep_writes_a_row_per_point_and_a_plot_per_figure() {
     let _ = std::fs::remove_dir_all(&dir);
 }
 
-/// Free-running zenoh clients through the world's router (`--realtime --zenoh-clients`): every
+/// Free-running zenoh clients through the world's router (`--realtime --zenoh-agents clients`): every
 /// estimate back, latencies in the CSV and a plot of them, and an agent that knows its peers'
 /// tags subscribes only to the peers it fuses (3 of 15, plus those it stopped wanting within
 /// the last 5 s), not to all 15 (30 summaries a second).
@@ -119,7 +119,8 @@ fn a_free_running_sweep_of_zenoh_clients_follows_only_the_peers_wanted() {
                 "--modes",
                 "decentralized",
                 "--realtime",
-                "--zenoh-clients",
+                "--zenoh-agents",
+                "clients",
                 "--duration-s",
                 "20",
                 "--out",

@@ -66,6 +66,50 @@ impl FromStr for TransportChoice {
     }
 }
 
+/// How zenoh agent processes link (`--zenoh-agents`).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ZenohAgents {
+    /// Clients from [`ZENOH_CLIENTS_FROM`] agents on, peers below.
+    #[default]
+    Auto,
+    /// Every agent a peer: zenoh's gossip links each to every other (and to the world).
+    Peers,
+    /// Every agent a client of the world's session, which routes: one link per agent.
+    Clients,
+}
+
+/// Where `auto` makes the agents clients. Measured free-running at 1× on the mall (`coloc-sim
+/// scale scenarios/mall.toml --users 16,64 --transports zenoh --modes decentralized --realtime
+/// --duration-s 60 --zenoh-agents peers`, then `clients`): p99 estimate latency 1.6 / 11.6 ms as
+/// peers against 0.7 / 1.4 ms as clients, 20.1 / 28.5 MB resident per agent against 17.5 / 17.5.
+pub const ZENOH_CLIENTS_FROM: usize = 16;
+
+impl ZenohAgents {
+    /// Whether a run of `agents` agents has them be clients.
+    pub fn clients(self, agents: usize) -> bool {
+        match self {
+            Self::Auto => agents >= ZENOH_CLIENTS_FROM,
+            Self::Peers => false,
+            Self::Clients => true,
+        }
+    }
+}
+
+impl FromStr for ZenohAgents {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, Self::Err> {
+        match s {
+            "auto" => Ok(Self::Auto),
+            "peers" => Ok(Self::Peers),
+            "clients" => Ok(Self::Clients),
+            _ => Err(format!(
+                "unknown --zenoh-agents `{s}` (expected auto, peers or clients)"
+            )),
+        }
+    }
+}
+
 /// Perturbations of summary delivery.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
 pub struct Perturb {
@@ -246,9 +290,8 @@ pub struct Exec {
     pub run_prefix: String,
     /// Free-running at this many times real time instead of lockstep (`--realtime`).
     pub realtime: Option<f64>,
-    /// zenoh: the world's session is a router and every agent a client of it (one link per
-    /// agent) instead of a peer (zenoh's gossip links every peer to every other).
-    pub zenoh_clients: bool,
+    /// zenoh: whether the agents are peers or clients of the world's router.
+    pub zenoh_agents: ZenohAgents,
     /// A (seed, mode, variant) run missing more than this fraction of its estimates (agents
     /// killed, lost, late) is reported incomplete.
     pub max_missing_fraction: f64,
@@ -281,9 +324,9 @@ pub enum ExecError {
     /// `--realtime` in process.
     #[error("--realtime needs agents over a transport: use --transport iceoryx2, zenoh or mem")]
     RealtimeNeedsTransport,
-    /// `--zenoh-clients` over another transport.
-    #[error("--zenoh-clients needs --transport zenoh, not {0}")]
-    ZenohClientsNeedZenoh(TransportChoice),
+    /// `--zenoh-agents peers|clients` over another transport.
+    #[error("--zenoh-agents peers|clients needs --transport zenoh, not {0}")]
+    ZenohAgentsNeedZenoh(TransportChoice),
     /// A non-positive `--restart-after`.
     #[error("--restart-after must be positive, got {0}")]
     RestartAfter(f64),
@@ -365,7 +408,7 @@ impl Default for Exec {
             startup_timeout: Duration::from_secs(60),
             run_prefix: format!("c{}", std::process::id()),
             realtime: None,
-            zenoh_clients: false,
+            zenoh_agents: ZenohAgents::Auto,
             max_missing_fraction: 0.05,
             clock: Arc::new(SystemClock::new()),
             agent_thread: |spec, bus, opts, clock| coloc_agent::run_node(spec, bus, opts, clock),
@@ -401,8 +444,8 @@ impl Exec {
             check(!self.transport.is_in_process(), ExecError::RealtimeNeedsTransport)?;
         }
         check(
-            !self.zenoh_clients || self.transport == TransportChoice::Zenoh,
-            ExecError::ZenohClientsNeedZenoh(self.transport),
+            self.zenoh_agents == ZenohAgents::Auto || self.transport == TransportChoice::Zenoh,
+            ExecError::ZenohAgentsNeedZenoh(self.transport),
         )?;
         if let Some(s) = self.restart_after_s {
             check(s.is_finite() && s > 0.0, ExecError::RestartAfter(s))?;
@@ -461,16 +504,19 @@ fn iceoryx2_files_needed(agents: usize) -> u64 {
     60 + 46 * agents as u64
 }
 
-/// Shared memory an iceoryx2 run of `agents` agents maps: about 5 publishers per agent (its
-/// belief, estimate and control, the world's sensors and control for it), each with a queue of
-/// `MAX_DEPTH + 1` slots of [`INITIAL_SLICE_BYTES`] for each of the `agents + 2` subscribers a
-/// service allows. Measured with `du -sb /dev/shm` during `--realtime` runs: 10.1 MB at 3 agents
-/// (the formula: 10.1), 119 MB at 12 (113); issue 16 saw 2.0 GB at 60 (2.5).
+/// Shared memory an iceoryx2 run of `agents` agents maps. It grows as the queues of the topics
+/// every agent reads: each agent's belief, whose service has room for `agents + 2` subscribers
+/// of `MAX_DEPTH + 1` slots of [`INITIAL_SLICE_BYTES`] (an agent's other topics have room for
+/// [`FEW`]). Fitted to `du -sb /dev/shm` during `--realtime` runs of the decentralized mode:
+/// 3.47 MB at 3 agents (the formula: 3.29), 34.9 MB at 12 (36.9), 200 MB at 32 (239): about
+/// 6.5 such queues per pair of agents.
 ///
 /// [`INITIAL_SLICE_BYTES`]: coloc_transport::iceoryx2::INITIAL_SLICE_BYTES
+/// [`FEW`]: coloc_transport::iceoryx2::FEW
 fn iceoryx2_shared_memory_needed(agents: usize) -> u64 {
     let per_queue = (coloc_transport::MAX_DEPTH as u64 + 1) * coloc_transport::iceoryx2::INITIAL_SLICE_BYTES as u64;
-    5 * agents as u64 * (agents as u64 + 2) * per_queue
+    let n = agents as u64;
+    13 * n * (n + 2) * per_queue / 2
 }
 
 /// Free bytes in /dev/shm, where iceoryx2 keeps its segments (from `df`; `None` if unknown).
@@ -533,25 +579,30 @@ mod tests {
     use super::*;
 
     #[test]
-    fn zenoh_clients_are_refused_over_another_transport() {
+    fn zenoh_agents_other_than_auto_are_refused_over_another_transport() {
         let users = [UserId(1), UserId(2)];
         for t in [
             TransportChoice::InProcess,
             TransportChoice::Mem,
             TransportChoice::Iceoryx2,
         ] {
-            let mut exec = Exec {
-                zenoh_clients: true,
-                ..Exec::with_transport(t)
-            };
-            assert_eq!(exec.prepare(&users), Err(ExecError::ZenohClientsNeedZenoh(t)));
+            for agents in [ZenohAgents::Peers, ZenohAgents::Clients] {
+                let mut exec = Exec {
+                    zenoh_agents: agents,
+                    ..Exec::with_transport(t)
+                };
+                assert_eq!(exec.prepare(&users), Err(ExecError::ZenohAgentsNeedZenoh(t)));
+            }
         }
+        assert!(!ZenohAgents::Auto.clients(ZENOH_CLIENTS_FROM - 1) && ZenohAgents::Auto.clients(ZENOH_CLIENTS_FROM));
+        assert_eq!("clients".parse(), Ok(ZenohAgents::Clients));
+        assert!("router".parse::<ZenohAgents>().is_err());
     }
 
     #[test]
     fn the_shared_memory_estimate_is_within_ten_percent_of_what_runs_mapped() {
         let mb = |agents| iceoryx2_shared_memory_needed(agents) as f64 / 1e6;
-        for (agents, measured_mb) in [(3, 10.1), (12, 119.2)] {
+        for (agents, measured_mb) in [(3, 3.47), (12, 34.9)] {
             let ratio = mb(agents) / measured_mb;
             assert!(
                 (0.9..1.1).contains(&ratio),

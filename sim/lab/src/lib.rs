@@ -29,7 +29,9 @@ mod shares;
 mod step_errors;
 
 pub use error::LabError;
-pub use exec::{AgentProgram, AgentThread, Exec, ExecError, Kill, Perturb, TransportChoice};
+pub use exec::{
+    AgentProgram, AgentThread, Exec, ExecError, Kill, Perturb, TransportChoice, ZENOH_CLIENTS_FROM, ZenohAgents,
+};
 pub use experiment::{RunOptions, RunReport, run, run_with, work_units};
 pub use grid::window;
 pub use mode::Mode;

@@ -106,6 +106,8 @@ pub struct ExecSummary {
     pub restart_after_s: Option<f64>,
     /// `--realtime`: free-running at this speedup (`null`: lockstep).
     pub realtime_speedup: Option<f64>,
+    /// `--zenoh-agents` (what `auto` chooses depends on the agents: see `ZENOH_CLIENTS_FROM`).
+    pub zenoh_agents: crate::ZenohAgents,
 }
 
 impl ExecSummary {
@@ -122,6 +124,7 @@ impl ExecSummary {
             kills: exec.kills.clone(),
             restart_after_s: exec.restart_after_s,
             realtime_speedup: exec.realtime,
+            zenoh_agents: exec.zenoh_agents,
         }
     }
 }

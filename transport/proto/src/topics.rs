@@ -6,7 +6,7 @@
 //! token is its decimal id (`u32::MAX` is reserved for the world in envelopes).
 
 use crate::ProtoError;
-use coloc_transport::{Qos, Topic, TopicError, check_chunk};
+use coloc_transport::{Audience, Qos, Topic, TopicError, check_chunk};
 use coloc_types::UserId;
 
 /// Fixed first chunk of every key.
@@ -93,6 +93,16 @@ impl Stream {
         }
     }
 
+    /// Who reads this stream in `scope`'s namespace: every agent a peer's summaries and the
+    /// world's control, one reader (and tools) the rest: an agent's sensors, estimates,
+    /// control, status and truth.
+    pub fn audience(self, scope: Origin) -> Audience {
+        match (scope, self) {
+            (Origin::World, _) | (_, Self::Belief) => Audience::Every,
+            _ => Audience::Few,
+        }
+    }
+
     /// Block rather than drop under congestion for control, sensors and estimates; drop belief
     /// summaries and statuses (a newer one supersedes a lost one; losses are still counted by
     /// subscribers).
@@ -112,14 +122,15 @@ pub fn check_run(run: &str) -> Result<(), TopicError> {
 /// The topic of `stream` in `scope`'s namespace of run `run`.
 pub fn topic(run: &str, scope: Origin, stream: Stream) -> Result<Topic, ProtoError> {
     check_run(run)?;
-    let scope = match scope {
+    let scope_key = match scope {
         Origin::World => WORLD.to_string(),
         Origin::Agent(u) => {
             check_agent_id(u)?;
             u.0.to_string()
         }
     };
-    Ok(Topic::new(format!("{ROOT}/{run}/{scope}/{}", stream.name()))?)
+    let topic = Topic::new(format!("{ROOT}/{run}/{scope_key}/{}", stream.name()))?;
+    Ok(topic.read_by(stream.audience(scope)))
 }
 
 /// The pattern of `stream` for every agent of run `run`: `coloc/<run>/*/<stream>` (discovery).

@@ -252,7 +252,7 @@ pub(crate) fn run_over_transport(job: &Job<'_>) -> Result<ModeOutcome, LabError>
         })
         .collect();
     let n = specs.len();
-    let wt = WorldTransport::open(exec.transport, n, exec.zenoh_clients)?;
+    let wt = WorldTransport::open(exec.transport, n, exec.zenoh_agents.clients(n))?;
     let mut fleet = Fleet {
         handles: (0..n).map(|_| None).collect(),
         spec_dir: None,

@@ -191,7 +191,7 @@ impl Spawner<'_> {
             }
             WorldTransport::Zenoh(_, ep) => {
                 c.args(["--transport", "zenoh", "--zenoh-connect"]).arg(ep);
-                if self.exec.zenoh_clients {
+                if self.exec.zenoh_agents.clients(self.n) {
                     c.args(["--zenoh-mode", "client"]);
                 }
             }
