@@ -175,7 +175,7 @@ fn too_little_shared_memory_for_iceoryx2_is_named_before_the_run() {
     let out = Command::new("unshare")
         .args(["-m", "sh", "-c"])
         .arg(format!(
-            "mount -t tmpfs -o size=4m tmpfs /dev/shm && exec {} run tests/scenarios/small.toml --runs 1 \
+            "mount -t tmpfs -o size=2m tmpfs /dev/shm && exec {} run tests/scenarios/small.toml --runs 1 \
              --transport iceoryx2 --out /nonexistent",
             env!("CARGO_BIN_EXE_coloc-sim")
         ))
@@ -185,8 +185,8 @@ fn too_little_shared_memory_for_iceoryx2_is_named_before_the_run() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(
-        err.contains("iceoryx2 with 3 agents needs about 10 MB of shared memory")
-            && err.contains("but 4 MB is free in /dev/shm"),
+        err.contains("iceoryx2 with 3 agents needs about 4 MB of shared memory")
+            && err.contains("but 2 MB is free in /dev/shm"),
         "{err}"
     );
     assert!(out.stdout.is_empty(), "{}", String::from_utf8_lossy(&out.stdout));

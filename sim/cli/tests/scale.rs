@@ -20,25 +20,27 @@ fn crowd_scenario(dir: &std::path::Path) -> std::path::PathBuf {
     path
 }
 
+/// `coloc-sim scale SCENARIO ARGS… --out OUT`; its stdout.
+fn sweep(scenario: &std::path::Path, args: &[&str], out: &std::path::Path) -> String {
+    run_ok(coloc_sim().arg("scale").arg(scenario).args(args).arg("--out").arg(out)).0
+}
+
 #[test]
 fn a_sweep_writes_a_row_per_point_and_a_plot_per_figure() {
     let dir = scratch_dir("coloc-cli-scale");
     let scenario = crowd_scenario(&dir);
     let out = dir.join("out");
-    let (stdout, _) = run_ok(
-        coloc_sim()
-            .arg("scale")
-            .arg(&scenario)
-            .args([
-                "--users",
-                "16,4,8",
-                "--transports",
-                "in-process,iceoryx2",
-                "--duration-s",
-                "30",
-                "--out",
-            ])
-            .arg(&out),
+    let stdout = sweep(
+        &scenario,
+        &[
+            "--users",
+            "16,4,8",
+            "--transports",
+            "in-process,iceoryx2",
+            "--duration-s",
+            "30",
+        ],
+        &out,
     );
     assert!(
         stdout.contains("[12/12] 16 users, iceoryx2, decentralized pdr-map:"),
@@ -107,25 +109,22 @@ fn a_free_running_sweep_of_zenoh_clients_follows_only_the_peers_wanted() {
     let dir = scratch_dir("coloc-cli-scale-clients");
     let scenario = crowd_scenario(&dir);
     let out = dir.join("out");
-    let (stdout, _) = run_ok(
-        coloc_sim()
-            .arg("scale")
-            .arg(&scenario)
-            .args([
-                "--users",
-                "16",
-                "--transports",
-                "zenoh",
-                "--modes",
-                "decentralized",
-                "--realtime",
-                "--zenoh-agents",
-                "clients",
-                "--duration-s",
-                "20",
-                "--out",
-            ])
-            .arg(&out),
+    let stdout = sweep(
+        &scenario,
+        &[
+            "--users",
+            "16",
+            "--transports",
+            "zenoh",
+            "--modes",
+            "decentralized",
+            "--realtime",
+            "--zenoh-agents",
+            "clients",
+            "--duration-s",
+            "20",
+        ],
+        &out,
     );
     assert!(
         stdout.contains("16 users, zenoh-clients, decentralized pdr-map:"),
