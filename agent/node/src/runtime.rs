@@ -43,7 +43,9 @@
 //! # Free-running (the field)
 //!
 //! Step on every sensor batch with the newest summaries received so far (held `delay_ms`
-//! first, when the spec asks for it); no barrier, no `Done`. A field agent
+//! first, when the spec asks for it); no barrier, no `Done`. With local cooperation
+//! (`filter.peer_max_fused`) and its peers' tags in the spec, a simulation's agent subscribes to
+//! a peer's summaries only while it wants them ([`Follow`]), not to every listed peer. A field agent
 //! ([`NodeOptions::field`]) has no world at all: nothing vanishes or goes silent; it runs until
 //! [`NodeOptions::stop`] is raised (SIGINT / SIGTERM in `coloc-agent --site`), then sends `Bye`
 //! with its statistics and stays 300 ms for zenoh to deliver it. It takes binary or JSON
