@@ -6,8 +6,8 @@ use std::path::PathBuf;
 /// Options of the iceoryx2 backend.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct IceoryxOptions {
-    /// Largest number of agents of a run; sizes every service's limits. All processes of a run
-    /// must use the same value.
+    /// Largest number of agents of a run; sizes the services of the topics every agent reads
+    /// ([`crate::Audience::Every`]). All processes of a run must use the same value.
     pub max_agents: usize,
     /// Node name (shows in iceoryx2 tooling); default `coloc-<pid>`.
     pub node_name: Option<String>,

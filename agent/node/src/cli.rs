@@ -86,8 +86,9 @@ pub struct AgentArgs {
     /// routers it connects to); default: the site's `[zenoh] mode`, else peer.
     #[arg(long)]
     pub zenoh_mode: Option<ZenohMode>,
-    /// iceoryx2: the run's agent count, sizing every service; every process of a run must pass
-    /// the same value (default: this agent and its peers).
+    /// iceoryx2: the run's agent count, sizing the services every agent reads (beliefs, the
+    /// world's control); every process of a run must pass the same value (default: this agent
+    /// and its peers).
     #[arg(long)]
     pub max_agents: Option<usize>,
     /// Lockstep: mark a peer lost after waiting this long for its summary.

@@ -246,13 +246,24 @@ struct PeerPort {
 
 /// A free-running agent with local cooperation that knows its peers' tags subscribes to a
 /// peer's summaries when it starts wanting them and drops the subscription once it has not
-/// wanted them for `linger` (`filter.peer_max_age_s`: an older summary is not fused anyway), so
-/// what it receives grows with the peers it fuses, not with the crowd.
+/// wanted them for `linger_ns` of its batches' time (`filter.peer_max_age_s`: an older summary
+/// is not fused anyway), so what it receives grows with the peers it fuses, not with the crowd.
 #[derive(Debug)]
 struct Follow {
     wearer: HashMap<TagId, UserId>,
-    wanted_at: HashMap<UserId, Duration>,
-    linger: Duration,
+    /// The stamp of the last batch that wanted each followed peer.
+    wanted_at_ns: HashMap<UserId, u64>,
+    linger_ns: u64,
+    /// What the dropped subscriptions counted (for the statistics).
+    dropped: Retired,
+}
+
+/// The counts of subscriptions that were dropped.
+#[derive(Debug, Default)]
+struct Retired {
+    bytes_received: u64,
+    transport_dropped: u64,
+    rejected_by_reason: std::collections::BTreeMap<&'static str, u64>,
 }
 
 #[derive(Debug)]
@@ -351,8 +362,9 @@ impl<'a> Node<'a> {
                     .iter()
                     .flat_map(|(&u, tags)| tags.iter().map(move |&t| (t, u)))
                     .collect(),
-                wanted_at: HashMap::new(),
-                linger: Duration::from_secs_f64(spec.filter.peer_max_age_s.max(0.0)),
+                wanted_at_ns: HashMap::new(),
+                linger_ns: (spec.filter.peer_max_age_s.max(0.0) * 1e9) as u64,
+                dropped: Retired::default(),
             })
         });
         // A field agent discovers its peers (below), a following one subscribes as it wants
@@ -895,38 +907,40 @@ impl<'a> Node<'a> {
         let Some(f) = self.follow.as_mut() else {
             return Ok(());
         };
-        let now = self.clock.now();
+        let now_ns = batch.stamp_ns;
         for t in self.agent.wanted_peer_tags(batch).unwrap_or_default() {
             if let Some(&u) = f.wearer.get(t) {
-                f.wanted_at.insert(u, now);
+                f.wanted_at_ns.insert(u, now_ns);
             }
         }
         let (run, key) = (self.opts.run.as_str(), &self.opts.key);
-        for (&user, _) in f.wanted_at.iter().filter(|&(_, &at)| at == now) {
-            if self.inbox.add_peer(user) {
+        for (&user, _) in f.wanted_at_ns.iter().filter(|&(_, &at)| at == now_ns) {
+            if !self.inbox.takes(user) {
+                let sub =
+                    MessageSubscriber::open(self.transport, run, Origin::Agent(user), Stream::Belief, MAX_DEPTH, key)?;
+                self.inbox.add_peer(user);
                 self.peers.push(PeerPort {
                     user,
-                    sub: MessageSubscriber::open(
-                        self.transport,
-                        run,
-                        Origin::Agent(user),
-                        Stream::Belief,
-                        MAX_DEPTH,
-                        key,
-                    )?,
+                    sub,
                     heard: false,
                     incarnation: None,
                     lost: false,
                 });
             }
         }
-        let linger = f.linger;
-        f.wanted_at.retain(|_, at| now.saturating_sub(*at) <= linger);
-        let inbox = &mut self.inbox;
+        let linger_ns = f.linger_ns;
+        f.wanted_at_ns.retain(|_, at| now_ns.saturating_sub(*at) <= linger_ns);
+        let (inbox, held, gone) = (&mut self.inbox, &mut self.held, &mut f.dropped);
         self.peers.retain(|p| {
-            let keep = f.wanted_at.contains_key(&p.user);
+            let keep = f.wanted_at_ns.contains_key(&p.user);
             if !keep {
                 inbox.remove_peer(p.user);
+                held.retain(|(_, s)| s.user != p.user);
+                gone.bytes_received += p.sub.bytes_received();
+                gone.transport_dropped += p.sub.inner().dropped();
+                for (reason, n) in p.sub.rejected_by_reason() {
+                    *gone.rejected_by_reason.entry(reason).or_default() += n;
+                }
             }
             keep
         });
@@ -977,14 +991,19 @@ impl<'a> Node<'a> {
         }
         add_counts(&mut by_reason, self.mismatched.iter().map(|(r, &n)| (r, n)));
         add_counts(&mut by_reason, [("unknown-peer", self.inbox.unknown())]);
+        let retired = self.follow.as_ref().map(|f| &f.dropped);
+        if let Some(r) = retired {
+            add_counts(&mut by_reason, r.rejected_by_reason.iter().map(|(r, &n)| (r, n)));
+        }
         let s = &mut self.stats;
-        s.transport_dropped = dropped;
+        s.transport_dropped = dropped + retired.map_or(0, |r| r.transport_dropped);
         s.rejected_messages = by_reason.values().sum();
         s.rejected_by_reason = by_reason;
         s.belief_bytes_received = (self.peers.iter().map(|p| &p.sub))
             .chain(self.discovery.as_ref())
             .map(MessageSubscriber::bytes_received)
-            .sum();
+            .sum::<u64>()
+            + retired.map_or(0, |r| r.bytes_received);
         s.peak_resident_kb = crate::peak_resident_kb().unwrap_or(0);
     }
 }

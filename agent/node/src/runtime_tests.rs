@@ -242,7 +242,7 @@ fn eventually(mut cond: impl FnMut() -> bool) -> bool {
 
 /// Free-running with local cooperation (one peer fused) and its peers' tags known: the agent
 /// subscribes to the peer it starts wanting, keeps a peer it stopped wanting for the linger
-/// time (`peer_max_age_s`) and then drops it, and never subscribes to a peer it does not want.
+/// time (`peer_max_age_s` of its batches' stamps) and then drops it, and never subscribes to a peer it does not want.
 #[test]
 fn a_free_running_agent_subscribes_to_the_peers_it_wants_only_while_it_wants_them() {
     let bus = MemTransport::new();
@@ -310,9 +310,8 @@ fn a_free_running_agent_subscribes_to_the_peers_it_wants_only_while_it_wants_the
     batch(&[(103, -55.0), (104, -80.0)]);
     assert!(eventually(|| subscribed(1)));
     assert!(subscribed(0), "dropped before its linger time");
-    // Past the linger time (5 s), hearing 3 only.
+    // Past the linger time (5 s of the batches' stamps, whatever the clock does), hearing 3 only.
     for _ in 0..12 {
-        clock.advance(Duration::from_millis(500));
         batch(&[(103, -55.0)]);
     }
     assert!(

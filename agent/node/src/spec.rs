@@ -192,9 +192,8 @@ pub enum SpecError {
 
 impl AgentSpec {
     /// The spec of an existing configuration (`cell_m`: the wall grid cell its map was built
-    /// with) that subscribes to `peers` (none: a field agent).
-    /// The spec of `cfg`'s agent, cooperating (if it does) with `peers`, each with the tags it
-    /// wears (none: not told).
+    /// with) that subscribes to `peers` (none: a field agent), each with the tags it wears
+    /// (none: not told).
     pub fn from_config(cfg: &AgentConfig, cell_m: f64, delivery: Delivery, peers: &[(UserId, Vec<TagId>)]) -> Self {
         AgentSpec {
             user: cfg.user,

@@ -183,7 +183,7 @@ pub struct FreeRunEntry {
     pub estimates_expected: usize,
     /// Active batches whose estimate never came back.
     pub estimates_missing: usize,
-    /// Ticks the world sent more than a tick period late.
+    /// Ticks with a batch sent more than a tick period after its time.
     pub ticks_behind: usize,
     /// Agent → subscriber, one hop, on the host clock: summaries (as a peer gets them) and
     /// estimates (`null` without summaries, in `individual`).

@@ -43,7 +43,7 @@ pub struct FreeRunFigures {
     /// Active batches whose estimate never came back, of how many.
     pub estimates_missing: usize,
     pub estimates_expected: usize,
-    /// Ticks the world sent more than a tick period late.
+    /// Ticks with a batch sent more than a tick period after its time.
     pub ticks_behind: usize,
     /// 99th percentiles, ms: agent → world (the estimate's one hop), world → agent → world
     /// (a batch to its estimate: two hops and a filter step), agent → peer (summaries).

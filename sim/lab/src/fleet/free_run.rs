@@ -1,5 +1,5 @@
 //! Free-running (`--realtime`): each tick's batches leave at their wall-clock time (tick length
-//! / speedup; agent i of n at i / n of a tick after the tick's time) with no barrier; estimates are recorded as they arrive. `--kill` kills a process
+//! / speedup; agent i of n's at i / n of a tick after the tick's) with no barrier; estimates are recorded as they arrive. `--kill` kills a process
 //! before the first tick starting at or after its time; an agent whose process ended is marked
 //! lost; `--restart-after` starts a new process, which gets batches again once it subscribes to
 //! them and publishes estimates (a free-running agent needs no rejoin protocol: it starts a
@@ -48,6 +48,7 @@ impl FleetRun<'_> {
         let n = self.slots.len();
         for (k, tick) in grid.ticks.iter().enumerate() {
             let due = t0 + period.mul_f64(k as f64);
+            let mut late = false;
             for i in 0..n {
                 // Agent i's batches leave at its own phase, i / n of a period in: phones are not
                 // phase-locked, and a crowd's batches sent at one instant would make every
@@ -57,13 +58,14 @@ impl FleetRun<'_> {
                     self.pump_all(0)?;
                     let now = self.clock.now();
                     if now >= due_i {
-                        behind += usize::from(i == 0 && now > due + period);
+                        late |= now > due_i + period;
                         break;
                     }
                     wait_slots(&self.slots, due_i - now, self.clock)?;
                 }
                 self.free_tick(i, k, tick)?;
             }
+            behind += usize::from(late);
         }
         // The last answers: until every active batch has its estimate, at most 2 s and two ticks.
         let deadline = self.clock.now() + Duration::from_secs(2) + period * 2;
