@@ -175,9 +175,7 @@ impl RssLikelihood {
                 // The table's argument first (a loop that vectorizes), then the table four
                 // particles at a time: each one's row is one wide load.
                 for (o, p) in out.iter_mut().zip(positions) {
-                    let mean = self.model.expected_rss_from_dist2_dbm(dist2(p));
-                    let z = (rss_dbm - mean) * self.inv_sigma_db;
-                    *o = self.ln_inlier_over_outlier - 0.5 * z * z;
+                    *o = self.softplus_arg(rss_dbm, dist2(p));
                 }
                 let mut outs = out.chunks_exact_mut(4);
                 for o4 in &mut outs {
@@ -202,9 +200,15 @@ impl RssLikelihood {
     /// no `exp` or `ln` of its own.
     #[inline(always)]
     fn ln_untruncated(&self, rss_dbm: f64, dist2_m2: f64) -> f64 {
+        self.ln_outlier_density + self.softplus.at(self.softplus_arg(rss_dbm, dist2_m2))
+    }
+
+    /// `ln(inlier / outlier) − z²/2`: what [`RssLikelihood::ln_untruncated`] takes the softplus of.
+    #[inline(always)]
+    fn softplus_arg(&self, rss_dbm: f64, dist2_m2: f64) -> f64 {
         let mean = self.model.expected_rss_from_dist2_dbm(dist2_m2);
         let z = (rss_dbm - mean) * self.inv_sigma_db;
-        self.ln_outlier_density + self.softplus.at(self.ln_inlier_over_outlier - 0.5 * z * z)
+        self.ln_inlier_over_outlier - 0.5 * z * z
     }
 
     /// `ln(inlier · e^(−z²/2) / P(detected) + outlier)`, P(detected) at least

@@ -51,33 +51,36 @@ impl CubicTable {
     /// The function at `v` (NaN for NaN).
     #[inline(always)]
     pub(crate) fn at(&self, v: f64) -> f64 {
+        let (cell, s) = self.locate(v);
+        cubic(self.coef[cell], s)
+    }
+
+    /// [`CubicTable::at`] at four values, the same bits: the four cells found first, so each
+    /// row is read as one wide load.
+    #[inline(always)]
+    pub(crate) fn at4(&self, v: [f64; 4]) -> [f64; 4] {
+        let found = v.map(|v| self.locate(v));
+        let rows = found.map(|(cell, _)| self.coef[cell]);
+        std::array::from_fn(|i| cubic(rows[i], found[i].1))
+    }
+
+    /// The cell of `v` and the position within it, s ∈ [0, 1].
+    #[inline(always)]
+    fn locate(&self, v: f64) -> (usize, f64) {
         let x = ((v - self.lo) * self.cells_per_unit).clamp(0.0, (CELLS - 1) as f64);
         // ⌊x⌋ without a conversion to an integer (which would not vectorize): round x − ½ to an
         // integer in the mantissa; for x an integer it may round down one, and s is then 1.
         let shifted = (x - 0.5) + ROUND_MAGIC;
         let k = shifted - ROUND_MAGIC;
         let cell = (shifted.to_bits().wrapping_sub(ROUND_MAGIC.to_bits()) as usize) & (CELLS - 1);
-        let s = x - k;
-        let [c0, c1, c2, c3] = self.coef[cell];
-        c0 + s * (c1 + s * (c2 + s * c3))
+        (cell, x - k)
     }
 }
 
-impl CubicTable {
-    /// [`CubicTable::at`] at four values: the same bits.
-    #[inline(always)]
-    pub(crate) fn at4(&self, v: [f64; 4]) -> [f64; 4] {
-        let x = v.map(|v| ((v - self.lo) * self.cells_per_unit).clamp(0.0, (CELLS - 1) as f64));
-        let shifted = x.map(|x| (x - 0.5) + ROUND_MAGIC);
-        let rows: [[f64; 4]; 4] = std::array::from_fn(|i| {
-            self.coef[(shifted[i].to_bits().wrapping_sub(ROUND_MAGIC.to_bits()) as usize) & (CELLS - 1)]
-        });
-        std::array::from_fn(|i| {
-            let s = x[i] - (shifted[i] - ROUND_MAGIC);
-            let [c0, c1, c2, c3] = rows[i];
-            c0 + s * (c1 + s * (c2 + s * c3))
-        })
-    }
+/// A cell's cubic at s.
+#[inline(always)]
+fn cubic([c0, c1, c2, c3]: [f64; 4], s: f64) -> f64 {
+    c0 + s * (c1 + s * (c2 + s * c3))
 }
 
 /// Where `softplus(v) = ln(1 + eᵛ)` is tabulated; below, it is under 5·10⁻¹⁸ (0 to a double
