@@ -85,15 +85,22 @@ fn signal(pid: u32, sig: &str) {
     assert!(ok.success(), "kill {sig} {pid}");
 }
 
-/// Runs the scenario over `transport`, stops the world (`pause_world`) or its first agent for
-/// `pause`, and returns the outputs and the world's stderr once it finished; asserts the run
+/// Runs the scenario over `transport` (with `extra` arguments), stops the world (`pause_world`)
+/// or its first agent for `pause`, and returns the outputs and the world's stderr once it finished; asserts the run
 /// completed: exit 0, no agent lost or timed out, every estimate scored.
-fn paused_run(name: &str, transport: &str, pause_world: bool, pause: Duration) -> (Vec<u8>, serde_json::Value, String) {
+fn paused_run(
+    name: &str,
+    transport: &str,
+    extra: &[&str],
+    pause_world: bool,
+    pause: Duration,
+) -> (Vec<u8>, serde_json::Value, String) {
     let (_, ref_summary) = reference();
     let dir = scratch_dir(name);
     let out_dir: PathBuf = dir.join("out");
     let mut c = coloc_sim();
     run_args(&mut c, transport, &out_dir);
+    c.args(extra);
     let child: Child = c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("spawns");
     let world = child.id();
     let agents = agents_at_work(world, 4, 50);
@@ -123,7 +130,7 @@ fn paused_run(name: &str, transport: &str, pause_world: bool, pause: Duration) -
 
 #[test]
 fn a_world_paused_past_the_zenoh_lease_is_waited_for_and_changes_nothing() {
-    let (csv, summary, stderr) = paused_run("coloc-pause-world-zenoh", "zenoh", true, Duration::from_secs(12));
+    let (csv, summary, stderr) = paused_run("coloc-pause-world-zenoh", "zenoh", &[], true, Duration::from_secs(12));
     assert!(
         csv == reference().0,
         "errors.csv differs from the in-process run\n{stderr}"
@@ -136,7 +143,7 @@ fn a_world_paused_past_the_zenoh_lease_is_waited_for_and_changes_nothing() {
 
 #[test]
 fn a_world_paused_35_s_over_iceoryx2_is_waited_for_and_changes_nothing() {
-    let (csv, _, stderr) = paused_run("coloc-pause-world-iox", "iceoryx2", true, Duration::from_secs(35));
+    let (csv, _, stderr) = paused_run("coloc-pause-world-iox", "iceoryx2", &[], true, Duration::from_secs(35));
     assert!(
         csv == reference().0,
         "errors.csv differs from the in-process run\n{stderr}"
@@ -145,7 +152,18 @@ fn a_world_paused_35_s_over_iceoryx2_is_waited_for_and_changes_nothing() {
 
 #[test]
 fn an_agent_paused_past_the_zenoh_lease_rejoins_its_run() {
-    let (csv, summary, stderr) = paused_run("coloc-pause-agent-zenoh", "zenoh", false, Duration::from_secs(11));
+    // The world's barrier counts the pause: the default 15 s leaves 4 s after it, and an agent
+    // stopped holding an unanswered batch loses its answer with its link, waits 2 s before it
+    // asks again and must first reconnect. A loaded 2-core CI machine did not always fit that
+    // in 4 s (CI of 7cb23c0: marked lost); what is tested here is the rejoining, so the world
+    // is given time for it.
+    let (csv, summary, stderr) = paused_run(
+        "coloc-pause-agent-zenoh",
+        "zenoh",
+        &["--barrier-timeout-s", "40"],
+        false,
+        Duration::from_secs(11),
+    );
     // Its peers may have stepped without its summaries meanwhile: the same estimates are not
     // promised, only that every one of them was made and scored.
     eprintln!(
