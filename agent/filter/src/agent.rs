@@ -370,16 +370,16 @@ impl Agent {
             age_s: age_s(summary),
             share,
         };
+        let sums = &mut self.peer_sums;
         if f.peer_sigma_points {
             let points = PeerSigmaPoints::new(summary, spread);
-            self.filter.weight(
+            self.filter.weight_each(
                 0,
-                |p| link * omega * l.ln_peer_sigma_points(rss, p, &points),
+                |ps, ln| l.ln_peer_sigma_points_each(rss, &points, (ps, link * omega), sums, ln),
                 r.stamp_ns,
                 &mut out.recoveries,
             );
         } else {
-            let sums = &mut self.peer_sums;
             self.filter.weight_each(
                 0,
                 |ps, ln| l.ln_peer_each(rss, summary, spread, (ps, link * omega), sums, ln),

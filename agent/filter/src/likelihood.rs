@@ -310,11 +310,63 @@ impl RssLikelihood {
         }
     }
 
-    /// As [`RssLikelihood::ln_peer_each`] at one reader, each cluster marginalized over its four sigma points
+    /// As [`RssLikelihood::ln_peer_each`], each cluster marginalized over its four sigma points
     /// ([`PeerSigmaPoints`], made once per reading) instead of linearized: four exps per cluster
     /// and particle instead of one. It is no closer to the exact integral than the linearization
     /// on the shapes tested below; what it does to the cooperative filter is measured in the
-    /// README.
+    /// README. Point by point over every reader, so that the loops vectorize; the sums are
+    /// those of [`RssLikelihood::ln_peer_sigma_points`], in its order. `sums` is scratch space.
+    pub fn ln_peer_sigma_points_each(
+        &self,
+        rss_dbm: f64,
+        points: &PeerSigmaPoints,
+        (readers, scale): (&[P2], f64),
+        sums: &mut Vec<f64>,
+        out: &mut [f64],
+    ) {
+        let sigma2 = self.model.sigma_db * self.model.sigma_db;
+        let norm = 0.25 / (TAU * sigma2).sqrt();
+        sums.clear();
+        sums.resize(readers.len(), 0.0);
+        // `out` holds each cluster's sum over its points until the last line.
+        for (weight, mu, cols) in &points.clusters {
+            out.fill(0.0);
+            for [cx, cy] in cols {
+                for sign in [1.0, -1.0] {
+                    let gauss = |reader_m: &P2| {
+                        let (dx, dy) = (reader_m[0] - mu[0] - sign * cx, reader_m[1] - mu[1] - sign * cy);
+                        let d2 = (dx * dx + dy * dy).max(MIN_DIST_M * MIN_DIST_M);
+                        let mean = self.model.expected_rss_from_dist2_dbm(d2);
+                        let r = rss_dbm - mean;
+                        (fast_math::exp(-0.5 * r * r / sigma2), mean)
+                    };
+                    match self.floor_dbm {
+                        // Dividing by a detection probability of 1 would change no bit.
+                        None => {
+                            for (q, reader_m) in out.iter_mut().zip(readers) {
+                                *q += gauss(reader_m).0;
+                            }
+                        }
+                        Some(floor_dbm) => {
+                            for (q, reader_m) in out.iter_mut().zip(readers) {
+                                let (g, mean) = gauss(reader_m);
+                                *q += g / detection_above(floor_dbm, mean, self.model.sigma_db);
+                            }
+                        }
+                    }
+                }
+            }
+            for (p, q) in sums.iter_mut().zip(out.iter()) {
+                *p += weight * norm * q;
+            }
+        }
+        for (o, p) in out.iter_mut().zip(sums.iter()) {
+            *o = scale * fast_math::ln((1.0 - self.outlier_prob) * p + self.outlier_density);
+        }
+    }
+
+    /// [`RssLikelihood::ln_peer_sigma_points_each`] at one reader, written plainly: the tests'
+    /// reference.
     pub fn ln_peer_sigma_points(&self, rss_dbm: f64, reader_m: P2, points: &PeerSigmaPoints) -> f64 {
         let sigma2 = self.model.sigma_db * self.model.sigma_db;
         let norm = 0.25 / (TAU * sigma2).sqrt();
@@ -574,6 +626,38 @@ mod tests {
             l.ln_peer_each(rss, &peer, spread, (&readers, 0.8), &mut Vec::new(), &mut out);
             for (o, r) in out.iter().zip(&readers) {
                 assert_eq!(o.to_bits(), (0.8 * l.ln_peer(rss, *r, &peer, spread)).to_bits());
+            }
+        }
+    }
+
+    /// The same for the sigma points.
+    #[test]
+    fn the_sigma_point_likelihood_over_many_readers_is_the_one_reader_one() {
+        let mut peer = gaussian_peer([6.0, 3.0], [3.0, 1.0, 1.5]);
+        peer.clusters.push(SummaryCluster {
+            weight: 0.3,
+            mean_m: [-4.0, 8.0],
+            cov_m2: [0.5, 0.0, 2.0],
+        });
+        peer.clusters[0].weight = 0.7;
+        let spread = PeerSpread {
+            share: 2.0,
+            drift_sigma_m_per_sqrt_s: 1.0,
+            age_s: 0.7,
+        };
+        let points = PeerSigmaPoints::new(&peer, spread);
+        let readers: Vec<P2> = (0..37)
+            .map(|i| [f64::from(i) * 0.7 - 9.0, 12.0 - f64::from(i) * 0.45])
+            .collect();
+        for l in [
+            RssLikelihood::new(MODEL, 0.05),
+            RssLikelihood::new(MODEL, 0.05).truncated(Some(-80.0)),
+        ] {
+            let rss = -68.0;
+            let mut out = vec![0.0; readers.len()];
+            l.ln_peer_sigma_points_each(rss, &points, (&readers, 0.8), &mut Vec::new(), &mut out);
+            for (o, r) in out.iter().zip(&readers) {
+                assert_eq!(o.to_bits(), (0.8 * l.ln_peer_sigma_points(rss, *r, &points)).to_bits());
             }
         }
     }
