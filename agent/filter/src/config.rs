@@ -291,13 +291,9 @@ impl Default for FilterConfig {
             recovery_sigma_m: 3.0,
             rss_outlier_prob: 0.05,
             rss_censoring: false,
-            // Selection 15 (README, "Shadowing that stays while the walker stands still"):
-            // chosen with the peer sigma points on seeds 211–215 of the five small scenarios.
-            // Only the variants with a step odometer: without one the distance walked between
-            // two readings is unknown and every reading would count as taken standing still.
-            rss_coherence_s: 5.0,
-            rss_decorrelation_m: 2.0,
-            rss_coherence_variants: vec![Variant::Pdr, Variant::PdrMap],
+            rss_coherence_s: 0.0,
+            rss_decorrelation_m: 0.0,
+            rss_coherence_variants: Variant::ALL.to_vec(),
             rss_coherence_share: None,
             range_coherence_s: 0.0,
             compass_refit_interval_s: 10.0,
@@ -314,7 +310,7 @@ impl Default for FilterConfig {
             peer_drift_sigma_m_per_sqrt_s: 1.0,
             peer_max_age_s: 5.0,
             peer_max_fused: 0,
-            peer_sigma_points: true,
+            peer_sigma_points: false,
             peer_correlation_length_m: 0.0,
         }
     }

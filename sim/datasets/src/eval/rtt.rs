@@ -177,12 +177,7 @@ pub(super) fn rtt_filter_config(motion: RttTuning) -> FilterConfig {
         random_walk_sigma_m_per_sqrt_s: motion.random_walk_sigma_m_per_sqrt_s,
         velocity_sigma_mps: motion.velocity_sigma_mps,
         velocity_time_s: motion.velocity_time_s,
-        // Chosen on these venues' own circles, in time only and for the `rss` filter, with
-        // peer readings linearized: the simulated world's defaults (selection 15) are not.
         rss_coherence_s: motion.rss_coherence_s,
-        rss_decorrelation_m: 0.0,
-        rss_coherence_variants: Variant::ALL.to_vec(),
-        peer_sigma_points: false,
         range_coherence_s: motion.range_coherence_s,
         ..FilterConfig::default()
     }

@@ -117,9 +117,6 @@ pub fn xyz10_filter(trace: &Xyz10Trace) -> FilterConfig {
         // motion noise was fixed; these walks keep that noise (README: with the state, `pdr-map`
         // scores worse here).
         step_scale_sigma: 0.0,
-        // Chosen for the simulated worlds after this evaluation was measured.
-        rss_coherence_s: 0.0,
-        peer_sigma_points: false,
         ..FilterConfig::default()
     }
 }
