@@ -422,18 +422,7 @@ impl JointFilter {
         }
     }
 
-    /// Adds `ln_likelihood(position of user u)` to every particle's log-weight.
-    pub fn weight(
-        &mut self,
-        u: usize,
-        ln_likelihood: impl Fn(P2) -> f64,
-        stamp_ns: u64,
-        recoveries: &mut Vec<Recovery>,
-    ) {
-        self.weight_indexed(u, |_, pos| ln_likelihood(pos), stamp_ns, recoveries);
-    }
-
-    /// As [`JointFilter::weight`], for a reading of something at a known place (an anchor, a
+    /// As [`JointFilter::weight_each`], for a reading of something at a known place (an anchor, a
     /// range): also feeds lost-track detection with how likely the belief found the reading.
     /// The likelihood is taken at every particle in one call, so that its loop vectorizes.
     pub(crate) fn weight_known(

@@ -152,6 +152,7 @@ impl RssLikelihood {
     }
 
     /// The probability that a tag whose mean RSS is `mean_dbm` (σ `sigma_db`) is heard at all.
+    #[cfg(test)]
     fn detection(&self, mean_dbm: f64, sigma_db: f64) -> f64 {
         self.floor_dbm.map_or(1.0, |f| detection_above(f, mean_dbm, sigma_db))
     }
@@ -367,6 +368,7 @@ impl RssLikelihood {
 
     /// [`RssLikelihood::ln_peer_sigma_points_each`] at one reader, written plainly: the tests'
     /// reference.
+    #[cfg(test)]
     pub fn ln_peer_sigma_points(&self, rss_dbm: f64, reader_m: P2, points: &PeerSigmaPoints) -> f64 {
         let sigma2 = self.model.sigma_db * self.model.sigma_db;
         let norm = 0.25 / (TAU * sigma2).sqrt();
