@@ -82,6 +82,10 @@ pub struct FilterConfig {
     pub heading_bias_sigma_rad: f64,
     /// Distance walked over which that bias decorrelates (its Gauss–Markov length).
     pub heading_bias_length_m: f64,
+    /// Take `heading_bias_sigma_rad` from the calibration walk instead, per PDR variant: its
+    /// front-end replayed on the walk against the true headings (`coloc-sim run`; elsewhere
+    /// the value above is used).
+    pub heading_bias_calibrated: bool,
     /// Whether an uncorrected compass is trusted only while the field it reads can be the Earth's
     /// (see `motion.rs`); `false` trusts it always, as before issue 12.
     pub compass_intensity_check: bool,
@@ -272,6 +276,7 @@ impl Default for FilterConfig {
             step_length_sigma_m: 0.2,
             heading_sigma_rad: 0.3,
             heading_bias_sigma_rad: 0.4,
+            heading_bias_calibrated: false,
             heading_bias_length_m: 30.0,
             compass_intensity_check: true,
             free_heading_sigma_rad: 0.8,

@@ -409,6 +409,13 @@ fn run(args: RunArgs) -> Result<()> {
     if let Some(share) = s.calibration.persistent_share {
         println!("calibrated anchor shadowing: {share:.2} of it persists as the filter's rss coherence assumes");
     }
+    if let Some(bias) = &s.calibration.compass_bias_sigma_rad {
+        let each: Vec<String> = bias.iter().map(|(v, s)| format!("{v} {s:.2}")).collect();
+        println!(
+            "calibrated compass bias (the filters' prior σ, rad): {}",
+            each.join(", ")
+        );
+    }
     print!("{}", coloc_lab::table(&s.results));
     print!("{}", coloc_lab::latency_table(&s.results));
     let t = &s.timing;

@@ -89,7 +89,7 @@ pub(crate) fn run_centralized(job: &Job<'_>) -> Result<ModeOutcome, ConfigError>
         variant,
         filter: FilterConfig {
             particles,
-            ..setup.filter()
+            ..setup.filter(variant)
         },
         anchor_path_loss: setup.radio.anchor.model,
         peer_path_loss: setup.radio.peer.model,

@@ -251,6 +251,10 @@ pub struct CalibrationSummary {
     /// persists as that coherence says, measured on the walk (`setup::Persistence`).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub persistent_share: Option<f64>,
+    /// With `filter.heading_bias_calibrated`: the compass-bias σ (rad) each PDR variant's
+    /// front-end showed on the walk, the prior its filter then takes (`setup::RadioFits`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub compass_bias_sigma_rad: Option<std::collections::BTreeMap<&'static str, f64>>,
 }
 
 #[derive(Debug, Serialize)]
@@ -474,18 +478,28 @@ fn entry(mode: Mode, variant: Variant, per_run: &[&ModeOutcome], runs: &[u32], s
 
 pub fn calibration_summaries(fits: &RadioFits) -> (CalibrationSummary, CalibrationSummary) {
     (
-        calibration_summary(&fits.anchor, fits.persistence.map(|p| p.share)),
-        calibration_summary(&fits.peer, None),
+        CalibrationSummary {
+            persistent_share: fits.persistence.map(|p| p.share),
+            compass_bias_sigma_rad: fits.compass_bias_sigma_rad.map(|_| {
+                Variant::ALL
+                    .into_iter()
+                    .filter_map(|v| Some((v.name(), fits.compass_bias_of(v)?)))
+                    .collect()
+            }),
+            ..calibration_summary(&fits.anchor)
+        },
+        calibration_summary(&fits.peer),
     )
 }
 
-fn calibration_summary(fit: &PathLossFit, persistent_share: Option<f64>) -> CalibrationSummary {
+fn calibration_summary(fit: &PathLossFit) -> CalibrationSummary {
     CalibrationSummary {
         p0_dbm: fit.model.p0_dbm,
         exponent: fit.model.exponent,
         sigma_db: fit.model.sigma_db,
         pairs: fit.pairs,
-        persistent_share,
+        persistent_share: None,
+        compass_bias_sigma_rad: None,
     }
 }
 

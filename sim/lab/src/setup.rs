@@ -11,8 +11,8 @@ use coloc_types::{P2, RfidReading, TagId};
 use coloc_world::{Scenario, UserRecording, World, simulate, stamp_ns};
 use std::sync::Arc;
 
-/// The calibrated radio: anchor→user and user→user links are fitted apart, because a worn tag
-/// has a body on both ends of the link.
+/// The calibrated radio (anchor→user and user→user links are fitted apart, because a worn tag
+/// has a body on both ends of the link), and what else the calibration walk measured.
 #[derive(Debug, Clone, Copy)]
 pub struct RadioFits {
     pub anchor: PathLossFit,
@@ -22,6 +22,17 @@ pub struct RadioFits {
     /// How much of the anchor links' shadowing persists as the filter's coherence assumes
     /// (`None`: the filter assumes none, or the walk read no link twice).
     pub persistence: Option<Persistence>,
+    /// With `filter.heading_bias_calibrated`: the compass-bias σ (rad) that the front-end of
+    /// `pdr-raw`, `pdr` and `pdr-map` showed on the walk.
+    pub compass_bias_sigma_rad: Option<[f64; 3]>,
+}
+
+impl RadioFits {
+    /// The compass-bias σ measured for `variant`'s front-end, if it was.
+    pub fn compass_bias_of(&self, variant: Variant) -> Option<f64> {
+        let i = Variant::ALL.iter().position(|&v| v == variant)?;
+        self.compass_bias_sigma_rad?.get(i.checked_sub(1)?).copied()
+    }
 }
 
 /// The share of the anchor readings' error (against the true distance) that repeats from one
@@ -96,12 +107,28 @@ pub fn calibrate(sc: &Scenario, map: &FloorMap) -> Result<RadioFits, FitError> {
     let persistence = coherence
         .filter(|c| c.time_s > 0.0 || c.length_m > 0.0)
         .and_then(|c| measure_persistence(&anchor_residuals(&world, &anchors, anchor.model), c));
+    let compass_bias_sigma_rad = f.heading_bias_calibrated.then(|| {
+        [Variant::PdrRaw, Variant::Pdr, Variant::PdrMap]
+            .map(|v| compass_bias_sigma_rad(&world, v, f, sc.floor.magnetic_north_rad))
+    });
     Ok(RadioFits {
         floor_dbm,
         anchor,
         peer: fit_path_loss(&peer_pairs)?,
         persistence,
+        compass_bias_sigma_rad,
     })
+}
+
+/// The compass-bias σ of `variant`'s front-end over the walk: each walker's (the AR(1) fit of
+/// `step_errors::measure`), pooled as a variance weighted by its steps.
+fn compass_bias_sigma_rad(world: &World, variant: Variant, f: &FilterConfig, north_rad: f64) -> f64 {
+    let (var, steps) = world.users.iter().fold((0.0, 0usize), |(var, steps), rec| {
+        let m = crate::step_errors::measure(rec, variant, f, north_rad);
+        let n = m.steps.len();
+        (var + n as f64 * m.errors.bias_sigma_rad.powi(2), steps + n)
+    });
+    if steps == 0 { 0.0 } else { (var / steps as f64).sqrt() }
 }
 
 /// Every anchor reading of the calibration walk as (its link, when, where the reader truly was,
@@ -155,15 +182,20 @@ pub(crate) fn peer_readings<'a>(
 }
 
 impl RunSetup<'_> {
-    /// The scenario's filter settings, with the shadowing's persistence as the calibration
-    /// measured it unless the scenario sets it.
-    pub(crate) fn filter(&self) -> FilterConfig {
+    /// The scenario's filter settings for `variant`, with the shadowing's persistence as the
+    /// calibration measured it unless the scenario sets it, and the compass bias it measured
+    /// when asked to.
+    pub(crate) fn filter(&self, variant: Variant) -> FilterConfig {
         FilterConfig {
             rss_coherence_share: self
                 .sc
                 .filter
                 .rss_coherence_share
                 .or(self.radio.persistence.map(|p| p.share)),
+            heading_bias_sigma_rad: self
+                .radio
+                .compass_bias_of(variant)
+                .unwrap_or(self.sc.filter.heading_bias_sigma_rad),
             ..self.sc.filter.clone()
         }
     }
@@ -201,7 +233,7 @@ pub(crate) fn agent_configs(
         .map(|rec| AgentConfig {
             user: rec.user,
             variant,
-            filter: setup.filter(),
+            filter: setup.filter(variant),
             path_loss: setup.radio.anchor.model,
             anchors: sc.anchor_positions(),
             map: Arc::clone(&setup.map),
@@ -270,5 +302,46 @@ mod tests {
             ((1, TagId(1)), 30.0, [0.0, 0.0], 1.0),
         ];
         assert_eq!(measure_persistence(&far, coherence), None);
+    }
+
+    /// The calibration walk sees what the phones do: a raw compass with 2 µT of hard iron errs
+    /// by a fraction of the default prior, one with the measured 60–100 µT (long-walk) cannot
+    /// point north; the filter of each PDR variant takes its own, `rss` keeps the configured.
+    #[test]
+    fn the_compass_bias_is_measured_on_the_calibration_walk() {
+        let bias = |name: &str| {
+            let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../scenarios/{name}.toml"));
+            let mut sc = Scenario::load(&path).expect("scenario");
+            sc.filter.heading_bias_calibrated = true;
+            sc.calibration.duration_s = 120.0;
+            let map = Arc::new(sc.floor_map().expect("map"));
+            let radio = calibrate(&sc, &map).expect("calibration");
+            let exec = Exec::default();
+            let setup = RunSetup {
+                sc: &sc,
+                map,
+                radio,
+                variants: &Variant::ALL,
+                modes: &[Mode::Individual],
+                exec: &exec,
+                agent_threads: 1,
+            };
+            let [raw, pdr, map_matched] = radio.compass_bias_sigma_rad.expect("measured");
+            assert_eq!(pdr, map_matched, "one front-end");
+            assert_eq!(setup.filter(Variant::Pdr).heading_bias_sigma_rad, pdr);
+            assert_eq!(setup.filter(Variant::PdrRaw).heading_bias_sigma_rad, raw);
+            assert_eq!(
+                setup.filter(Variant::Rss).heading_bias_sigma_rad,
+                sc.filter.heading_bias_sigma_rad
+            );
+            (raw, pdr)
+        };
+        let (raw, pdr) = bias("sparse-anchors");
+        assert!(
+            raw > 0.02 && raw < 0.3 && pdr > 0.02 && pdr < 0.3,
+            "sparse-anchors: {raw} {pdr}"
+        );
+        let (raw, _) = bias("long-walk");
+        assert!(raw > 1.0, "long-walk raw compass: {raw}");
     }
 }
