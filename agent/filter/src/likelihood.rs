@@ -600,41 +600,10 @@ mod tests {
         }
     }
 
-    /// The loop over every reader is the one-reader likelihood, to the bit, with and without a
-    /// floor.
+    /// The loops over every reader are the one-reader likelihoods, to the bit, with and without
+    /// a floor: linearized and by sigma points.
     #[test]
-    fn the_peer_likelihood_over_many_readers_is_the_one_reader_one() {
-        let mut peer = gaussian_peer([6.0, 3.0], [3.0, 1.0, 1.5]);
-        peer.clusters.push(SummaryCluster {
-            weight: 0.3,
-            mean_m: [-4.0, 8.0],
-            cov_m2: [0.5, 0.0, 2.0],
-        });
-        peer.clusters[0].weight = 0.7;
-        let spread = PeerSpread {
-            share: 2.0,
-            drift_sigma_m_per_sqrt_s: 1.0,
-            age_s: 0.7,
-        };
-        let readers: Vec<P2> = (0..37)
-            .map(|i| [f64::from(i) * 0.7 - 9.0, 12.0 - f64::from(i) * 0.45])
-            .collect();
-        for l in [
-            RssLikelihood::new(MODEL, 0.05),
-            RssLikelihood::new(MODEL, 0.05).truncated(Some(-80.0)),
-        ] {
-            let rss = -68.0;
-            let mut out = vec![0.0; readers.len()];
-            l.ln_peer_each(rss, &peer, spread, (&readers, 0.8), &mut Vec::new(), &mut out);
-            for (o, r) in out.iter().zip(&readers) {
-                assert_eq!(o.to_bits(), (0.8 * l.ln_peer(rss, *r, &peer, spread)).to_bits());
-            }
-        }
-    }
-
-    /// The same for the sigma points.
-    #[test]
-    fn the_sigma_point_likelihood_over_many_readers_is_the_one_reader_one() {
+    fn the_peer_likelihoods_over_many_readers_are_the_one_reader_ones() {
         let mut peer = gaussian_peer([6.0, 3.0], [3.0, 1.0, 1.5]);
         peer.clusters.push(SummaryCluster {
             weight: 0.3,
@@ -656,10 +625,12 @@ mod tests {
             RssLikelihood::new(MODEL, 0.05).truncated(Some(-80.0)),
         ] {
             let rss = -68.0;
-            let mut out = vec![0.0; readers.len()];
-            l.ln_peer_sigma_points_each(rss, &points, (&readers, 0.8), &mut Vec::new(), &mut out);
-            for (o, r) in out.iter().zip(&readers) {
-                assert_eq!(o.to_bits(), (0.8 * l.ln_peer_sigma_points(rss, *r, &points)).to_bits());
+            let (mut lin, mut sp) = (vec![0.0; readers.len()], vec![0.0; readers.len()]);
+            l.ln_peer_each(rss, &peer, spread, (&readers, 0.8), &mut Vec::new(), &mut lin);
+            l.ln_peer_sigma_points_each(rss, &points, (&readers, 0.8), &mut Vec::new(), &mut sp);
+            for ((a, b), r) in lin.iter().zip(&sp).zip(&readers) {
+                assert_eq!(a.to_bits(), (0.8 * l.ln_peer(rss, *r, &peer, spread)).to_bits());
+                assert_eq!(b.to_bits(), (0.8 * l.ln_peer_sigma_points(rss, *r, &points)).to_bits());
             }
         }
     }
