@@ -86,8 +86,9 @@ fn signal(pid: u32, sig: &str) {
 }
 
 /// Runs the scenario over `transport` (with `extra` arguments), stops the world (`pause_world`)
-/// or its first agent for `pause`, and returns the outputs and the world's stderr once it finished; asserts the run
-/// completed: exit 0, no agent lost or timed out, every estimate scored.
+/// or its first agent for `pause`, and returns the outputs and the world's stderr once it
+/// finished; asserts the run completed: exit 0, no agent lost or timed out, every estimate
+/// scored.
 fn paused_run(
     name: &str,
     transport: &str,

@@ -7,7 +7,7 @@ use crate::mode::Mode;
 use crate::outcome::{ErrorRow, ModeOutcome, SeedOutcome};
 use crate::outcome::{FreeRunOutcome, Outage};
 use crate::plots::{ErrorSeries, MapPlot, Track, write_error_cdf_svg, write_map_svg};
-use crate::setup::RadioFits;
+use crate::setup::{COMPASS_VARIANTS, RadioFits};
 use coloc_filter::{PathLossFit, Variant};
 use coloc_world::Scenario;
 use serde::Serialize;
@@ -480,12 +480,9 @@ pub fn calibration_summaries(fits: &RadioFits) -> (CalibrationSummary, Calibrati
     (
         CalibrationSummary {
             persistent_share: fits.persistence.map(|p| p.share),
-            compass_bias_sigma_rad: fits.compass_bias_sigma_rad.map(|_| {
-                Variant::ALL
-                    .into_iter()
-                    .filter_map(|v| Some((v.name(), fits.compass_bias_of(v)?)))
-                    .collect()
-            }),
+            compass_bias_sigma_rad: fits
+                .compass_bias_sigma_rad
+                .map(|b| COMPASS_VARIANTS.iter().map(|v| v.name()).zip(b).collect()),
             ..calibration_summary(&fits.anchor)
         },
         calibration_summary(&fits.peer),

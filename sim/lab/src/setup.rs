@@ -23,15 +23,18 @@ pub struct RadioFits {
     /// (`None`: the filter assumes none, or the walk read no link twice).
     pub persistence: Option<Persistence>,
     /// With `filter.heading_bias_calibrated`: the compass-bias σ (rad) that the front-end of
-    /// `pdr-raw`, `pdr` and `pdr-map` showed on the walk.
+    /// each of [`COMPASS_VARIANTS`] showed on the walk.
     pub compass_bias_sigma_rad: Option<[f64; 3]>,
 }
+
+/// The variants whose filters carry a compass bias.
+pub const COMPASS_VARIANTS: [Variant; 3] = [Variant::PdrRaw, Variant::Pdr, Variant::PdrMap];
 
 impl RadioFits {
     /// The compass-bias σ measured for `variant`'s front-end, if it was.
     pub fn compass_bias_of(&self, variant: Variant) -> Option<f64> {
-        let i = Variant::ALL.iter().position(|&v| v == variant)?;
-        self.compass_bias_sigma_rad?.get(i.checked_sub(1)?).copied()
+        let i = COMPASS_VARIANTS.iter().position(|&v| v == variant)?;
+        Some(self.compass_bias_sigma_rad?[i])
     }
 }
 
@@ -107,10 +110,9 @@ pub fn calibrate(sc: &Scenario, map: &FloorMap) -> Result<RadioFits, FitError> {
     let persistence = coherence
         .filter(|c| c.time_s > 0.0 || c.length_m > 0.0)
         .and_then(|c| measure_persistence(&anchor_residuals(&world, &anchors, anchor.model), c));
-    let compass_bias_sigma_rad = f.heading_bias_calibrated.then(|| {
-        [Variant::PdrRaw, Variant::Pdr, Variant::PdrMap]
-            .map(|v| compass_bias_sigma_rad(&world, v, f, sc.floor.magnetic_north_rad))
-    });
+    let compass_bias_sigma_rad = f
+        .heading_bias_calibrated
+        .then(|| COMPASS_VARIANTS.map(|v| compass_bias_sigma_rad(&world, v, f, sc.floor.magnetic_north_rad)));
     Ok(RadioFits {
         floor_dbm,
         anchor,
