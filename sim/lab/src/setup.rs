@@ -110,9 +110,12 @@ pub fn calibrate(sc: &Scenario, map: &FloorMap) -> Result<RadioFits, FitError> {
     let persistence = coherence
         .filter(|c| c.time_s > 0.0 || c.length_m > 0.0)
         .and_then(|c| measure_persistence(&anchor_residuals(&world, &anchors, anchor.model), c));
-    let compass_bias_sigma_rad = f
-        .heading_bias_calibrated
-        .then(|| COMPASS_VARIANTS.map(|v| compass_bias_sigma_rad(&world, v, f, sc.floor.magnetic_north_rad)));
+    let compass_bias_sigma_rad = f.heading_bias_calibrated.then(|| {
+        // `pdr-map` runs `pdr`'s front-end (the map only weighs particles): replayed once.
+        let [raw, corrected] =
+            [Variant::PdrRaw, Variant::Pdr].map(|v| compass_bias_sigma_rad(&world, v, f, sc.floor.magnetic_north_rad));
+        [raw, corrected, corrected]
+    });
     Ok(RadioFits {
         floor_dbm,
         anchor,
